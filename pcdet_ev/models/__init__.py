@@ -1,0 +1,1 @@
+"""Implementations register themselves on import (see pcdet_ev.registry)."""
