@@ -3,13 +3,13 @@
 A point p is in box ``[x, y, z, dx, dy, dz, heading]`` when ``|p_z - z| <= dz / 2`` and its
 coordinates in the box frame satisfy ``-dx/2 < local_x < dx/2`` and ``-dy/2 < local_y < dy/2``
 (the inclusive z and strict x/y tests of OpenPCDet's ``check_pt_in_box3d``). NaN points are in
-no box. Computed in float64.
+no box. Computed in float64, single-threaded (data pipelines call it from DataLoader workers).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from ..utils.array_utils import ArrayLike, as_numpy, like
 
@@ -102,7 +102,7 @@ def _cell_of(px, py, x0, y0, cell, nx, ny):
     return int(fy) * nx + int(fx)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def points_in_boxes_kernel(points, boxes):
     """points (N, 3) float64, boxes (M, 7) float64 -> (N,) int64 index of the first box, or -1."""
     n = points.shape[0]
@@ -111,7 +111,7 @@ def points_in_boxes_kernel(points, boxes):
         return out
     frames, radius2 = _box_frames(boxes)
     x0, y0, cell, nx, ny, starts, ids = _box_grid(frames, radius2)
-    for i in prange(n):
+    for i in range(n):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         c = _cell_of(px, py, x0, y0, cell, nx, ny)
         if c < 0:
@@ -124,7 +124,7 @@ def points_in_boxes_kernel(points, boxes):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def points_in_boxes_mask_kernel(points, boxes):
     """points (N, 3) float64, boxes (M, 7) float64 -> (M, N) bool membership."""
     n = points.shape[0]
@@ -134,7 +134,7 @@ def points_in_boxes_mask_kernel(points, boxes):
         return mask
     frames, radius2 = _box_frames(boxes)
     x0, y0, cell, nx, ny, starts, ids = _box_grid(frames, radius2)
-    for i in prange(n):  # each point writes only its own column: no race
+    for i in range(n):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         c = _cell_of(px, py, x0, y0, cell, nx, ny)
         if c < 0:

@@ -8,10 +8,12 @@ share one int64 slot (key in the high bits) so that a probe touches one cache li
 import numpy as np
 from numba import njit
 
+from ..numba_utils import prefetch
+
 EMPTY = np.int64(-1)
 VALUE_BITS = 26  # value (a voxel id) < 2**26 = 67M voxels
 VALUE_MASK = np.int64((1 << VALUE_BITS) - 1)
-MAX_KEY = np.int64((1 << (63 - VALUE_BITS)) - 1)  # 2**37: grids of up to 137G cells
+KEY_BITS = 63 - VALUE_BITS  # keys < 2**37 (packed voxel coordinates, see voxelize.kernels)
 _MULT = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: spreads consecutive keys
 
 
@@ -66,3 +68,9 @@ def lookup_or_insert(table, key, new_value):
         if (entry >> VALUE_BITS) == key:
             return entry & VALUE_MASK
         s = (s + 1) & np.int64(mask_u)
+
+
+@njit(cache=True)
+def prefetch_key(table, key):
+    """Hints the CPU to load the first slot `key` probes (issue it some lookups ahead)."""
+    prefetch(table, _slot_of(key, np.uint64(table.shape[0] - 1)))

@@ -11,7 +11,8 @@ give the same voxels:
   of new voxels are dropped while points of existing voxels are still added.
 
 Memory is O(N): a hash table of the occupied voxels replaces spconv's dense table of the whole
-grid (about 362 MB for the Ev-Waymo range at 0.1 x 0.1 x 0.15 m).
+grid (about 362 MB for the Ev-Waymo range at 0.1 x 0.1 x 0.15 m). The kernels are
+single-threaded (see kernels.py): they are meant for DataLoader workers.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from ...utils.array_utils import ArrayLike, as_float_vector, as_numpy, like
-from .kernels import MAX_KEY, max_key_for, points_to_voxels_kernel, voxel_centroids_kernel
+from .hash_table import KEY_BITS
+from .kernels import key_bits, points_to_voxels_kernel, voxel_centroids_kernel
 
 
 def compute_grid_size(
@@ -72,14 +74,32 @@ def points_to_voxels(
             f"{max_points_per_voxel} and {max_voxels}"
         )
     grid = compute_grid_size(voxel_size, point_cloud_range)
-    if max_key_for(grid, 1, 1) > MAX_KEY:
-        raise ValueError(f"grid {grid.tolist()} has too many cells for the voxel hash")
+    bx, by, _ = _checked_key_bits(grid, 0)
     vs = np.asarray(voxel_size, dtype=pts.dtype)
     pc_min = np.asarray(point_cloud_range, dtype=pts.dtype)[:3]
-    voxels, coords, num_points = points_to_voxels_kernel(
-        pts, pc_min, vs, grid, np.int64(max_points_per_voxel), np.int64(max_voxels)
+    voxels, coords, num_points, m = points_to_voxels_kernel(
+        pts, pc_min, vs, grid, np.int64(max_points_per_voxel), np.int64(max_voxels), bx, by
     )
+    voxels, coords, num_points = _trim(m, voxels, coords, num_points)
     return like(voxels, points), like(coords, points), like(num_points, points)
+
+
+def _checked_key_bits(grid: np.ndarray, batch_bits: int) -> tuple:
+    bits = key_bits(grid)
+    if sum(bits) + batch_bits > KEY_BITS:
+        raise ValueError(
+            f"grid {grid.tolist()} needs {sum(bits) + batch_bits} key bits, more than the voxel "
+            f"hash holds ({KEY_BITS}): use larger voxels or a smaller point_cloud_range"
+        )
+    return tuple(np.int64(b) for b in bits)
+
+
+def _trim(m: int, *arrays: np.ndarray) -> tuple:
+    """The first m rows; copied when that frees most of the buffer the kernel allocated."""
+    cap = arrays[0].shape[0]
+    if 2 * m < cap:
+        return tuple(a[:m].copy() for a in arrays)
+    return tuple(a[:m] for a in arrays)
 
 
 class VoxelGenerator:
@@ -163,25 +183,22 @@ def voxel_point_centroids(
             raise ValueError("batch_idx: expected non-negative integers (the sample of each point)")
         bidx = bidx.astype(np.int64)
     num_batches = int(bidx.max()) + 1 if bidx.size else 1
-    if max_key_for(grid, stride, num_batches) > MAX_KEY:
-        raise ValueError(f"grid {grid.tolist()} x {num_batches} batches is too large")
-    keys, centroids, counts, cells = voxel_centroids_kernel(
+    bx, by, bz = _checked_key_bits(grid, max(num_batches - 1, 0).bit_length())
+    coords, centroids, counts, m = voxel_centroids_kernel(
         pts,
         bidx,
         np.asarray(point_cloud_range, dtype=pts.dtype)[:3],
         np.asarray(voxel_size, dtype=pts.dtype),
         grid,
         np.int64(stride),
+        bx,
+        by,
+        bz,
     )
-    gx = (int(grid[0]) + stride - 1) // stride
-    gy = (int(grid[1]) + stride - 1) // stride
-    local = keys % cells
-    coords = np.stack(
-        [keys // cells, local // (gx * gy), (local // gx) % gy, local % gx], axis=1
-    ).astype(np.int32)
+    coords, centroids, counts = _trim(m, coords, centroids, counts)
     out_dtype = np.float64 if pts.dtype == np.float64 else np.float32
     return (
-        like(coords.reshape(-1, 4), points),
+        like(coords, points),
         like(centroids.astype(out_dtype, copy=False), points),
         like(counts, points),
     )
