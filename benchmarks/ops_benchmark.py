@@ -28,7 +28,7 @@ import torch
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.ops.iou3d_nms import boxes_iou_bev, nms_rotated
 from pcdet_ev.ops.points_in_boxes import points_in_boxes
-from pcdet_ev.ops.voxelize import points_to_voxels
+from pcdet_ev.ops.voxelize import VoxelGenerator
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_BENCH_DATA = REPO.parent / "shared" / "bench_data"
@@ -57,6 +57,26 @@ def median_ms(fn: Callable[[], object], runs: int, warmup: int = 3) -> float:
     finally:
         gc.enable()
     return statistics.median(times)
+
+
+def median_ms_side_by_side(
+    fa: Callable[[], object], fb: Callable[[], object], runs: int, warmup: int = 3
+) -> Tuple[float, float]:
+    """Medians (ms) of fa and fb timed alternately, so both see the same machine load."""
+    for _ in range(warmup):
+        fa()
+        fb()
+    ta, tb = [], []
+    gc.disable()
+    try:
+        for _ in range(runs):
+            for fn, times in ((fa, ta), (fb, tb)):
+                t0 = time.perf_counter()
+                fn()
+                times.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        gc.enable()
+    return statistics.median(ta), statistics.median(tb)
 
 
 def _read_status_kb(field: str) -> Optional[int]:
@@ -138,71 +158,82 @@ def random_events(rng: np.random.Generator, n: int, width: int, height: int):
 Row = Tuple[str, str, str]
 
 
+def make_spconv_voxelizer():
+    """spconv 2.x's CPU PointToVoxel with the benchmark's settings (comparison only)."""
+    from spconv.pytorch.utils import PointToVoxel
+
+    return PointToVoxel(
+        vsize_xyz=VOXEL_SIZE,
+        coors_range_xyz=EV_WAYMO_RANGE,
+        num_point_features=4,
+        max_num_voxels=150_000,
+        max_num_points_per_voxel=5,
+    )
+
+
 def bench_voxelize(rng, args, bench_data) -> List[Row]:
     rows: List[Row] = []
-    inputs = [("150k uniform points, Ev-Waymo range", uniform_points(rng, args.points))]
+    # (label, points, the issue's speed bar vs spconv or None)
+    uniform = (
+        f"{args.points // 1000}k uniform points, Ev-Waymo range",
+        uniform_points(rng, args.points),
+        4.0,
+    )
+    inputs = [uniform]
     sweep = load_sweep(bench_data)
     if sweep is not None and not args.quick:
-        inputs.append((f"{len(sweep) // 1000}k-point 64-beam sweep (bench_data)", sweep))
+        inputs.append((f"{len(sweep) // 1000}k-point 64-beam sweep (bench_data)", sweep, None))
     elif not args.quick:
         rows.append(("voxelize sweep", "skipped", f"{bench_data} not found"))
-    spconv_gen = None
-    if importlib.util.find_spec("spconv") is not None:
-        from spconv.pytorch.utils import PointToVoxel
+    spconv_gen = make_spconv_voxelizer() if importlib.util.find_spec("spconv") else None
 
-        spconv_gen = PointToVoxel(
-            vsize_xyz=VOXEL_SIZE,
-            coors_range_xyz=EV_WAYMO_RANGE,
-            num_point_features=4,
-            max_num_voxels=150_000,
-            max_num_points_per_voxel=5,
-        )
     # compile / load the kernels on a tiny input, so that the memory figures below see only the
     # buffers of one call (the heap has not been grown by earlier big calls yet)
-    points_to_voxels(uniform_points(rng, 100), VOXEL_SIZE, EV_WAYMO_RANGE, 5, 150_000)
-    mems = {}
-    for label, pts in inputs:
-        mems[label] = peak_extra_mb(
-            lambda pts=pts: points_to_voxels(pts, VOXEL_SIZE, EV_WAYMO_RANGE, 5, 150_000)
-        )
-    for label, pts in inputs:
+    # (ours: a VoxelGenerator, which keeps its hash table between calls as spconv's
+    # PointToVoxel keeps its buffers; the memory figures are of a fresh one: construct + call)
+    def make_ours():
+        return VoxelGenerator(VOXEL_SIZE, EV_WAYMO_RANGE, 5, 150_000)
+
+    make_ours()(uniform_points(rng, 100))
+    mems = {label: peak_extra_mb(lambda pts=pts: make_ours()(pts)) for label, pts, _ in inputs}
+    generator = make_ours()
+    for label, pts, bar in inputs:
 
         def ours(pts=pts):
-            return points_to_voxels(pts, VOXEL_SIZE, EV_WAYMO_RANGE, 5, 150_000)
+            return generator(pts)
 
-        ms = median_ms(ours, args.runs)
         mem = mems[label]
-        n_vox = ours()[0].shape[0]
-        note = f"{n_vox} voxels, peak +{mem:.1f} MB" if mem is not None else f"{n_vox} voxels"
+        note = f"{ours()[0].shape[0]} voxels" + (f", peak +{mem:.1f} MB" if mem else "")
+        if spconv_gen is None:
+            rows.append((f"voxelize: {label}", f"{median_ms(ours, args.runs):8.2f} ms", note))
+            continue
+        tpts = torch.from_numpy(pts)
+
+        def theirs(tpts=tpts):
+            return spconv_gen(tpts)
+
+        # back to back (each with warm caches) and interleaved (each after the other's call)
+        ms, sp_ms = median_ms(ours, args.runs), median_ms(theirs, args.runs)
+        ms_i, sp_ms_i = median_ms_side_by_side(ours, theirs, args.runs)
         rows.append((f"voxelize: {label}", f"{ms:8.2f} ms", note))
-        if spconv_gen is not None:
-            tpts = torch.from_numpy(pts)
-            sp_ms = median_ms(lambda tpts=tpts: spconv_gen(tpts), args.runs)
-
-            def spconv_fresh(tpts=tpts):
-                from spconv.pytorch.utils import PointToVoxel
-
-                gen = PointToVoxel(
-                    vsize_xyz=VOXEL_SIZE,
-                    coors_range_xyz=EV_WAYMO_RANGE,
-                    num_point_features=4,
-                    max_num_voxels=150_000,
-                    max_num_points_per_voxel=5,
-                )
-                return gen(tpts)
-
-            sp_mem = peak_extra_mb(spconv_fresh)
-            theirs = [t.numpy() for t in spconv_gen(tpts)]
-            same = all(np.array_equal(a, b) for a, b in zip(ours(), theirs))
-            mem_note = f", peak +{sp_mem:.1f} MB (construct + call)" if sp_mem is not None else ""
-            rows.append(
-                (
-                    "  spconv 2.x CPU PointToVoxel, same points",
-                    f"{sp_ms:8.2f} ms",
-                    f"ours {sp_ms / ms:.1f}x faster (target >= 4x); identical output: {same}"
-                    f"{mem_note}",
-                )
+        sp_mem = peak_extra_mb(lambda tpts=tpts: make_spconv_voxelizer()(tpts))
+        same = all(np.array_equal(a, b.numpy()) for a, b in zip(ours(), theirs()))
+        mem_note = f", peak +{sp_mem:.1f} MB (construct + call)" if sp_mem is not None else ""
+        target = f" (target >= {bar:.0f}x)" if bar else ""
+        rows.append(
+            (
+                "  spconv 2.x CPU PointToVoxel, same points",
+                f"{sp_ms:8.2f} ms",
+                f"ours {sp_ms / ms:.1f}x faster{target}; identical output: {same}{mem_note}",
             )
+        )
+        rows.append(
+            (
+                "  ours / spconv timed alternately (cold caches)",
+                f"{ms_i:5.2f}/{sp_ms_i:.2f}",
+                f"ours {sp_ms_i / ms_i:.1f}x faster{target}",
+            )
+        )
     return rows
 
 

@@ -11,7 +11,7 @@ widths of the grid's x and y sizes, so coordinates decode with shifts instead of
 import numpy as np
 from numba import njit
 
-from .hash_table import lookup_or_insert, new_table, prefetch_key
+from .hash_table import EMPTY, lookup_or_insert, new_table, prefetch_key, table_capacity
 
 # How many points ahead the hash probe is prefetched (measured: 8-32 all give ~20 %).
 PREFETCH_AHEAD = 16
@@ -24,7 +24,15 @@ def key_bits(grid_size) -> tuple:
 
 @njit(cache=True)
 def voxel_keys(points, pc_min, voxel_size, grid_size, bx, by):
-    """Packed key of each point's voxel, -1 outside the grid.
+    """(N,) int64 packed key of each point's voxel, -1 outside the grid (see voxel_keys_into)."""
+    keys = np.empty(points.shape[0], dtype=np.int64)
+    voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys)
+    return keys
+
+
+@njit(cache=True)
+def voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys):
+    """Writes the packed key of each point's voxel into keys (>= N,), -1 outside the grid.
 
     points (N, >=3) float32/64, pc_min and voxel_size (3,) of the same dtype: the arithmetic
     runs in the points' precision, as spconv's, so float32 points land in exactly spconv's
@@ -32,7 +40,6 @@ def voxel_keys(points, pc_min, voxel_size, grid_size, bx, by):
     NaN fails every comparison and inf the upper bound. Branch-free so that LLVM vectorises it.
     """
     n = points.shape[0]
-    keys = np.empty(n, dtype=np.int64)
     gx = grid_size[0]
     gy = grid_size[1]
     gz = grid_size[2]
@@ -48,21 +55,26 @@ def voxel_keys(points, pc_min, voxel_size, grid_size, bx, by):
         c2 = np.int64(q2 if ok else 0)
         key = (c2 << (bx + by)) | (c1 << bx) | c0
         keys[i] = key if ok else -1
-    return keys
 
 
 @njit(cache=True)
-def points_to_voxels_kernel(points, pc_min, voxel_size, grid_size, max_points, max_voxels, bx, by):
+def points_to_voxels_kernel(
+    points, pc_min, voxel_size, grid_size, max_points, max_voxels, bx, by, table_buf, keys_buf
+):
     """points (N, C) float32/64 -> voxels (M, T, C), coords (M, 3) int32 zyx, num_points (M,).
 
     spconv's order semantics: voxels in order of first appearance, each keeping its first T
     points; after max_voxels voxels exist, points of new voxels are dropped. The outputs are
-    allocated for min(N, max_voxels) voxels and trimmed by the caller.
+    allocated for min(N, max_voxels) voxels and trimmed by the caller. table_buf (>=
+    table_capacity(min(N, max_voxels)),) and keys_buf (>= N,) int64 are scratch space that a
+    VoxelGenerator reuses between calls.
     """
-    keys = voxel_keys(points, pc_min, voxel_size, grid_size, bx, by)
     n, c = points.shape
+    keys = keys_buf[:n]
+    voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys)
     cap = min(n, max_voxels)
-    table = new_table(cap)
+    table = table_buf[: table_capacity(cap)]
+    table[:] = EMPTY
     voxels = np.empty((cap, max_points, c), dtype=points.dtype)
     coords = np.empty((cap, 3), dtype=np.int32)
     num_points = np.zeros(cap, dtype=np.int32)

@@ -22,7 +22,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from ...utils.array_utils import ArrayLike, as_float_vector, as_numpy, like
-from .hash_table import KEY_BITS
+from .hash_table import KEY_BITS, table_capacity
 from .kernels import key_bits, points_to_voxels_kernel, voxel_centroids_kernel
 
 
@@ -54,12 +54,29 @@ def _check_points(points: ArrayLike, name: str = "points") -> np.ndarray:
     return arr
 
 
+class _Scratch:
+    """Hash table and key buffers reused across calls (what a VoxelGenerator keeps)."""
+
+    def __init__(self) -> None:
+        self.table = np.empty(0, dtype=np.int64)
+        self.keys = np.empty(0, dtype=np.int64)
+
+    def get(self, num_points: int, max_voxels: int) -> Tuple[np.ndarray, np.ndarray]:
+        need = int(table_capacity(min(num_points, max_voxels)))
+        if self.table.shape[0] < need:
+            self.table = np.empty(need, dtype=np.int64)
+        if self.keys.shape[0] < num_points:
+            self.keys = np.empty(max(num_points, 2 * self.keys.shape[0]), dtype=np.int64)
+        return self.table, self.keys
+
+
 def points_to_voxels(
     points: ArrayLike,
     voxel_size: Sequence[float],
     point_cloud_range: Sequence[float],
     max_points_per_voxel: int,
     max_voxels: int,
+    _scratch: Optional[_Scratch] = None,
 ) -> Tuple[ArrayLike, ArrayLike, ArrayLike]:
     """Groups points (N, 3 + C) float32/64 into voxels.
 
@@ -77,8 +94,18 @@ def points_to_voxels(
     bx, by, _ = _checked_key_bits(grid, 0)
     vs = np.asarray(voxel_size, dtype=pts.dtype)
     pc_min = np.asarray(point_cloud_range, dtype=pts.dtype)[:3]
+    table_buf, keys_buf = (_scratch or _Scratch()).get(pts.shape[0], int(max_voxels))
     voxels, coords, num_points, m = points_to_voxels_kernel(
-        pts, pc_min, vs, grid, np.int64(max_points_per_voxel), np.int64(max_voxels), bx, by
+        pts,
+        pc_min,
+        vs,
+        grid,
+        np.int64(max_points_per_voxel),
+        np.int64(max_voxels),
+        bx,
+        by,
+        table_buf,
+        keys_buf,
     )
     voxels, coords, num_points = _trim(m, voxels, coords, num_points)
     return like(voxels, points), like(coords, points), like(num_points, points)
@@ -106,7 +133,9 @@ class VoxelGenerator:
     """Reusable voxelizer with fixed settings; ``generate(points)`` -> (voxels, coords, num_points).
 
     The constructor mirrors spconv 1.x ``VoxelGenerator`` / OpenPCDet ``VoxelGeneratorWrapper``;
-    ``grid_size`` is (3,) int64 in x, y, z order. Coordinates are ``[z, y, x]`` int32.
+    ``grid_size`` is (3,) int64 in x, y, z order. Coordinates are ``[z, y, x]`` int32. It keeps
+    its hash table between calls (like spconv's buffers), so one generator per thread; the
+    returned arrays are always new.
     """
 
     def __init__(
@@ -123,6 +152,7 @@ class VoxelGenerator:
         self.max_num_points = int(max_num_points)
         self.max_voxels = int(max_voxels)
         self.num_point_features = num_point_features
+        self._scratch = _Scratch()
 
     def generate(self, points: ArrayLike) -> Tuple[ArrayLike, ArrayLike, ArrayLike]:
         """points (N, 3 + C) -> voxels (M, T, C), coords (M, 3) int32 [z,y,x], num_points (M,)."""
@@ -134,7 +164,12 @@ class VoxelGenerator:
                     f"{tuple(points.shape)}"
                 )
         return points_to_voxels(
-            points, self.voxel_size, self.point_cloud_range, self.max_num_points, self.max_voxels
+            points,
+            self.voxel_size,
+            self.point_cloud_range,
+            self.max_num_points,
+            self.max_voxels,
+            _scratch=self._scratch,
         )
 
     __call__ = generate
