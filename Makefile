@@ -2,7 +2,7 @@
 #   make demo   set everything up and run the main job (the ops benchmark, until the detector lands)
 #   make test   set everything up and run the test suite
 # Each creates .venv, installs torch==2.13.0 FIRST (a bare `torch` pulls a multi-GB CUDA build),
-# then the package with its test extras.
+# then the package with its test, viz and dsec extras.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -15,7 +15,7 @@ $(STAMP): setup.py pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[test,viz]'
+	$(PY) -m pip install --quiet -e '.[test,viz,dsec]'
 	touch $(STAMP)
 
 setup: $(STAMP)
