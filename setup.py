@@ -35,6 +35,7 @@ setup(
         "pyyaml>=6.0",
         "tqdm>=4.60",
         "scipy>=1.10",
+        "pillow>=9.0",  # image_0 PNGs of the datasets
     ],
     extras_require={
         "dsec": ["h5py>=3.8", "hdf5plugin>=4.0"],

@@ -1,6 +1,6 @@
 # Ev-Waymo (official layout; the synthetic generator writes the same). Values from the official
 # Ev-3DOD data config (REFERENCE_NOTES, "Point cloud range and voxels"). The loader that reads
-# them (EvWaymoDataset) comes with the data issue.
+# them is pcdet_ev.datasets.ev_waymo.EvWaymoDataset (its module docstring lists every key).
 DATASET: EvWaymoDataset
 DATA_PATH: data/ev_waymo
 
@@ -8,11 +8,26 @@ POINT_CLOUD_RANGE: [0, -75.2, -2, 75.2, 75.2, 4]   # front half: the camera's fi
 CLASS_NAMES: [Vehicle, Pedestrian, Cyclist]
 
 DATA_SPLIT: {train: train, test: val}
-BLIND_TIMES: {train: all, test: all}   # t = 0, 0.1, ..., 0.9 of every interval
+BLIND_TIMES: {train: all, test: all}   # t = 0, 0.1, ..., 0.9; or an int k (random k), or a list
+DROP_LAST_FRAME: True                  # as the official Stage-2 loader (infos[:-1])
+SEED: 0                                # per-sample streams: (SEED, epoch, index)
 
 EVENTS:
   NUM_BINS: 5
   NORMALIZE: True
+  SOURCE: raw                # raw: grids of raw_events/NNNN.npz on the fly; voxel: voxel/*.npz
+  PERIOD_US: 100000          # active period (10 Hz)
+  TIME_REFERENCE: time_stamp # event t absolute (window starts at info time_stamp); or interval
+
+DATA_AUGMENTOR:              # REFERENCE_NOTES "Training sample" (translation not implemented)
+  DISABLE_AUG_LIST: [placeholder]
+  AUG_CONFIG_LIST:
+    - NAME: random_world_flip
+      ALONG_AXIS_LIST: [x]
+    - NAME: random_world_rotation
+      WORLD_ROT_ANGLE: [-0.78539816, 0.78539816]
+    - NAME: random_world_scaling
+      WORLD_SCALE_RANGE: [0.95, 1.05]
 
 POINT_FEATURE_ENCODING:
   encoding_type: absolute_coordinates_encoding

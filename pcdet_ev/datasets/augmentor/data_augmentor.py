@@ -1,0 +1,134 @@
+"""World augmentations (OpenPCDet `DataAugmentor`) that keep every time step and the camera
+consistent: flip, rotation about z and scaling move the points, the boxes at t = 0, the boxes at
+every blind time, and are accumulated into one 4 x 4 matrix A (p' = A p) per sample, so
+`calib.transformed(A)` projects augmented points to the same pixels as the original ones.
+
+Each step is `step(data_dict=None, config=None)` (called without data it returns the configured
+partial) and draws from `data_dict["rng"]` (a numpy Generator; the dataset seeds it per sample).
+
+Keys of every step: requires `points (N, 3 + C)`, `gt_boxes (G, 7 + C)`, `rng`; optional
+`gt_boxes_seq` (list over t of (G_t, 7 + C)); modifies `points` (xyz), `gt_boxes` and every
+`gt_boxes_seq[t]` (centre, size, heading; extra columns such as object ids are kept); adds or
+modifies `aug_matrix (4, 4) float64` (the accumulated A, identity before the first step).
+Boxes carry no velocity columns here (the loaders drop them): a velocity would need rotating.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["DataAugmentor", "apply_world_transform"]
+
+
+def apply_world_transform(
+    data_dict: Dict[str, Any], linear: np.ndarray, heading_fn: Callable, size_scale: float
+) -> None:
+    """Applies the 3 x 3 linear map to points / box centres, heading_fn to headings (radians),
+    size_scale to box sizes, and left-multiplies it into data_dict["aug_matrix"] (4, 4)."""
+    lin = np.asarray(linear, dtype=np.float64)
+    pts = data_dict["points"]
+    if pts.shape[0]:
+        pts[:, :3] = (pts[:, :3].astype(np.float64) @ lin.T).astype(pts.dtype)
+
+    def boxes_op(boxes: np.ndarray) -> np.ndarray:
+        boxes = boxes.copy()
+        if boxes.shape[0]:
+            boxes[:, :3] = (boxes[:, :3].astype(np.float64) @ lin.T).astype(boxes.dtype)
+            boxes[:, 3:6] *= size_scale
+            boxes[:, 6] = heading_fn(boxes[:, 6])
+        return boxes
+
+    if "gt_boxes" in data_dict:
+        data_dict["gt_boxes"] = boxes_op(data_dict["gt_boxes"])
+    if "gt_boxes_seq" in data_dict:
+        data_dict["gt_boxes_seq"] = [boxes_op(b) for b in data_dict["gt_boxes_seq"]]
+    step = np.eye(4)
+    step[:3, :3] = lin
+    data_dict["aug_matrix"] = step @ data_dict.get("aug_matrix", np.eye(4))
+
+
+class DataAugmentor:
+    """Runs the DATA_AUGMENTOR.AUG_CONFIG_LIST steps (skipping DISABLE_AUG_LIST) in order."""
+
+    def __init__(self, augmentor_configs: Mapping, class_names: Sequence[str]) -> None:
+        self.class_names = list(class_names)
+        disabled = set(augmentor_configs.get("DISABLE_AUG_LIST", []) or [])
+        self.data_augmentor_queue: List[Callable] = []
+        for i, cur_cfg in enumerate(augmentor_configs.get("AUG_CONFIG_LIST", []) or []):
+            name = cur_cfg.get("NAME")
+            if name in disabled:
+                continue
+            if name not in _STEPS:
+                raise ValueError(
+                    f"DATA_AUGMENTOR.AUG_CONFIG_LIST[{i}].NAME: unknown augmentation {name!r} "
+                    f"(known: {sorted(_STEPS)})"
+                )
+            self.data_augmentor_queue.append(getattr(self, name)(config=cur_cfg))
+
+    @staticmethod
+    def _rng(data_dict: Dict[str, Any]) -> np.random.Generator:
+        rng = data_dict.get("rng")
+        if rng is None:
+            raise ValueError("data_dict['rng']: the augmentor needs a seeded numpy Generator")
+        return rng
+
+    def random_world_flip(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            axes = list(config.get("ALONG_AXIS_LIST", ["x"]))
+            if not set(axes) <= {"x", "y"}:
+                raise ValueError(f"random_world_flip.ALONG_AXIS_LIST: x and/or y, got {axes}")
+            return partial(self.random_world_flip, config=config)
+        rng = self._rng(data_dict)
+        for axis in config.get("ALONG_AXIS_LIST", ["x"]):
+            if rng.random() >= 0.5:
+                continue
+            if axis == "x":  # mirror across the x axis: y -> -y
+                apply_world_transform(data_dict, np.diag([1.0, -1.0, 1.0]), np.negative, 1.0)
+            else:  # mirror across the y axis: x -> -x
+                apply_world_transform(
+                    data_dict, np.diag([-1.0, 1.0, 1.0]), lambda h: np.pi - h, 1.0
+                )
+        return data_dict
+
+    def random_world_rotation(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            return partial(self.random_world_rotation, config=config)
+        rot = config.get("WORLD_ROT_ANGLE", [-np.pi / 4, np.pi / 4])
+        if not isinstance(rot, (list, tuple)):
+            rot = [-rot, rot]
+        angle = float(self._rng(data_dict).uniform(rot[0], rot[1]))
+        c, s = np.cos(angle), np.sin(angle)
+        lin = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        apply_world_transform(data_dict, lin, lambda h: h + angle, 1.0)
+        return data_dict
+
+    def random_world_scaling(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            return partial(self.random_world_scaling, config=config)
+        lo, hi = config.get("WORLD_SCALE_RANGE", [0.95, 1.05])
+        if hi - lo < 1e-3:
+            return data_dict
+        scale = float(self._rng(data_dict).uniform(lo, hi))
+        apply_world_transform(data_dict, np.eye(3) * scale, lambda h: h, scale)
+        return data_dict
+
+    def forward(self, data_dict: Dict[str, Any]) -> Dict[str, Any]:
+        """Runs the configured steps (keys: see the module docstring)."""
+        data_dict.setdefault("aug_matrix", np.eye(4))
+        for step in self.data_augmentor_queue:
+            data_dict = step(data_dict=data_dict)
+        return data_dict
+
+    __call__ = forward
+
+
+_STEPS = {"random_world_flip", "random_world_rotation", "random_world_scaling"}

@@ -1,0 +1,217 @@
+"""DatasetTemplate (OpenPCDet semantics) extended to the blind-time samples of Ev-3DOD.
+
+A subclass implements `__len__` and `__getitem__`, builds the raw sample and calls
+`prepare_data`. Raw sample keys (required unless marked optional):
+    points        (N, len(src_feature_list)) float32, LiDAR frame at t = 0
+    frame_id      str
+    gt_names      (G,) str, gt_boxes (G, 7 + C) float32 at t = 0 (C extra columns, e.g. obj id)
+    gt_names_seq / gt_boxes_seq  optional, list over the sample's blind times of (G_t,) str and
+                  (G_t, 7 + C) float32
+    calib         optional Calibration (LiDAR -> image_0 / event camera)
+    images        optional (3, H, W) float32; event_voxels optional (T, bins, H, W) float32;
+    blind_times   optional (T,) float32; anything else is passed through.
+
+`prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
+replaces `calib` by `calib.transformed(aug_matrix)`), heading wrap to [-pi, pi), class filter
+(boxes of other classes dropped at every t) and 1-based class appended as the LAST column of
+`gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor. With training and
+no GT box left at t = 0 it returns None and `__getitem__` should draw another index
+(`resample_index`). `collate_batch` batches samples (see its docstring).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..utils.common_utils import limit_period
+from .augmentor import DataAugmentor
+from .processor import DataProcessor, PointFeatureEncoder
+
+__all__ = ["DatasetTemplate", "REPO_ROOT"]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class DatasetTemplate(torch.utils.data.Dataset):
+    """Base dataset: builds the encoder, augmentor (training only) and processor from the cfg."""
+
+    def __init__(
+        self,
+        dataset_cfg: Mapping,
+        class_names: Sequence[str],
+        training: bool = True,
+        root_path: Optional[Path] = None,
+        logger: Optional[logging.Logger] = None,
+    ) -> None:
+        super().__init__()
+        self.dataset_cfg = dataset_cfg
+        self.training = bool(training)
+        self.class_names = list(class_names)
+        self.logger = logger or logging.getLogger(__name__)
+        # A relative DATA_PATH resolves against the repository root, never the working directory
+        # (DESIGN.md section 2); an explicit root_path is used as given.
+        if root_path is not None:
+            self.root_path = Path(root_path)
+        else:
+            root = Path(dataset_cfg["DATA_PATH"])
+            self.root_path = root if root.is_absolute() else REPO_ROOT / root
+        self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float32)
+        self.point_feature_encoder = PointFeatureEncoder(
+            dataset_cfg["POINT_FEATURE_ENCODING"], point_cloud_range=self.point_cloud_range
+        )
+        aug_cfg = dataset_cfg.get("DATA_AUGMENTOR")
+        self.data_augmentor = (
+            DataAugmentor(aug_cfg, self.class_names) if self.training and aug_cfg else None
+        )
+        self.data_processor = DataProcessor(
+            dataset_cfg.get("DATA_PROCESSOR", []),
+            point_cloud_range=self.point_cloud_range,
+            training=self.training,
+            num_point_features=self.point_feature_encoder.num_point_features,
+        )
+        self.grid_size = self.data_processor.grid_size
+        self.voxel_size = self.data_processor.voxel_size
+        self.seed = int(dataset_cfg.get("SEED", 0))
+        self.epoch = 0
+
+    @property
+    def mode(self) -> str:
+        return "train" if self.training else "test"
+
+    def set_epoch(self, epoch: int) -> None:
+        """Changes the per-sample random streams (augmentation, blind-time subsets) per epoch."""
+        self.epoch = int(epoch)
+
+    def sample_rng(self, index: int, attempt: int = 0) -> np.random.Generator:
+        """The seeded Generator of (seed, epoch, index, attempt): the same sample every run."""
+        return np.random.default_rng([self.seed, self.epoch, int(index), int(attempt)])
+
+    def resample_index(self, rng: np.random.Generator) -> int:
+        return int(rng.integers(len(self)))
+
+    def __len__(self) -> int:
+        raise NotImplementedError
+
+    def __getitem__(self, index: int) -> Dict[str, Any]:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------------------------------
+    def _filter_and_label(self, boxes: np.ndarray, names: np.ndarray) -> tuple:
+        keep = np.array([n in self.class_names for n in names], dtype=bool)
+        boxes, names = boxes[keep], names[keep]
+        classes = np.array([self.class_names.index(n) + 1 for n in names], dtype=np.float32)
+        boxes = boxes.astype(np.float32, copy=True)
+        if boxes.shape[0]:
+            boxes[:, 6] = limit_period(boxes[:, 6].astype(np.float64), 0.5, 2 * np.pi)
+        return np.concatenate([boxes, classes[:, None]], axis=1), names
+
+    def prepare_data(self, data_dict: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+        """Raw sample -> model sample (keys in the module docstring); None when a training
+        sample has no GT at t = 0 (the caller draws another index).
+
+        Adds `gt_boxes (G, 8 + C)` float32 (class last), `gt_boxes_seq` likewise per t,
+        `voxels`, `voxel_coords`, `voxel_num_points` (processor), `aug_matrix` (training).
+        Removes `rng`.
+        """
+        if "rng" not in data_dict:
+            data_dict["rng"] = np.random.default_rng(self.seed)
+        if self.data_augmentor is not None:
+            data_dict = self.data_augmentor.forward(data_dict)
+            if data_dict.get("calib") is not None:
+                data_dict["calib"] = data_dict["calib"].transformed(data_dict["aug_matrix"])
+        if "gt_boxes" in data_dict:
+            data_dict["gt_boxes"], data_dict["gt_names"] = self._filter_and_label(
+                data_dict["gt_boxes"], np.asarray(data_dict["gt_names"])
+            )
+        if "gt_boxes_seq" in data_dict:
+            seq = [
+                self._filter_and_label(b, np.asarray(n))
+                for b, n in zip(data_dict["gt_boxes_seq"], data_dict["gt_names_seq"])
+            ]
+            data_dict["gt_boxes_seq"] = [b for b, _ in seq]
+            data_dict["gt_names_seq"] = [n for _, n in seq]
+        data_dict = self.point_feature_encoder.forward(data_dict)
+        data_dict = self.data_processor.forward(data_dict)
+        data_dict.pop("rng", None)
+        if self.training and "gt_boxes" in data_dict and len(data_dict["gt_boxes"]) == 0:
+            return None
+        return data_dict
+
+    # ------------------------------------------------------------------------------------------
+    @staticmethod
+    def _pad_boxes(boxes_list: Sequence[np.ndarray], key: str) -> np.ndarray:
+        widths = {b.shape[1] for b in boxes_list}
+        if len(widths) != 1:
+            raise ValueError(f"{key}: samples have different box widths {sorted(widths)}")
+        max_g = max(max(len(b) for b in boxes_list), 1)
+        out = np.zeros((len(boxes_list), max_g, widths.pop()), dtype=np.float32)
+        for k, b in enumerate(boxes_list):
+            out[k, : len(b)] = b
+        return out
+
+    @staticmethod
+    def collate_batch(batch_list: List[Dict[str, Any]], _unused: bool = False) -> Dict[str, Any]:
+        """Batches samples (numpy out, OpenPCDet layout):
+        points (sum N, 1 + F) and voxel_coords (sum M, 4) [b, z, y, x] with the batch index
+        left-padded; voxels / voxel_num_points concatenated; gt_boxes (B, maxG, 8 + C) and
+        gt_boxes_seq list over t of (B, maxG_t, 8 + C) and gt_obj_ids (B, maxG) int64 zero-padded
+        (0 = padding); images (B, 3, H, W),
+        event_voxels (B, T, bins, H, W), blind_times (B, T) and other arrays stacked; calib,
+        frame_id, names and *_seq lists kept as lists (frame_id as a str array); batch_size.
+        """
+        data_dict: Dict[str, List[Any]] = defaultdict(list)
+        for sample in batch_list:
+            for key, val in sample.items():
+                data_dict[key].append(val)
+        batch_size = len(batch_list)
+        ret: Dict[str, Any] = {}
+        for key, val in data_dict.items():
+            if len(val) != batch_size:
+                raise ValueError(f"collate_batch: key {key!r} is missing from some samples")
+            if key in ("voxels", "voxel_num_points"):
+                ret[key] = np.concatenate(val, axis=0)
+            elif key in ("points", "voxel_coords"):
+                ret[key] = np.concatenate(
+                    [
+                        np.pad(c, ((0, 0), (1, 0)), mode="constant", constant_values=i)
+                        for i, c in enumerate(val)
+                    ],
+                    axis=0,
+                )
+            elif key == "gt_boxes":
+                ret[key] = DatasetTemplate._pad_boxes(val, key)
+            elif key == "gt_obj_ids":
+                ids = np.zeros((batch_size, max(max(len(v) for v in val), 1)), dtype=np.int64)
+                for k, v in enumerate(val):
+                    ids[k, : len(v)] = v
+                ret[key] = ids
+            elif key == "gt_boxes_seq":
+                lengths = {len(v) for v in val}
+                if len(lengths) != 1:
+                    raise ValueError(
+                        f"gt_boxes_seq: samples carry different numbers of blind times "
+                        f"{sorted(lengths)}; use a fixed count (BLIND_TIMES)"
+                    )
+                ret[key] = [
+                    DatasetTemplate._pad_boxes([v[t] for v in val], f"{key}[{t}]")
+                    for t in range(lengths.pop())
+                ]
+            elif key in ("calib", "gt_names", "gt_names_seq", "metadata", "frame_ids_seq"):
+                ret[key] = val
+            elif key == "frame_id":
+                ret[key] = np.array(val)
+            elif key == "use_lead_xyz":
+                ret[key] = bool(val[0])
+            else:
+                try:
+                    ret[key] = np.stack(val, axis=0)
+                except ValueError as err:
+                    raise ValueError(f"collate_batch: cannot stack key {key!r}: {err}") from None
+        ret["batch_size"] = batch_size
+        return ret

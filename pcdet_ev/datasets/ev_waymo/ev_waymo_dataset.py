@@ -1,0 +1,359 @@
+"""EvWaymoDataset: the official Ev-Waymo layout (the synthetic generator writes the same).
+
+Layout read (DATA_PATH = root; docs/DATASETS.md):
+    ImageSets/{split}_sample.txt                 one sequence name per line
+    {seq}/{seq}_interpolate_fov_bbox_lidar_check.pkl   list of per-frame infos, 100 FPS annos
+    {seq}/lidar_fov/NNNN.npy                     (N, >= 4) x, y, z, intensity, ...
+    {seq}/image_0/NNNN.png                       camera image at t = 0
+    {seq}/raw_events/{N+1:04d}.npz               key `data`, (E, 4) (x, y, p, t) of the interval
+                                                 [t_N, t_N+1) after frame N (official naming)
+    {seq}/voxel/{N+1:04d}_{j}.npz                key `voxel`, (bins, H, W), window [0, j / 10)
+NNNN / N is the frame's `sample_idx`. With INFO_PATHS (default True) the info's `lidar_path`,
+`image['image_0_path']` and `event_path` (relative to DATA_PATH) are used where present.
+Info fields used: sample_idx, sequence_name, time_stamp (us), image{image_shape_0 (H, W),
+image_0_intrinsic, image_0_extrinsic (camera -> vehicle)}, annos
+(list of one dict per label time t = i / len(annos), each {name (G,), gt_boxes_lidar (G, 9),
+obj_ids (G,)}); the boxes of every t are in the LiDAR frame of the active timestamp.
+
+Sample (before prepare_data; after it see DatasetTemplate): points (N, F) float32, images
+(3, H, W) float32 RGB in [0, 1], calib (Calibration), blind_times (T,) float32, event_voxels
+(T, NUM_BINS, H, W) float32 (window [t_start, t_start + t * PERIOD_US) per blind time; t = 0
+is all zero), gt_boxes (G, 8) [x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq /
+gt_names_seq per blind time, frame_id, metadata {sequence_name, sample_idx, time_stamp,
+label_indices}. Object ids are remapped per sample to 1, 2, ... (0 is collate padding), the same
+object keeping one id at every t. Velocity columns are dropped. After prepare_data (what
+`__getitem__` returns): gt_boxes (G, 8) [box 7, class], gt_obj_ids (G,) int64, every
+gt_boxes_seq[t] (G_t, 9) [box 7, obj_id, class].
+
+Config (DATA_CONFIG): BLIND_TIMES {train, test}: `all` (every label time), an int k (a seeded
+random subset of k label times per sample, sorted) or a list of times; EVENTS.SOURCE `raw`
+(grids computed from raw_events) or `voxel` (read from voxel/, label times only);
+EVENTS.PERIOD_US (100000) and EVENTS.TIME_REFERENCE `time_stamp` (event t are absolute us, the
+window starts at the info's time_stamp) or `interval` (event t start at 0 for each interval);
+DROP_LAST_FRAME (True, as the official Stage-2 loader).
+
+Bad input: a missing split file / pkl / frame file raises FileNotFoundError naming it; a
+truncated or malformed file (pkl, npy, npz, png), events outside the sensor, decreasing event
+timestamps, or events that miss the frame's interval (a wrong TIME_REFERENCE) raise ValueError
+naming the file. An empty LiDAR frame ((0, F) array) is valid: it warns (naming the file) and
+the sample has no points and no voxels.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import warnings
+import zipfile
+import zlib
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from ...evaluation.blind_time import frame_id_of, time_to_index
+from ...registry import DATASET
+from ...utils.calibration import Calibration
+from ..dataset import DatasetTemplate
+from ..events import Events, cumulative_windows, read_ev_waymo_events, window_voxel_grids
+from ..processor import mode_value
+
+__all__ = ["EvWaymoDataset", "read_png"]
+
+INFO_SUFFIX = "_interpolate_fov_bbox_lidar_check.pkl"
+_LOAD_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError)
+
+
+def read_png(path: Path) -> np.ndarray:
+    """An image file -> (3, H, W) float32 RGB in [0, 1] (Pillow; FileNotFoundError / ValueError
+    naming the file)."""
+    try:
+        from PIL import Image
+    except ImportError as err:  # pragma: no cover - Pillow ships with matplotlib
+        raise ImportError("reading image_0/*.png needs Pillow: pip install pillow") from err
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: image not found")
+    try:
+        with Image.open(path) as img:
+            arr = np.asarray(img.convert("RGB"))
+    except (OSError, ValueError, SyntaxError) as err:
+        raise ValueError(f"{path}: cannot read the image (truncated or corrupt?): {err}") from None
+    return np.ascontiguousarray(arr.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)
+
+
+def _load_npy(path: Path, what: str) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: {what} not found")
+    try:
+        return np.load(path, allow_pickle=False)
+    except _LOAD_ERRORS as err:
+        raise ValueError(f"{path}: cannot read {what} (truncated or corrupt?): {err}") from None
+
+
+@DATASET.register
+class EvWaymoDataset(DatasetTemplate):
+    """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring)."""
+
+    def __init__(
+        self,
+        dataset_cfg: Mapping,
+        class_names: Sequence[str],
+        training: bool = True,
+        root_path: Optional[Path] = None,
+        logger: Optional[logging.Logger] = None,
+    ) -> None:
+        super().__init__(dataset_cfg, class_names, training, root_path, logger)
+        self.split = mode_value(
+            dataset_cfg.get("DATA_SPLIT", {"train": "train", "test": "val"}), self.training
+        )
+        ev_cfg = dataset_cfg.get("EVENTS", {}) or {}
+        self.num_bins = int(ev_cfg.get("NUM_BINS", 5))
+        self.normalize_events = bool(ev_cfg.get("NORMALIZE", True))
+        self.event_source = str(ev_cfg.get("SOURCE", "raw"))
+        self.period_us = float(ev_cfg.get("PERIOD_US", 100000))
+        self.time_reference = str(ev_cfg.get("TIME_REFERENCE", "time_stamp"))
+        if self.event_source not in ("raw", "voxel"):
+            raise ValueError(f"EVENTS.SOURCE: expected 'raw' or 'voxel', got {self.event_source!r}")
+        if self.time_reference not in ("time_stamp", "interval"):
+            raise ValueError(
+                f"EVENTS.TIME_REFERENCE: expected 'time_stamp' or 'interval', got "
+                f"{self.time_reference!r}"
+            )
+        self.blind_times_cfg = mode_value(dataset_cfg.get("BLIND_TIMES", "all"), self.training)
+        self.drop_last_frame = bool(dataset_cfg.get("DROP_LAST_FRAME", True))
+        self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
+        self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
+        self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
+        self.infos: List[Dict[str, Any]] = []
+        self.include_data(self.split)
+
+    # ------------------------------------------------------------------------------ infos
+    def include_data(self, split: str) -> None:
+        """Reads ImageSets/{split}_sample.txt and every listed sequence's 100 FPS info pkl."""
+        split_file = self.root_path / "ImageSets" / f"{split}_sample.txt"
+        if not split_file.is_file():
+            raise FileNotFoundError(f"{split_file}: split file not found")
+        names = [ln.strip() for ln in split_file.read_text().splitlines() if ln.strip()]
+        self.sequences = [n[: -len(".tfrecord")] if n.endswith(".tfrecord") else n for n in names]
+        for seq in self.sequences:
+            infos = self._load_infos(seq)
+            if self.drop_last_frame:
+                infos = infos[:-1]
+            for info in infos:
+                info = dict(info)
+                info["_seq_dir"] = str(self.root_path / seq)
+                info["_info_path"] = str(self.root_path / seq / f"{seq}{INFO_SUFFIX}")
+                self.infos.append(info)
+        self.logger.info(
+            "EvWaymoDataset %s: %d samples, %d sequences",
+            split,
+            len(self.infos),
+            len(self.sequences),
+        )
+
+    def _load_infos(self, seq: str) -> List[Dict[str, Any]]:
+        path = self.root_path / seq / f"{seq}{INFO_SUFFIX}"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: info pkl of sequence {seq!r} not found (no labels)")
+        try:
+            with open(path, "rb") as f:
+                infos = pickle.load(f)
+        except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError) as err:
+            raise ValueError(
+                f"{path}: cannot read the info pkl (truncated or corrupt?): {err}"
+            ) from None
+        if not isinstance(infos, list) or not all(isinstance(i, Mapping) for i in infos):
+            raise ValueError(f"{path}: expected a list of info dicts, got {type(infos).__name__}")
+        for k, info in enumerate(infos):
+            for key in ("sample_idx", "time_stamp", "image", "annos"):
+                if key not in info:
+                    raise ValueError(f"{path}: info [{k}] has no field {key!r}")
+            annos = info["annos"]
+            if not isinstance(annos, Sequence) or isinstance(annos, Mapping) or not annos:
+                raise ValueError(
+                    f"{path}: info [{k}] 'annos' must be a list of anno dicts (100 FPS infos)"
+                )
+            for a in annos:
+                for key in ("name", "gt_boxes_lidar", "obj_ids"):
+                    if key not in a:
+                        raise ValueError(f"{path}: info [{k}] anno has no field {key!r}")
+        return infos
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+    # ------------------------------------------------------------------------------ sample
+    def select_blind_times(self, num_steps: int, rng: np.random.Generator) -> np.ndarray:
+        """(T,) int label indices of the blind times this sample carries (BLIND_TIMES)."""
+        cfg = self.blind_times_cfg
+        if cfg == "all":
+            return np.arange(num_steps)
+        if isinstance(cfg, (int, np.integer)) and not isinstance(cfg, bool):
+            if not 1 <= cfg <= num_steps:
+                raise ValueError(f"BLIND_TIMES: expected 1..{num_steps} random times, got {cfg}")
+            return np.sort(rng.choice(num_steps, size=int(cfg), replace=False))
+        if isinstance(cfg, Sequence) and not isinstance(cfg, str):
+            return np.array([time_to_index(t, num_steps) for t in cfg], dtype=np.int64)
+        raise ValueError(f"BLIND_TIMES: expected 'all', an int or a list of times, got {cfg!r}")
+
+    def _file(self, given: Any, default: Path) -> Path:
+        """The info's relative path (under DATA_PATH) when INFO_PATHS and present, else default."""
+        if self.use_info_paths and isinstance(given, (str, os.PathLike)) and str(given):
+            return self.root_path / given
+        return default
+
+    def _points(self, path: Path) -> np.ndarray:
+        pts = _load_npy(path, "LiDAR points")
+        f = len(self.src_features)
+        if pts.size == 0:
+            warnings.warn(f"{path}: empty LiDAR frame (the sample has no points)", stacklevel=3)
+            return np.zeros((0, f), dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < f or pts.dtype.kind not in "iuf":
+            raise ValueError(
+                f"{path}: expected a numeric (N, >= {f}) array {self.src_features}, got "
+                f"{pts.dtype} {pts.shape}"
+            )
+        pts = np.ascontiguousarray(pts[:, :f], dtype=np.float32)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError(f"{path}: non-finite point values")
+        return pts
+
+    def _event_voxels(
+        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
+    ) -> np.ndarray:
+        h, w = shape
+        if self.event_source == "voxel":
+            out = np.zeros((len(times), self.num_bins, h, w), np.float32)
+            for k, t in enumerate(times):
+                j = int(round(float(t) * 10))
+                if abs(t * 10 - j) > 1e-6:
+                    raise ValueError(f"EVENTS.SOURCE voxel: blind time {t} has no voxel file")
+                if j == 0:
+                    continue
+                path = seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz"
+                grid = self._read_voxel(path)
+                if grid.shape != (self.num_bins, h, w):
+                    raise ValueError(
+                        f"{path}: expected voxel shape {(self.num_bins, h, w)}, got {grid.shape}"
+                    )
+                out[k] = grid
+            return out
+        path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx + 1:04d}.npz")
+        events: Events = read_ev_waymo_events(path, height=h, width=w)
+        t0 = int(info["time_stamp"]) if self.time_reference == "time_stamp" else 0
+        if len(events) and (events.t[-1] < t0 or events.t[0] >= t0 + self.period_us):
+            # Relative timestamps read as absolute (or the reverse) would give all-zero grids.
+            raise ValueError(
+                f"{path}: event timestamps [{int(events.t[0])}, {int(events.t[-1])}] do not "
+                f"overlap the interval [{t0}, {t0 + int(self.period_us)}) "
+                f"(EVENTS.TIME_REFERENCE {self.time_reference!r}, PERIOD_US {self.period_us})"
+            )
+        windows = cumulative_windows(t0, self.period_us, times.tolist())
+        return window_voxel_grids(events, windows, self.num_bins, h, w, self.normalize_events)
+
+    @staticmethod
+    def _read_voxel(path: Path) -> np.ndarray:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: event voxel file not found")
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                return np.asarray(archive["voxel"], dtype=np.float32)
+        except _LOAD_ERRORS as err:
+            raise ValueError(
+                f"{path}: cannot read key 'voxel' (truncated or corrupt?): {err}"
+            ) from None
+
+    def _labels(self, anno: Mapping, ids: Dict[Any, int], where: str) -> tuple:
+        boxes = np.asarray(anno["gt_boxes_lidar"], dtype=np.float64)
+        names = np.asarray(anno["name"]).astype(str)
+        obj = np.asarray(anno["obj_ids"])
+        if boxes.size == 0:
+            boxes = boxes.reshape(0, 9)
+        if (
+            boxes.ndim != 2
+            or boxes.shape[1] < 7
+            or len(names) != len(boxes)
+            or len(obj) != len(boxes)
+        ):
+            raise ValueError(
+                f"{where}: expected gt_boxes_lidar (G, >= 7) with G names and obj_ids, got "
+                f"{boxes.shape}, {len(names)} names, {len(obj)} ids"
+            )
+        col = np.array(
+            [ids.setdefault(o.item() if hasattr(o, "item") else o, len(ids) + 1) for o in obj],
+            dtype=np.float32,
+        )
+        out = np.concatenate([boxes[:, :7].astype(np.float32), col[:, None]], axis=1)
+        return out, names
+
+    def get_raw_sample(self, index: int, rng: np.random.Generator) -> Dict[str, Any]:
+        """The sample of `index` before prepare_data (keys in the module docstring)."""
+        info = self.infos[index]
+        seq_dir = Path(info["_seq_dir"])
+        where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
+        idx = int(info["sample_idx"])
+        annos = info["annos"]
+        label_idx = self.select_blind_times(len(annos), rng)
+        times = label_idx.astype(np.float64) / len(annos)
+        img_info = info["image"]
+        image_path = self._file(
+            img_info.get("image_0_path"), seq_dir / "image_0" / f"{idx:04d}.png"
+        )
+        image = read_png(image_path)
+        h, w = image.shape[1:]
+        if "image_shape_0" in img_info and tuple(int(v) for v in img_info["image_shape_0"]) != (
+            h,
+            w,
+        ):
+            raise ValueError(
+                f"{where}: image_shape_0 {tuple(img_info['image_shape_0'])} but "
+                f"{image_path} is {(h, w)}"
+            )
+        try:
+            calib = Calibration.from_waymo(
+                img_info["image_0_intrinsic"], img_info["image_0_extrinsic"], (h, w)
+            )
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"{where}: bad camera calibration: {err}") from None
+        ids: Dict[Any, int] = {}
+        gt_boxes, gt_names = self._labels(annos[0], ids, where)
+        seq = [self._labels(annos[int(k)], ids, where) for k in label_idx]
+        return {
+            "points": self._points(
+                self._file(info.get("lidar_path"), seq_dir / "lidar_fov" / f"{idx:04d}.npy")
+            ),
+            "frame_id": frame_id_of(info),
+            "images": image,
+            "calib": calib,
+            "blind_times": times.astype(np.float32),
+            "event_voxels": self._event_voxels(info, seq_dir, idx, times, (h, w)),
+            "gt_boxes": gt_boxes,
+            "gt_names": gt_names,
+            "gt_boxes_seq": [b for b, _ in seq],
+            "gt_names_seq": [n for _, n in seq],
+            "image_shape": np.array([h, w], dtype=np.int64),
+            "metadata": {
+                "sequence_name": info.get("sequence_name", seq_dir.name),
+                "sample_idx": idx,
+                "time_stamp": info["time_stamp"],
+                "label_indices": label_idx,
+            },
+            "rng": rng,
+        }
+
+    def __getitem__(self, index: int) -> Dict[str, Any]:
+        for attempt in range(self.max_resample):
+            rng = self.sample_rng(index, attempt)
+            data = self.prepare_data(self.get_raw_sample(index, rng))
+            if data is not None:
+                # gt_boxes keeps OpenPCDet's (G, 8) layout for the dense head; the ids travel
+                # beside it (and inside every gt_boxes_seq[t]).
+                boxes = data["gt_boxes"]
+                data["gt_obj_ids"] = boxes[:, 7].astype(np.int64)
+                data["gt_boxes"] = np.ascontiguousarray(boxes[:, [0, 1, 2, 3, 4, 5, 6, 8]])
+                return data
+            index = self.resample_index(rng)
+        raise RuntimeError(
+            f"EvWaymoDataset: no sample with GT boxes after {self.max_resample} draws"
+        )

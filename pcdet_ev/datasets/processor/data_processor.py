@@ -1,0 +1,145 @@
+"""Data processor queue (OpenPCDet `DataProcessor`): range masking, shuffling, voxelization.
+
+Each step is `step(data_dict=None, config=None)`: called without data it returns the configured
+step (a partial), which the queue then runs in config order. Mode-dependent values are written
+`{train: ..., test: ...}`.
+
+Steps and their keys:
+- `mask_points_and_boxes_outside_range`: requires `points (N, 3 + C)`; modifies `points` (rows
+  with x, y outside POINT_CLOUD_RANGE dropped, OpenPCDet checks x and y only) and, with
+  REMOVE_OUTSIDE_BOXES (training only, as OpenPCDet), `gt_boxes (G, 7 + C)` / `gt_names (G,)`
+  and every `gt_boxes_seq[t] (G_t, 7 + C)` / `gt_names_seq[t]` (boxes whose centre leaves the
+  range are dropped).
+- `shuffle_points`: modifies `points` (row order; uses `data_dict["rng"]` when present).
+- `transform_points_to_voxels`: requires `points (N, 3 + C)` float32; adds `voxels (M, T, 3 + C)`
+  float32, `voxel_coords (M, 3)` int32 `[z, y, x]`, `voxel_num_points (M,)` int32.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from ...ops.voxelize import VoxelGenerator, compute_grid_size
+from ...utils.box_utils import mask_boxes_outside_range_numpy
+
+__all__ = ["DataProcessor", "mode_value"]
+
+
+def mode_value(value: Any, training: bool) -> Any:
+    """`{train: a, test: b}` -> a or b by mode; any other value is returned as is."""
+    if isinstance(value, Mapping) and set(value) >= {"train", "test"}:
+        return value["train" if training else "test"]
+    return value
+
+
+def mask_points_by_range(points: np.ndarray, limit_range: Sequence[float]) -> np.ndarray:
+    """(N,) bool: points (N, 3 + C) with x, y inside the closed range [x0, y0, _, x1, y1, _]."""
+    r = np.asarray(limit_range, dtype=np.float64)
+    return (
+        (points[:, 0] >= r[0])
+        & (points[:, 0] <= r[3])
+        & (points[:, 1] >= r[1])
+        & (points[:, 1] <= r[4])
+    )
+
+
+class DataProcessor:
+    """Runs the DATA_PROCESSOR steps; exposes `grid_size` (3,) int64 xyz and `voxel_size`."""
+
+    def __init__(
+        self,
+        processor_configs: Sequence[Mapping],
+        point_cloud_range: Sequence[float],
+        training: bool,
+        num_point_features: int,
+    ) -> None:
+        self.point_cloud_range = np.asarray(point_cloud_range, dtype=np.float32)
+        self.training = training
+        self.num_point_features = int(num_point_features)
+        self.grid_size: Optional[np.ndarray] = None
+        self.voxel_size: Optional[np.ndarray] = None
+        self.voxel_generator: Optional[VoxelGenerator] = None
+        self.data_processor_queue: List[Callable] = []
+        for i, cur_cfg in enumerate(processor_configs or []):
+            name = cur_cfg.get("NAME")
+            if name not in _STEPS:
+                raise ValueError(
+                    f"DATA_PROCESSOR[{i}].NAME: unknown step {name!r} (known: {sorted(_STEPS)})"
+                )
+            self.data_processor_queue.append(getattr(self, name)(config=cur_cfg))
+
+    def mask_points_and_boxes_outside_range(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            return partial(self.mask_points_and_boxes_outside_range, config=config)
+        pcr = self.point_cloud_range
+        points = data_dict["points"]
+        data_dict["points"] = points[mask_points_by_range(points, pcr)]
+        if config.get("REMOVE_OUTSIDE_BOXES", True) and self.training:
+            min_corners = config.get("min_num_corners", 1)
+            use_center = config.get("USE_CENTER_TO_FILTER", True)
+            if "gt_boxes" in data_dict:
+                keep = mask_boxes_outside_range_numpy(
+                    data_dict["gt_boxes"], pcr, min_corners, use_center
+                )
+                data_dict["gt_boxes"] = data_dict["gt_boxes"][keep]
+                if "gt_names" in data_dict:
+                    data_dict["gt_names"] = data_dict["gt_names"][keep]
+            for t, boxes in enumerate(data_dict.get("gt_boxes_seq", [])):
+                keep = mask_boxes_outside_range_numpy(boxes, pcr, min_corners, use_center)
+                data_dict["gt_boxes_seq"][t] = boxes[keep]
+                if "gt_names_seq" in data_dict:
+                    data_dict["gt_names_seq"][t] = data_dict["gt_names_seq"][t][keep]
+        return data_dict
+
+    def shuffle_points(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            return partial(self.shuffle_points, config=config)
+        if mode_value(config.get("SHUFFLE_ENABLED", False), self.training):
+            rng = data_dict.get("rng") or np.random.default_rng()
+            points = data_dict["points"]
+            data_dict["points"] = points[rng.permutation(points.shape[0])]
+        return data_dict
+
+    def transform_points_to_voxels(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            self.voxel_size = np.asarray(config["VOXEL_SIZE"], dtype=np.float64)
+            self.grid_size = compute_grid_size(self.voxel_size, self.point_cloud_range)
+            self.voxel_generator = VoxelGenerator(
+                voxel_size=self.voxel_size,
+                point_cloud_range=self.point_cloud_range,
+                max_num_points=int(config["MAX_POINTS_PER_VOXEL"]),
+                max_voxels=int(mode_value(config["MAX_NUMBER_OF_VOXELS"], self.training)),
+            )
+            return partial(self.transform_points_to_voxels, config=config)
+        points = np.ascontiguousarray(data_dict["points"], dtype=np.float32)
+        voxels, coords, num_points = self.voxel_generator.generate(points)
+        if not data_dict.get("use_lead_xyz", True):
+            voxels = voxels[..., 3:]
+        data_dict["voxels"] = voxels
+        data_dict["voxel_coords"] = coords
+        data_dict["voxel_num_points"] = num_points
+        return data_dict
+
+    def forward(self, data_dict: Dict[str, Any]) -> Dict[str, Any]:
+        """Runs every configured step in order (keys: see the module docstring)."""
+        for step in self.data_processor_queue:
+            data_dict = step(data_dict=data_dict)
+        return data_dict
+
+    __call__ = forward
+
+
+_STEPS = {
+    "mask_points_and_boxes_outside_range",
+    "shuffle_points",
+    "transform_points_to_voxels",
+}

@@ -1,0 +1,555 @@
+"""EvWaymoDataset, DatasetTemplate (prepare_data / collate_batch), augmentor and processor, on
+fixtures this file writes in the official Ev-Waymo layout."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pcdet_ev.config import cfg_from_yaml_file
+from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
+from pcdet_ev.datasets.augmentor import DataAugmentor
+from pcdet_ev.ops.event_voxel import events_to_voxel_grid
+from pcdet_ev.registry import DATASET
+from pcdet_ev.utils.box_utils import boxes_to_corners_3d
+from pcdet_ev.utils.calibration import Calibration
+
+REPO = Path(__file__).resolve().parents[1]
+SEQ = "segment-fixture_with_camera_labels"
+PERIOD = 100_000
+T0 = 1_600_000_000_000_000  # Waymo-like absolute microseconds
+NAMES = ["Vehicle", "Pedestrian", "Cyclist", "Sign"]
+
+
+def _box(rng: np.random.Generator) -> np.ndarray:
+    return np.array(
+        [
+            rng.uniform(12, 30),
+            rng.uniform(-4, 4),
+            rng.uniform(0.5, 1.0),
+            rng.uniform(1, 4.5),
+            rng.uniform(0.8, 2),
+            rng.uniform(1.5, 1.8),
+            rng.uniform(-np.pi, np.pi),
+            rng.uniform(-5, 5),
+            rng.uniform(-1, 1),
+        ]
+    )
+
+
+def write_fixture(
+    root: Path,
+    frames: int = 3,
+    h: int = 48,
+    w: int = 64,
+    n_points: int = 300,
+    n_events: int = 3000,
+    seed: int = 0,
+    seq: str = SEQ,
+) -> dict:
+    """One sequence in the official layout; returns what was written (for reference checks)."""
+    rng = np.random.default_rng(seed)
+    seq_dir = root / seq
+    for sub in ("lidar_fov", "image_0", "raw_events"):
+        (seq_dir / sub).mkdir(parents=True, exist_ok=True)
+    (root / "ImageSets").mkdir(exist_ok=True)
+    for split in ("train", "val"):
+        (root / "ImageSets" / f"{split}_sample.txt").write_text(f"{seq}.tfrecord\n")
+    extrinsic = np.eye(4)  # camera -> vehicle: at (1.5, 0, 2), Waymo axes (x forward)
+    extrinsic[:3, 3] = [1.5, 0.0, 2.0]
+    intrinsic = np.array([[40.0, 0, w / 2, 0], [0, 40.0, h / 2, 0], [0, 0, 1, 0]])
+    infos, events = [], []
+    for n in range(frames):
+        pts = np.column_stack(
+            [
+                rng.uniform(1, 40, n_points),
+                rng.uniform(-15, 15, n_points),
+                rng.uniform(-1.5, 3, n_points),
+                rng.uniform(0, 1, n_points),
+                rng.uniform(0, 1, n_points),  # elongation: dropped by the loader
+            ]
+        ).astype(np.float32)
+        np.save(seq_dir / "lidar_fov" / f"{n:04d}.npy", pts)
+        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        Image.fromarray(img).save(seq_dir / "image_0" / f"{n:04d}.png")
+        ts = T0 + n * PERIOD
+        t = np.sort(rng.integers(ts, ts + PERIOD, n_events))
+        ev = np.column_stack(
+            [
+                rng.integers(0, w, n_events),
+                rng.integers(0, h, n_events),
+                rng.integers(0, 2, n_events),
+                t,
+            ]
+        ).astype(np.int64)
+        np.savez(seq_dir / "raw_events" / f"{n + 1:04d}.npz", data=ev)  # official naming
+        events.append(ev)
+        base = np.stack([_box(rng) for _ in range(4)])
+        annos = []
+        for i in range(10):
+            boxes = base.copy()
+            boxes[:, 0] += boxes[:, 7] * i / 100  # moves along x between label times
+            boxes[:, 6] += 0.05 * i
+            keep = np.arange(4) if i < 5 else np.array([0, 2, 3])  # object b leaves at t = 0.5
+            annos.append(
+                {
+                    "name": np.array(NAMES)[keep],
+                    "gt_boxes_lidar": boxes[keep],
+                    "obj_ids": np.array(["a", "b", "c", "d"])[keep],
+                    "difficulty": np.zeros(len(keep), np.int32),
+                    "num_points_in_gt": np.full(len(keep), 10, np.int32),
+                }
+            )
+        infos.append(
+            {
+                "sample_idx": n,
+                "sequence_name": seq,
+                "time_stamp": ts,
+                "lidar_path": f"{seq}/lidar_fov/{n:04d}.npy",
+                "event_path": f"{seq}/raw_events/{n + 1:04d}.npz",
+                "pose": np.eye(4),
+                "image": {
+                    "image_shape_0": (h, w),
+                    "image_0_extrinsic": extrinsic,
+                    "image_0_intrinsic": intrinsic,
+                    "image_0_path": f"{seq}/image_0/{n:04d}.png",
+                },
+                "annos": annos,
+            }
+        )
+    with open(seq_dir / f"{seq}_interpolate_fov_bbox_lidar_check.pkl", "wb") as f:
+        pickle.dump(infos, f)
+    return {"infos": infos, "events": events, "h": h, "w": w}
+
+
+def make_cfg(root: Path, **overrides) -> dict:
+    cfg = cfg_from_yaml_file(REPO / "cfgs/dataset_configs/ev_waymo_dataset.yaml")
+    cfg.DATA_PATH = str(root)
+    cfg.DATA_PROCESSOR[2].MAX_NUMBER_OF_VOXELS = {"train": 2000, "test": 2000}
+    for key, value in overrides.items():
+        cfg[key] = value
+    return cfg
+
+
+CLASSES = ["Vehicle", "Pedestrian", "Cyclist"]
+
+
+@pytest.fixture(scope="module")
+def fixture_root(tmp_path_factory) -> tuple:
+    root = tmp_path_factory.mktemp("ev_waymo")
+    return root, write_fixture(root)
+
+
+def reference_grids(ev: np.ndarray, ts: int, times, h: int, w: int) -> np.ndarray:
+    """Window [ts, ts + t * period) of every blind time, masked with plain comparisons."""
+    out = []
+    for t in times:
+        t1 = ts + int(round(t * PERIOD))
+        m = (ev[:, 3] >= ts) & (ev[:, 3] < t1)
+        p = ev[m, 2] * 2 - 1
+        out.append(events_to_voxel_grid(ev[m, 0], ev[m, 1], ev[m, 3], p, 5, h, w, True, ts, t1))
+    return np.stack(out)
+
+
+def test_sample_keys_shapes_and_values(fixture_root):
+    root, written = fixture_root
+    ds = DATASET.build(make_cfg(root), class_names=CLASSES, training=False)
+    assert isinstance(ds, EvWaymoDataset) and len(ds) == 2  # last frame dropped
+    s = ds[1]
+    h, w = written["h"], written["w"]
+    info = written["infos"][1]
+    assert s["frame_id"] == f"{SEQ}_001"
+    assert s["points"].dtype == np.float32 and s["points"].shape[1] == 4
+    assert s["images"].shape == (3, h, w) and s["images"].dtype == np.float32
+    png = np.asarray(Image.open(root / SEQ / "image_0" / "0001.png"))
+    np.testing.assert_allclose(s["images"], png.transpose(2, 0, 1) / 255.0, atol=1e-7)
+    assert s["event_voxels"].shape == (10, 5, h, w) and s["event_voxels"].dtype == np.float32
+    np.testing.assert_allclose(s["blind_times"], np.arange(10) / 10, atol=1e-7)
+    ref = reference_grids(written["events"][1], info["time_stamp"], np.arange(10) / 10, h, w)
+    np.testing.assert_allclose(s["event_voxels"], ref, atol=1e-6)
+    assert np.all(s["event_voxels"][0] == 0) and np.any(s["event_voxels"][9] != 0)
+    # Classes: Sign (the 4th object) is filtered; gt_boxes (G, 8) with the class last.
+    a0 = info["annos"][0]
+    assert s["gt_boxes"].shape == (3, 8) and s["gt_boxes"].dtype == np.float32
+    np.testing.assert_allclose(s["gt_boxes"][:, :6], a0["gt_boxes_lidar"][:3, :6], rtol=1e-6)
+    np.testing.assert_array_equal(s["gt_boxes"][:, 7], [1, 2, 3])
+    np.testing.assert_array_equal(s["gt_obj_ids"], [1, 2, 3])
+    assert len(s["gt_boxes_seq"]) == 10
+    for i, boxes in enumerate(s["gt_boxes_seq"]):
+        ann = info["annos"][i]
+        keep = [k for k, n in enumerate(ann["name"]) if n != "Sign"]
+        assert boxes.shape == (len(keep), 9)
+        np.testing.assert_allclose(boxes[:, :3], ann["gt_boxes_lidar"][keep, :3], rtol=1e-6)
+        ids = {"a": 1, "b": 2, "c": 3}
+        np.testing.assert_array_equal(boxes[:, 7], [ids[o] for o in ann["obj_ids"][keep]])
+        np.testing.assert_array_equal(boxes[:, 8], [NAMES.index(n) + 1 for n in ann["name"][keep]])
+    assert s["voxels"].ndim == 3 and s["voxel_coords"].shape[1] == 3
+    assert s["voxel_num_points"].sum() == len(s["points"])  # all fit: max 5 points per voxel
+    assert isinstance(s["calib"], Calibration) and s["calib"].image_shape == (h, w)
+
+
+def test_collate_two_samples(fixture_root):
+    root, written = fixture_root
+    ds = EvWaymoDataset(make_cfg(root), CLASSES, training=False)
+    s0, s1 = ds[0], ds[1]
+    b = DatasetTemplate.collate_batch([s0, s1])
+    h, w = written["h"], written["w"]
+    assert b["batch_size"] == 2
+    n0, n1 = len(s0["points"]), len(s1["points"])
+    assert b["points"].shape == (n0 + n1, 5)
+    np.testing.assert_array_equal(b["points"][:, 0], [0] * n0 + [1] * n1)
+    np.testing.assert_array_equal(b["points"][n0:, 1:], s1["points"])
+    m0 = len(s0["voxel_coords"])
+    assert b["voxel_coords"].shape == (m0 + len(s1["voxel_coords"]), 4)
+    np.testing.assert_array_equal(b["voxel_coords"][m0:, 1:], s1["voxel_coords"])
+    assert np.all(b["voxel_coords"][m0:, 0] == 1) and np.all(b["voxel_coords"][:m0, 0] == 0)
+    assert b["voxels"].shape[0] == b["voxel_num_points"].shape[0] == b["voxel_coords"].shape[0]
+    assert b["gt_boxes"].shape == (2, 3, 8)
+    assert len(b["gt_boxes_seq"]) == 10
+    assert b["gt_boxes_seq"][7].shape == (2, 2, 9)  # object b has left by t = 0.7
+    np.testing.assert_array_equal(b["gt_boxes_seq"][7][1], s1["gt_boxes_seq"][7])
+    assert b["gt_obj_ids"].shape == (2, 3)
+    assert b["images"].shape == (2, 3, h, w)
+    assert b["event_voxels"].shape == (2, 10, 5, h, w)
+    np.testing.assert_array_equal(b["event_voxels"][1], s1["event_voxels"])
+    assert b["blind_times"].shape == (2, 10)
+    assert list(b["frame_id"]) == [f"{SEQ}_000", f"{SEQ}_001"]
+    assert len(b["calib"]) == 2
+
+
+def test_paths_resolve_against_the_repo_root(fixture_root):
+    root, _ = fixture_root
+    cfg = make_cfg(root)
+    cfg.DATA_PATH = "no/such/dir"
+    with pytest.raises(FileNotFoundError, match=str(REPO / "no/such/dir" / "ImageSets")):
+        EvWaymoDataset(cfg, CLASSES, training=False)
+    assert len(EvWaymoDataset(cfg, CLASSES, training=False, root_path=root)) == 2
+
+
+def test_collate_pads_unequal_box_counts():
+    mk = lambda g: {"gt_boxes": np.ones((g, 8), np.float32), "points": np.zeros((2, 4))}  # noqa: E731
+    b = DatasetTemplate.collate_batch([mk(0), mk(3)])
+    assert b["gt_boxes"].shape == (2, 3, 8)
+    assert np.all(b["gt_boxes"][0] == 0) and np.all(b["gt_boxes"][1] == 1)
+    with pytest.raises(ValueError, match="blind times"):
+        DatasetTemplate.collate_batch(
+            [{"gt_boxes_seq": [np.zeros((1, 9))]}, {"gt_boxes_seq": [np.zeros((1, 9))] * 2}]
+        )
+
+
+AUG = {
+    "AUG_CONFIG_LIST": [
+        {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x", "y"]},
+        {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": [-0.78, 0.78]},
+        {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.9, 1.1]},
+    ]
+}
+
+
+def _project_corners(calib: Calibration, boxes: np.ndarray) -> np.ndarray:
+    """(G, 8, 2) pixels of the box corners."""
+    corners = boxes_to_corners_3d(np.asarray(boxes[:, :7], np.float64)).reshape(-1, 3)
+    uv, _ = calib.lidar_to_img(corners)
+    return uv.reshape(-1, 8, 2)
+
+
+def _front(boxes: np.ndarray) -> np.ndarray:
+    """(G, 3) centre of each box's front face (+dx / 2 along the heading)."""
+    h = boxes[:, 6]
+    return boxes[:, :3] + np.column_stack([np.cos(h), np.sin(h), 0 * h]) * boxes[:, 3:4] / 2
+
+
+def assert_same_corner_pixels(uv1: np.ndarray, uv0: np.ndarray, atol: float) -> None:
+    """Same pixels per box as sets: a mirror flip permutes the corner order."""
+    assert uv1.shape == uv0.shape
+    d = np.linalg.norm(uv1[:, :, None, :] - uv0[:, None, :, :], axis=-1)  # (G, 8, 8)
+    assert d.min(axis=2).max() <= atol and d.min(axis=1).max() <= atol
+    # A bijection: every corner's nearest partner is a different corner.
+    nearest = d.argmin(axis=2)
+    assert all(len(set(row)) == 8 for row in nearest)
+
+
+def test_augmentor_keeps_projections_exact():
+    """float64 boxes and points: augmented corners project to the same pixels within 1e-6."""
+    rng = np.random.default_rng(3)
+    calib = Calibration(
+        np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]]),
+        np.array([[0, -1, 0, 0.1], [0, 0, -1, 1.6], [1, 0, 0, -1.2], [0, 0, 0, 1.0]]),
+        (240, 320),
+    )
+    aug = DataAugmentor(AUG, CLASSES)
+    for trial in range(20):
+        boxes = np.stack([_box(rng)[:7] for _ in range(5)])
+        seq = [boxes + [0.1 * t, 0, 0, 0, 0, 0, 0.02 * t] for t in range(10)]
+        pts = np.column_stack([rng.uniform(5, 40, (50, 3)), rng.uniform(0, 1, 50)])
+        d = {
+            "points": pts.copy(),
+            "gt_boxes": boxes.copy(),
+            "gt_boxes_seq": [b.copy() for b in seq],
+            "rng": np.random.default_rng(trial),
+        }
+        d = aug.forward(d)
+        A = d["aug_matrix"]
+        assert not np.allclose(A, np.eye(4))
+        aug_calib = calib.transformed(A)
+        np.testing.assert_allclose(d["points"][:, :3], pts[:, :3] @ A[:3, :3].T, atol=1e-9)
+        np.testing.assert_array_equal(d["points"][:, 3], pts[:, 3])
+        for before, after in zip([boxes] + seq, [d["gt_boxes"]] + d["gt_boxes_seq"]):
+            uv0 = _project_corners(calib, before)
+            uv1 = _project_corners(aug_calib, after)
+            assert_same_corner_pixels(uv1, uv0, 1e-6)
+            # Corners cannot tell heading h from h + pi: the front face centre can.
+            np.testing.assert_allclose(_front(after), _front(before) @ A[:3, :3].T, atol=1e-9)
+            moved = _project_corners(calib, after)  # the old calibration is wrong now
+            assert not np.isclose(moved, uv0, atol=1.0).all()  # NaN: behind the camera
+        uvp0, _ = calib.lidar_to_img(pts)
+        uvp1, _ = aug_calib.lidar_to_img(d["points"])
+        np.testing.assert_allclose(uvp1, uvp0, atol=1e-6, rtol=0)
+
+
+def test_dataset_augmentation_consistent_and_seeded(fixture_root):
+    root, _ = fixture_root
+    cfg = make_cfg(root, DATA_AUGMENTOR=AUG)
+    cfg.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
+    plain = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[1]
+    train = EvWaymoDataset(cfg, CLASSES, training=True)
+    s = train[1]
+    assert not np.allclose(s["aug_matrix"], np.eye(4))
+    # Same sample, same seed -> same augmentation; another epoch -> another one.
+    np.testing.assert_array_equal(train[1]["aug_matrix"], s["aug_matrix"])
+    train.set_epoch(1)
+    assert not np.allclose(train[1]["aug_matrix"], s["aug_matrix"])
+    # float32 boxes: sub-milli-pixel agreement (the exact float64 check is the test above).
+    for t in (0, 4, 9):
+        uv0 = _project_corners(plain["calib"], plain["gt_boxes_seq"][t])
+        uv1 = _project_corners(s["calib"], s["gt_boxes_seq"][t])
+        assert_same_corner_pixels(uv1, uv0, 2e-3)
+        np.testing.assert_array_equal(s["gt_boxes_seq"][t][:, 7:], plain["gt_boxes_seq"][t][:, 7:])
+    # Augmented points mapped back by A^-1 are raw points (the range mask may drop some).
+    back = s["points"][:, :3].astype(np.float64) @ np.linalg.inv(s["aug_matrix"][:3, :3]).T
+    raw = np.load(root / SEQ / "lidar_fov" / "0001.npy")[:, :3].astype(np.float64)
+    d = np.abs(back[:, None, :] - raw[None, :, :]).max(axis=-1).min(axis=1)
+    assert d.max() < 1e-4
+
+
+def test_blind_time_subset(fixture_root):
+    root, written = fixture_root
+    full = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[0]
+    ds = EvWaymoDataset(make_cfg(root, BLIND_TIMES={"train": 3, "test": 3}), CLASSES, True)
+    draws = set()
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        s = ds[0]
+        idx = s["metadata"]["label_indices"]
+        assert len(idx) == 3 and np.all(np.diff(idx) > 0)
+        draws.add(tuple(idx))
+        np.testing.assert_allclose(s["blind_times"], idx / 10, atol=1e-7)
+        assert s["event_voxels"].shape[0] == 3 and len(s["gt_boxes_seq"]) == 3
+        np.testing.assert_allclose(s["event_voxels"], full["event_voxels"][idx], atol=1e-6)
+    assert len(draws) > 1  # a random subset, not a fixed one
+    ds.set_epoch(3)  # the same (seed, epoch, index) draws the same subset
+    np.testing.assert_array_equal(ds[0]["metadata"]["label_indices"], idx)
+    listed = EvWaymoDataset(
+        make_cfg(root, BLIND_TIMES={"train": [0.3, 0.7], "test": [0.3, 0.7]}),
+        CLASSES,
+        training=False,
+    )[0]
+    np.testing.assert_allclose(listed["blind_times"], [0.3, 0.7], atol=1e-7)
+    np.testing.assert_allclose(listed["event_voxels"], full["event_voxels"][[3, 7]], atol=1e-6)
+    np.testing.assert_array_equal(listed["gt_boxes_seq"][1], full["gt_boxes_seq"][7])
+    with pytest.raises(ValueError, match="not a label time"):
+        EvWaymoDataset(
+            make_cfg(root, BLIND_TIMES={"train": [0.35], "test": [0.35]}), CLASSES, training=False
+        )[0]
+
+
+def test_voxel_source_matches_raw(tmp_path):
+    written = write_fixture(tmp_path, frames=2)
+    raw = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
+    (tmp_path / SEQ / "voxel").mkdir()
+    for j in range(1, 10):
+        np.savez(tmp_path / SEQ / "voxel" / f"0001_{j}.npz", voxel=raw["event_voxels"][j])
+    cfg = make_cfg(tmp_path)
+    cfg.EVENTS.SOURCE = "voxel"
+    s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
+    np.testing.assert_array_equal(s["event_voxels"], raw["event_voxels"])
+    assert written["h"] == s["images"].shape[1]
+
+
+def test_bad_inputs_name_the_file(tmp_path):
+    root = tmp_path / "a"
+    write_fixture(root)
+    pkl = root / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    cfg = make_cfg(root)
+    # Truncated pkl.
+    data = pkl.read_bytes()
+    pkl.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=str(pkl)):
+        EvWaymoDataset(cfg, CLASSES, training=False)
+    # Missing pkl: a sequence without labels.
+    pkl.unlink()
+    with pytest.raises(FileNotFoundError, match=str(pkl)):
+        EvWaymoDataset(cfg, CLASSES, training=False)
+    pkl.write_bytes(data)
+    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    # Truncated npy.
+    npy = root / SEQ / "lidar_fov" / "0000.npy"
+    good = npy.read_bytes()
+    npy.write_bytes(good[: len(good) - 200])
+    with pytest.raises(ValueError, match=str(npy)):
+        ds[0]
+    npy.unlink()
+    with pytest.raises(FileNotFoundError, match=str(npy)):
+        ds[0]
+    # Empty LiDAR frame: a warning naming the file, a sample without points or voxels.
+    np.save(npy, np.zeros((0, 5), np.float32))
+    with pytest.warns(UserWarning, match=str(npy)):
+        s = ds[0]
+    assert s["points"].shape == (0, 4) and s["voxels"].shape[0] == 0
+    assert DatasetTemplate.collate_batch([s, ds[1]])["points"].shape[0] == len(ds[1]["points"])
+    npy.write_bytes(good)
+    # Events outside the sensor.
+    evf = root / SEQ / "raw_events" / "0002.npz"  # frame 1's interval
+    ev = np.load(evf)["data"].copy()
+    ev[5, 0] = 64  # x == width
+    np.savez(evf, data=ev)
+    with pytest.raises(ValueError, match=str(evf)):
+        ds[1]
+    # Decreasing timestamps.
+    ev = np.load(evf)["data"].copy()
+    ev[5, 0] = 0
+    ev[11, 3] = ev[10, 3] - 1
+    np.savez(evf, data=ev)
+    with pytest.raises(ValueError, match=f"{evf}.*non-decreasing"):
+        ds[1]
+    # Relative timestamps read with TIME_REFERENCE time_stamp: an error, not all-zero grids.
+    ev[:, 3] = np.sort(ev[:, 3]) - T0 - PERIOD
+    np.savez(evf, data=ev)
+    with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE"):
+        ds[1]
+    # Truncated png.
+    png = root / SEQ / "image_0" / "0000.png"
+    png.write_bytes(png.read_bytes()[:60])
+    with pytest.raises(ValueError, match=str(png)):
+        ds[0]
+    # Missing split file.
+    (root / "ImageSets" / "val_sample.txt").unlink()
+    with pytest.raises(FileNotFoundError, match="val_sample.txt"):
+        EvWaymoDataset(cfg, CLASSES, training=False)
+
+
+def test_interval_time_reference(tmp_path):
+    written = write_fixture(tmp_path, frames=2)
+    ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]["event_voxels"]
+    ev = written["events"][0].copy()
+    ev[:, 3] -= T0
+    np.savez(tmp_path / SEQ / "raw_events" / "0001.npz", data=ev)
+    cfg = make_cfg(tmp_path)
+    cfg.EVENTS.TIME_REFERENCE = "interval"
+    s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
+    np.testing.assert_allclose(s["event_voxels"], ref, atol=1e-6)
+
+
+def test_training_resamples_frames_without_gt(tmp_path):
+    write_fixture(tmp_path, frames=3)
+    pkl = tmp_path / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    infos = pickle.loads(pkl.read_bytes())
+    for a in infos[0]["annos"]:  # frame 0: only a Sign, no box of the classes
+        keep = np.array([3]) if len(a["name"]) == 4 else np.array([2])
+        for k in ("name", "gt_boxes_lidar", "obj_ids", "difficulty", "num_points_in_gt"):
+            a[k] = a[k][keep]
+    pkl.write_bytes(pickle.dumps(infos))
+    test_ds = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)
+    assert test_ds[0]["gt_boxes"].shape == (0, 8)  # evaluation keeps the frame
+    s = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=True)[0]
+    assert s["frame_id"] == f"{SEQ}_001" and len(s["gt_boxes"]) > 0
+
+
+def test_batch_of_four_at_320x240(tmp_path):
+    write_fixture(tmp_path, frames=5, h=240, w=320, n_points=20000, n_events=200_000)
+    ds = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)
+    batch = DatasetTemplate.collate_batch([ds[i] for i in range(4)])
+    assert batch["event_voxels"].shape == (4, 10, 5, 240, 320)
+    assert batch["images"].shape == (4, 3, 240, 320)
+    assert len(batch["gt_boxes_seq"]) == 10 and batch["blind_times"].shape == (4, 10)
+
+
+def test_processor_steps_and_encoder():
+    from pcdet_ev.datasets.processor import DataProcessor, PointFeatureEncoder
+    from pcdet_ev.ops.voxelize import points_to_voxels
+
+    pcr = [0, -10, -2, 20, 10, 4]
+    steps = [
+        {"NAME": "mask_points_and_boxes_outside_range", "REMOVE_OUTSIDE_BOXES": True},
+        {"NAME": "shuffle_points", "SHUFFLE_ENABLED": {"train": True, "test": False}},
+        {
+            "NAME": "transform_points_to_voxels",
+            "VOXEL_SIZE": [0.5, 0.5, 0.5],
+            "MAX_POINTS_PER_VOXEL": 5,
+            "MAX_NUMBER_OF_VOXELS": {"train": 1000, "test": 1000},
+        },
+    ]
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-5, 25, (400, 3)), rng.uniform(0, 1, 400)]).astype(
+        np.float32
+    )
+    boxes = np.array([[5, 0, 0, 1, 1, 1, 0, 1], [-3, 0, 0, 1, 1, 1, 0, 2]], np.float32)
+    seq = [boxes.copy(), boxes[:1] + [30, 0, 0, 0, 0, 0, 0, 0]]
+    proc = DataProcessor(steps, pcr, training=True, num_point_features=4)
+    np.testing.assert_array_equal(proc.grid_size, [40, 40, 12])
+    d = proc.forward(
+        {
+            "points": pts.copy(),
+            "gt_boxes": boxes,
+            "gt_names": np.array(["a", "b"]),
+            "gt_boxes_seq": seq,
+            "rng": np.random.default_rng(0),
+        }
+    )
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] <= 20) & (pts[:, 1] >= -10) & (pts[:, 1] <= 10)
+    assert len(d["points"]) == inside.sum()
+    assert not np.array_equal(d["points"], pts[inside])  # shuffled ...
+    key = lambda a: a[np.lexsort(a.T)]  # noqa: E731
+    np.testing.assert_array_equal(key(d["points"]), key(pts[inside]))  # ... the same points
+    np.testing.assert_array_equal(d["gt_boxes"], boxes[:1])
+    assert list(d["gt_names"]) == ["a"]
+    assert len(d["gt_boxes_seq"][0]) == 1 and len(d["gt_boxes_seq"][1]) == 0
+    ref = points_to_voxels(d["points"], [0.5] * 3, pcr, 5, 1000)
+    for got, want in zip((d["voxels"], d["voxel_coords"], d["voxel_num_points"]), ref):
+        np.testing.assert_array_equal(got, want)
+    test_proc = DataProcessor(steps, pcr, training=False, num_point_features=4)
+    d = test_proc.forward({"points": pts.copy(), "gt_boxes": boxes})
+    np.testing.assert_array_equal(d["points"], pts[inside])  # no shuffle at test time
+    assert len(d["gt_boxes"]) == 2  # OpenPCDet keeps outside boxes at test time
+    with pytest.raises(ValueError, match="DATA_PROCESSOR\\[0\\].NAME"):
+        DataProcessor([{"NAME": "nope"}], pcr, training=True, num_point_features=4)
+    enc = PointFeatureEncoder(
+        {
+            "src_feature_list": ["x", "y", "z", "intensity", "elongation"],
+            "used_feature_list": ["x", "y", "z", "elongation"],
+        }
+    )
+    out = enc.forward({"points": np.arange(10.0).reshape(2, 5)})["points"]
+    np.testing.assert_array_equal(out, [[0, 1, 2, 4], [5, 6, 7, 9]])
+    with pytest.raises(ValueError, match="expected shape"):
+        enc.forward({"points": np.zeros((2, 4))})
+
+
+def test_info_paths(tmp_path):
+    write_fixture(tmp_path, frames=2)
+    pkl = tmp_path / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    infos = pickle.loads(pkl.read_bytes())
+    ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
+    (tmp_path / "moved").mkdir()
+    (tmp_path / SEQ / "lidar_fov" / "0000.npy").rename(tmp_path / "moved" / "pts.npy")
+    infos[0]["lidar_path"] = "moved/pts.npy"
+    pkl.write_bytes(pickle.dumps(infos))
+    s = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
+    np.testing.assert_array_equal(s["points"], ref["points"])
+    fixed = EvWaymoDataset(make_cfg(tmp_path, INFO_PATHS=False), CLASSES, training=False)
+    with pytest.raises(FileNotFoundError, match="lidar_fov/0000.npy"):
+        fixed[0]
