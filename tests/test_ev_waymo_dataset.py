@@ -86,7 +86,7 @@ def write_fixture(
                 t,
             ]
         ).astype(np.int64)
-        np.savez(seq_dir / "raw_events" / f"{n + 1:04d}.npz", data=ev)  # official naming
+        np.savez(seq_dir / "raw_events" / f"{n:04d}.npz", data=ev)  # events of [t_n, t_n+1)
         events.append(ev)
         base = np.stack([_box(rng) for _ in range(4)])
         annos = []
@@ -110,7 +110,7 @@ def write_fixture(
                 "sequence_name": seq,
                 "time_stamp": ts,
                 "lidar_path": f"{seq}/lidar_fov/{n:04d}.npy",
-                "event_path": f"{seq}/raw_events/{n + 1:04d}.npz",
+                "event_path": f"{seq}/raw_events/{n:04d}.npz",
                 "pose": np.eye(4),
                 "image": {
                     "image_shape_0": (h, w),
@@ -413,7 +413,7 @@ def test_bad_inputs_name_the_file(tmp_path):
     assert DatasetTemplate.collate_batch([s, ds[1]])["points"].shape[0] == len(ds[1]["points"])
     npy.write_bytes(good)
     # Events outside the sensor.
-    evf = root / SEQ / "raw_events" / "0002.npz"  # frame 1's interval
+    evf = root / SEQ / "raw_events" / "0001.npz"  # frame 1's interval
     ev = np.load(evf)["data"].copy()
     ev[5, 0] = 64  # x == width
     np.savez(evf, data=ev)
@@ -447,7 +447,7 @@ def test_interval_time_reference(tmp_path):
     ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]["event_voxels"]
     ev = written["events"][0].copy()
     ev[:, 3] -= T0
-    np.savez(tmp_path / SEQ / "raw_events" / "0001.npz", data=ev)
+    np.savez(tmp_path / SEQ / "raw_events" / "0000.npz", data=ev)
     cfg = make_cfg(tmp_path)
     cfg.EVENTS.TIME_REFERENCE = "interval"
     s = EvWaymoDataset(cfg, CLASSES, training=False)[0]

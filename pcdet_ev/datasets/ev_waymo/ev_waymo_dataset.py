@@ -5,7 +5,7 @@ Layout read (DATA_PATH = root; docs/DATASETS.md):
     {seq}/{seq}_interpolate_fov_bbox_lidar_check.pkl   list of per-frame infos, 100 FPS annos
     {seq}/lidar_fov/NNNN.npy                     (N, >= 4) x, y, z, intensity, ...
     {seq}/image_0/NNNN.png                       camera image at t = 0
-    {seq}/raw_events/{N+1:04d}.npz               key `data`, (E, 4) (x, y, p, t) of the interval
+    {seq}/raw_events/{N:04d}.npz                 key `data`, (E, 4) (x, y, p, t) of [t_N, t_N+1)
                                                  [t_N, t_N+1) after frame N (official naming)
     {seq}/voxel/{N+1:04d}_{j}.npz                key `voxel`, (bins, H, W), window [0, j / 10)
 NNNN / N is the frame's `sample_idx`. With INFO_PATHS (default True) the info's `lidar_path`,
@@ -239,7 +239,7 @@ class EvWaymoDataset(DatasetTemplate):
                     )
                 out[k] = grid
             return out
-        path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx + 1:04d}.npz")
+        path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
         events: Events = read_ev_waymo_events(path, height=h, width=w)
         t0 = int(info["time_stamp"]) if self.time_reference == "time_stamp" else 0
         if len(events) and (events.t[-1] < t0 or events.t[0] >= t0 + self.period_us):
