@@ -352,12 +352,19 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, List[Row]]:
         "points in boxes": lambda: bench_points_in_boxes(rng, args),
         "event voxel grid": lambda: bench_event_voxel(rng, args),
     }
+    return run_sections(sections, label_width=58)
+
+
+def run_sections(
+    sections: Dict[str, Callable[[], List[Row]]], label_width: int
+) -> Dict[str, List[Row]]:
+    """Runs each section, printing its rows as they come; returns {section: rows}."""
     results: Dict[str, List[Row]] = {}
     for name, run in sections.items():
         print(f"\n[{name}]", flush=True)
         results[name] = run()
         for label, value, note in results[name]:
-            print(f"  {label:<58} {value:>12}   {note}", flush=True)
+            print(f"  {label:<{label_width}} {value:>12}   {note}", flush=True)
     return results
 
 

@@ -394,13 +394,8 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, List[Row]]:
         f"| medians of {args.runs} runs after warm-ups",
         flush=True,
     )
-    results: Dict[str, List[Row]] = {}
-    for name, run in SECTIONS.items():
-        print(f"\n[{name}]", flush=True)
-        results[name] = run(args)
-        for label, value, note in results[name]:
-            print(f"  {label:<52} {value:>12}   {note}", flush=True)
-    return results
+    sections = {name: (lambda run=run: run(args)) for name, run in SECTIONS.items()}
+    return _ops.run_sections(sections, label_width=52)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ __all__ = [
     "CONFIG_SEARCH_ROOTS",
     "ROOT_DIR",
     "ConfigError",
+    "add_set_argument",
     "ConfigFileNotFoundError",
     "cfg",
     "cfg_from_list",
@@ -529,13 +530,9 @@ def import_custom_modules(cfg: Mapping) -> List[ModuleType]:
 # --------------------------------------------------------------------------- CLI
 
 
-def main(argv: Optional[Sequence[str]] = None) -> None:
-    """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config."""
-    parser = argparse.ArgumentParser(
-        prog="python -m pcdet_ev.config",
-        description="Print a config with every _BASE_CONFIG_ and --set override applied.",
-    )
-    parser.add_argument("cfg_file", help="YAML config file")
+def add_set_argument(parser: argparse.ArgumentParser) -> None:
+    """Adds OpenPCDet's `--set KEY VALUE ...` (argparse REMAINDER, so it must come last) as
+    `args.set_cfgs`, for `cfg_from_list`; every tool uses this one definition."""
     parser.add_argument(
         "--set",
         dest="set_cfgs",
@@ -544,6 +541,16 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         metavar="KEY VALUE",
         help="override config keys (dotted), must come last",
     )
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config."""
+    parser = argparse.ArgumentParser(
+        prog="python -m pcdet_ev.config",
+        description="Print a config with every _BASE_CONFIG_ and --set override applied.",
+    )
+    parser.add_argument("cfg_file", help="YAML config file")
+    add_set_argument(parser)
     args = parser.parse_args(argv)
     try:
         config = cfg_from_yaml_file(args.cfg_file)

@@ -24,6 +24,8 @@ import sys
 from pathlib import Path
 from typing import List, Optional, Sequence
 
+from pcdet_ev.config import add_set_argument
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="visualize_data.py", description=__doc__.splitlines()[0])
@@ -34,14 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder for the PNGs")
     p.add_argument("--blind-time", type=float, default=0.5, help="label time t (default 0.5)")
     p.add_argument("--scale", type=int, default=2, help="image upscaling factor (default 2)")
-    p.add_argument(
-        "--set",
-        dest="set_cfgs",
-        nargs=argparse.REMAINDER,
-        default=None,
-        metavar="KEY VALUE",
-        help="override config keys (dotted), must come last",
-    )
+    add_set_argument(p)
     return p
 
 

@@ -143,7 +143,7 @@ class Events:
 
     def slice_time(self, t0_us: int, t1_us: int) -> Events:
         """Events with t in the half-open window [t0_us, t1_us) (views, no copy)."""
-        t0, t1 = _timestamp(t0_us, "t0_us"), _timestamp(t1_us, "t1_us")
+        t0, t1 = as_timestamp_us(t0_us, "t0_us"), as_timestamp_us(t1_us, "t1_us")
         if t1 < t0:
             raise ValueError(f"t0_us, t1_us: expected t0_us <= t1_us, got [{t0}, {t1})")
         if not self.is_sorted:
@@ -177,7 +177,8 @@ class Events:
         return Events(*(np.concatenate([getattr(e, k) for e in parts]) for k in "xytp"))
 
 
-def _timestamp(value: Any, name: str) -> int:
+def as_timestamp_us(value: Any, name: str) -> int:
+    """An integer microsecond timestamp (numpy or Python int; bool rejected), else ValueError."""
     if isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}")
     try:
@@ -192,7 +193,7 @@ def cumulative_windows(t_start_us: int, period_us: float, times: Sequence[float]
     t = 0 gives the empty window [t_start, t_start); rounding to whole microseconds absorbs the
     float error of t * period (0.1 * 100000 = 10000.000000000002).
     """
-    t_start = _timestamp(t_start_us, "t_start_us")
+    t_start = as_timestamp_us(t_start_us, "t_start_us")
     if isinstance(period_us, (bool, np.bool_)) or not isinstance(
         period_us, (int, float, np.integer, np.floating)
     ):

@@ -9,7 +9,6 @@ this module imports with h5py (the `dsec` extra: `pip install pcdet_ev[dsec]`).
 
 from __future__ import annotations
 
-import operator
 import os
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple, Union
@@ -17,7 +16,7 @@ from typing import Any, Dict, Optional, Tuple, Union
 import numpy as np
 import yaml
 
-from pcdet_ev.datasets.events import Events
+from pcdet_ev.datasets.events import Events, as_timestamp_us
 
 __all__ = [
     "DSECEventSlicer",
@@ -113,15 +112,6 @@ def compute_ms_to_idx(t_us: Any) -> np.ndarray:
         raise ValueError("t_us: timestamps must be non-decreasing")
     ms = np.arange(int(t[-1]) // 1000 + 1, dtype=np.int64)
     return np.searchsorted(t, ms * 1000, side="left").astype(np.int64)
-
-
-def _int_time(value: Any, name: str) -> int:
-    if isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}")
-    try:
-        return operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}") from None
 
 
 class DSECEventSlicer:
@@ -240,7 +230,7 @@ class DSECEventSlicer:
 
     def get_events(self, t0_us: int, t1_us: int) -> Events:
         """Events with t0_us <= t < t1_us (absolute us, t_offset included) -> Events, t int64."""
-        t0, t1 = _int_time(t0_us, "t0_us"), _int_time(t1_us, "t1_us")
+        t0, t1 = as_timestamp_us(t0_us, "t0_us"), as_timestamp_us(t1_us, "t1_us")
         if t1 < t0:
             raise ValueError(f"t0_us, t1_us: expected t0_us <= t1_us, got [{t0}, {t1})")
         if t1 == t0 or self.num_events == 0:

@@ -257,6 +257,23 @@ class _SparseBackbone8xBase(nn.Module):
         return batch_dict
 
 
+def _conv_out(c_in: int, c_out: int, last_pad) -> SparseSequential:
+    """OpenPCDet's conv_out: SparseConv k(3,1,1) s(2,1,1) + BN + ReLU ('spconv_down2'), D 5 -> 2."""
+    return SparseSequential(
+        SparseConv3d(
+            c_in,
+            c_out,
+            (3, 1, 1),
+            stride=(2, 1, 1),
+            padding=last_pad,
+            bias=False,
+            indice_key="spconv_down2",
+        ),
+        norm_fn_1d(c_out),
+        nn.ReLU(),
+    )
+
+
 @BACKBONE_3D.register
 class VoxelBackBone8x(_SparseBackbone8xBase):
     """OpenPCDet's VoxelBackBone8x: SubM stem, three stride-2 stages, conv_out down in z.
@@ -304,19 +321,7 @@ class VoxelBackBone8x(_SparseBackbone8xBase):
             block(c4, c4, 3, padding=1, indice_key="subm4"),
             block(c4, c4, 3, padding=1, indice_key="subm4"),
         )
-        self.conv_out = SparseSequential(
-            SparseConv3d(
-                c4,
-                c_out,
-                (3, 1, 1),
-                stride=(2, 1, 1),
-                padding=last_pad,
-                bias=False,
-                indice_key="spconv_down2",
-            ),
-            norm_fn_1d(c_out),
-            nn.ReLU(),
-        )
+        self.conv_out = _conv_out(c4, c_out, last_pad)
         self.num_point_features = c_out
         self.backbone_channels: Dict[str, int] = dict(zip(LEVELS, (c1, c2, c3, c4)))
 
@@ -372,18 +377,6 @@ class VoxelResBackBone8x(_SparseBackbone8xBase):
             res(c4, "res4"),
             res(c4, "res4"),
         )
-        self.conv_out = SparseSequential(
-            SparseConv3d(
-                c4,
-                c_out,
-                (3, 1, 1),
-                stride=(2, 1, 1),
-                padding=last_pad,
-                bias=False,
-                indice_key="spconv_down2",
-            ),
-            norm_fn_1d(c_out),
-            nn.ReLU(),
-        )
+        self.conv_out = _conv_out(c4, c_out, last_pad)
         self.num_point_features = c_out
         self.backbone_channels: Dict[str, int] = dict(zip(LEVELS, (c1, c2, c3, c4)))
