@@ -19,7 +19,7 @@ EVENTS:
   PERIOD_US: 100000          # active period (10 Hz)
   TIME_REFERENCE: time_stamp # event t absolute (window starts at info time_stamp); or interval
 
-DATA_AUGMENTOR:              # REFERENCE_NOTES "Training sample" (translation not implemented)
+DATA_AUGMENTOR:              # the official Stage-2 config (REFERENCE_NOTES "Training sample")
   DISABLE_AUG_LIST: [placeholder]
   AUG_CONFIG_LIST:
     - NAME: random_world_flip
@@ -28,6 +28,8 @@ DATA_AUGMENTOR:              # REFERENCE_NOTES "Training sample" (translation no
       WORLD_ROT_ANGLE: [-0.78539816, 0.78539816]
     - NAME: random_world_scaling
       WORLD_SCALE_RANGE: [0.95, 1.05]
+    - NAME: random_world_translation
+      NOISE_TRANSLATE_STD: 0.5   # official key STD: 0.5 (read too); x, y and z
 
 POINT_FEATURE_ENCODING:
   encoding_type: absolute_coordinates_encoding

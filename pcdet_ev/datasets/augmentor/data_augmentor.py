@@ -1,16 +1,19 @@
 """World augmentations (OpenPCDet `DataAugmentor`) that keep every time step and the camera
-consistent: flip, rotation about z and scaling move the points, the boxes at t = 0, the boxes at
-every blind time, and are accumulated into one 4 x 4 matrix A (p' = A p) per sample, so
-`calib.transformed(A)` projects augmented points to the same pixels as the original ones.
+consistent: flip, rotation about z, scaling and translation move the points, the boxes at t = 0,
+the boxes at every blind time, and are accumulated into one 4 x 4 affine matrix A (p' = A p) per
+sample, so `calib.transformed(A)` projects augmented points to the same pixels as the original
+ones.
 
 Each step is `step(data_dict=None, config=None)` (called without data it returns the configured
 partial) and draws from `data_dict["rng"]` (a numpy Generator; the dataset seeds it per sample).
 
 Keys of every step: requires `points (N, 3 + C)`, `gt_boxes (G, 7 + C)`, `rng`; optional
-`gt_boxes_seq` (list over t of (G_t, 7 + C)); modifies `points` (xyz), `gt_boxes` and every
-`gt_boxes_seq[t]` (centre, size, heading; extra columns such as object ids are kept); adds or
-modifies `aug_matrix (4, 4) float64` (the accumulated A, identity before the first step).
-Boxes carry no velocity columns here (the loaders drop them): a velocity would need rotating.
+`gt_boxes_seq` (list over t of (G_t, 7 + C)) and `gt_boxes_with_velocity` (bool: columns 7:9 of
+every box array are the ground velocity (vx, vy), OpenPCDet's TRAIN_WITH_SPEED layout; they are
+rotated, mirrored and scaled with the world, never translated); modifies `points` (xyz),
+`gt_boxes` and every `gt_boxes_seq[t]` (centre, size, heading, velocity; other extra columns such
+as object ids are kept); adds or modifies `aug_matrix (4, 4) float64` (the accumulated A,
+identity before the first step).
 """
 
 from __future__ import annotations
@@ -24,21 +27,32 @@ __all__ = ["DataAugmentor", "apply_world_transform"]
 
 
 def apply_world_transform(
-    data_dict: Dict[str, Any], linear: np.ndarray, heading_fn: Callable, size_scale: float
+    data_dict: Dict[str, Any],
+    linear: np.ndarray,
+    heading_fn: Callable,
+    size_scale: float,
+    translation: Optional[np.ndarray] = None,
 ) -> None:
-    """Applies the 3 x 3 linear map to points / box centres, heading_fn to headings (radians),
-    size_scale to box sizes, and left-multiplies it into data_dict["aug_matrix"] (4, 4)."""
+    """Applies p -> linear p + translation (linear (3, 3), translation (3,) or None) to points and
+    box centres, heading_fn to headings (radians), size_scale to box sizes, linear's xy block to
+    box velocities (when `gt_boxes_with_velocity`), and left-multiplies the step into
+    data_dict["aug_matrix"] (4, 4)."""
     lin = np.asarray(linear, dtype=np.float64)
+    shift = np.zeros(3) if translation is None else np.asarray(translation, dtype=np.float64)
+    with_velocity = bool(data_dict.get("gt_boxes_with_velocity", False))
     pts = data_dict["points"]
     if pts.shape[0]:
-        pts[:, :3] = (pts[:, :3].astype(np.float64) @ lin.T).astype(pts.dtype)
+        pts[:, :3] = (pts[:, :3].astype(np.float64) @ lin.T + shift).astype(pts.dtype)
 
     def boxes_op(boxes: np.ndarray) -> np.ndarray:
         boxes = boxes.copy()
         if boxes.shape[0]:
-            boxes[:, :3] = (boxes[:, :3].astype(np.float64) @ lin.T).astype(boxes.dtype)
+            boxes[:, :3] = (boxes[:, :3].astype(np.float64) @ lin.T + shift).astype(boxes.dtype)
             boxes[:, 3:6] *= size_scale
             boxes[:, 6] = heading_fn(boxes[:, 6])
+            if with_velocity:
+                vel = boxes[:, 7:9].astype(np.float64) @ lin[:2, :2].T
+                boxes[:, 7:9] = vel.astype(boxes.dtype)
         return boxes
 
     if "gt_boxes" in data_dict:
@@ -47,6 +61,7 @@ def apply_world_transform(
         data_dict["gt_boxes_seq"] = [boxes_op(b) for b in data_dict["gt_boxes_seq"]]
     step = np.eye(4)
     step[:3, :3] = lin
+    step[:3, 3] = shift
     data_dict["aug_matrix"] = step @ data_dict.get("aug_matrix", np.eye(4))
 
 
@@ -121,6 +136,35 @@ class DataAugmentor:
         apply_world_transform(data_dict, np.eye(3) * scale, lambda h: h, scale)
         return data_dict
 
+    def random_world_translation(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        """Shifts the world by N(0, std) per axis: NOISE_TRANSLATE_STD (OpenPCDet; a number or
+        [sx, sy, sz]) or STD (the official Ev-3DOD config's name; a number for all axes)."""
+        if data_dict is None:
+            self._translation_std(config)  # fail at construction, not in a worker
+            return partial(self.random_world_translation, config=config)
+        std = self._translation_std(config)
+        shift = self._rng(data_dict).normal(0.0, 1.0, 3) * std
+        apply_world_transform(data_dict, np.eye(3), lambda h: h, 1.0, translation=shift)
+        return data_dict
+
+    @staticmethod
+    def _translation_std(config: Mapping) -> np.ndarray:
+        """(3,) float64 standard deviations of the x, y, z shift."""
+        value = config.get("NOISE_TRANSLATE_STD", config.get("STD"))
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = np.full(1, np.nan)
+        std = np.full(3, float(arr)) if arr.ndim == 0 else arr
+        if std.shape != (3,) or not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(
+                "random_world_translation.NOISE_TRANSLATE_STD (or STD): expected a number or "
+                f"3 numbers >= 0, got {value!r}"
+            )
+        return std
+
     def forward(self, data_dict: Dict[str, Any]) -> Dict[str, Any]:
         """Runs the configured steps (keys: see the module docstring)."""
         data_dict.setdefault("aug_matrix", np.eye(4))
@@ -131,4 +175,9 @@ class DataAugmentor:
     __call__ = forward
 
 
-_STEPS = {"random_world_flip", "random_world_rotation", "random_world_scaling"}
+_STEPS = {
+    "random_world_flip",
+    "random_world_rotation",
+    "random_world_scaling",
+    "random_world_translation",
+}
