@@ -429,7 +429,14 @@ def test_bad_inputs_name_the_file(tmp_path):
     # Relative timestamps read with TIME_REFERENCE time_stamp: an error, not all-zero grids.
     ev[:, 3] = np.sort(ev[:, 3]) - T0 - PERIOD
     np.savez(evf, data=ev)
-    with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE"):
+    strict = make_cfg(root)
+    strict.EVENTS.TIME_REFERENCE = "time_stamp"
+    with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE 'time_stamp'"):
+        EvWaymoDataset(strict, CLASSES, training=False)[1]
+    # Times in neither clock: an error under `auto` too.
+    ev[:, 3] += 5 * PERIOD
+    np.savez(evf, data=ev)
+    with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE 'auto'"):
         ds[1]
     # Truncated png.
     png = root / SEQ / "image_0" / "0000.png"
@@ -443,15 +450,26 @@ def test_bad_inputs_name_the_file(tmp_path):
 
 
 def test_interval_time_reference(tmp_path):
-    written = write_fixture(tmp_path, frames=2)
+    written = write_fixture(tmp_path, frames=3)
     ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]["event_voxels"]
     ev = written["events"][0].copy()
     ev[:, 3] -= T0
     np.savez(tmp_path / SEQ / "raw_events" / "0000.npz", data=ev)
     cfg = make_cfg(tmp_path)
+    for mode in ("interval", "auto"):
+        cfg.EVENTS.TIME_REFERENCE = mode
+        s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
+        np.testing.assert_allclose(s["event_voxels"], ref, atol=1e-6)
+    # auto reads absolute times too (frame 1 still has them); interval then fails on them.
+    absolute = EvWaymoDataset(
+        make_cfg(tmp_path, EVENTS=dict(cfg.EVENTS, TIME_REFERENCE="time_stamp")), CLASSES, False
+    )[1]
+    np.testing.assert_array_equal(
+        EvWaymoDataset(cfg, CLASSES, False)[1]["event_voxels"], absolute["event_voxels"]
+    )
     cfg.EVENTS.TIME_REFERENCE = "interval"
-    s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
-    np.testing.assert_allclose(s["event_voxels"], ref, atol=1e-6)
+    with pytest.raises(ValueError, match="TIME_REFERENCE 'interval'"):
+        EvWaymoDataset(cfg, CLASSES, training=False)[1]
 
 
 def test_training_resamples_frames_without_gt(tmp_path):
@@ -553,3 +571,41 @@ def test_info_paths(tmp_path):
     fixed = EvWaymoDataset(make_cfg(tmp_path, INFO_PATHS=False), CLASSES, training=False)
     with pytest.raises(FileNotFoundError, match="lidar_fov/0000.npy"):
         fixed[0]
+
+
+def test_train_with_speed_keeps_and_rotates_velocities(fixture_root):
+    """TRAIN_WITH_SPEED: (vx, vy) after the box, as in the pkl, rotated with the world."""
+    root, _ = fixture_root
+    infos = pickle.loads((root / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl").read_bytes())
+    cfg = make_cfg(root, TRAIN_WITH_SPEED=True)
+    cfg.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
+    plain = EvWaymoDataset(cfg, CLASSES, training=False)[1]
+    assert plain["gt_boxes"].shape[1] == 10
+    assert all(b.shape[1] == 11 for b in plain["gt_boxes_seq"])
+    for t, boxes in zip(plain["metadata"]["label_indices"], plain["gt_boxes_seq"]):
+        raw = np.asarray(infos[1]["annos"][t]["gt_boxes_lidar"], np.float64)
+        for box in boxes:
+            k = np.argmin(np.abs(raw[:, :3] - box[:3]).sum(axis=1))
+            np.testing.assert_allclose(box[:9], raw[k, :9], atol=1e-5)
+    # Same object ids and classes as without speed.
+    no_speed = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[1]
+    np.testing.assert_array_equal(plain["gt_obj_ids"], no_speed["gt_obj_ids"])
+    np.testing.assert_array_equal(plain["gt_boxes"][:, -1], no_speed["gt_boxes"][:, -1])
+    cfg_aug = make_cfg(root, TRAIN_WITH_SPEED=True, DATA_AUGMENTOR=AUG)
+    cfg_aug.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
+    cfg_aug.DATA_PROCESSOR[0].REMOVE_OUTSIDE_BOXES = False
+    cfg.DATA_PROCESSOR[0].REMOVE_OUTSIDE_BOXES = False
+    plain = EvWaymoDataset(cfg, CLASSES, training=False)[1]
+    s = EvWaymoDataset(cfg_aug, CLASSES, training=True)[1]
+    lin = s["aug_matrix"][:2, :2]
+    for before, after in zip(plain["gt_boxes_seq"], s["gt_boxes_seq"]):
+        np.testing.assert_array_equal(after[:, 9], before[:, 9])  # same objects, same order
+        np.testing.assert_allclose(after[:, 7:9], before[:, 7:9] @ lin.T, atol=1e-4)
+    # A pkl with 7-wide boxes cannot serve TRAIN_WITH_SPEED: a clear error.
+    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    ds.infos[1] = dict(ds.infos[1])
+    ds.infos[1]["annos"] = [
+        dict(a, gt_boxes_lidar=np.asarray(a["gt_boxes_lidar"])[:, :7]) for a in ds.infos[1]["annos"]
+    ]
+    with pytest.raises(ValueError, match="TRAIN_WITH_SPEED"):
+        ds[1]

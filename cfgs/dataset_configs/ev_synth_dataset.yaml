@@ -6,6 +6,8 @@
 _BASE_CONFIG_: cfgs/dataset_configs/ev_waymo_dataset.yaml
 
 DATA_PATH: data/ev_synth
+EVENTS:
+  TIME_REFERENCE: time_stamp   # the generator writes absolute us (docs/DATASETS.md)
 
 GENERATOR:   # the settings the default dataset was generated with (documentation, not read)
   SEQUENCES: {train: 48, val: 16}

@@ -17,7 +17,10 @@ EVENTS:
   NORMALIZE: True
   SOURCE: raw                # raw: grids of raw_events/NNNN.npz on the fly; voxel: voxel/*.npz
   PERIOD_US: 100000          # active period (10 Hz)
-  TIME_REFERENCE: time_stamp # event t absolute (window starts at info time_stamp); or interval
+  # time_stamp: event t absolute (the window starts at the info's time_stamp); interval: t start
+  # at 0 in each file; auto: whichever the file's times fall in (the clock of the real Ev-Waymo
+  # raw events is not documented; a file in neither is an error)
+  TIME_REFERENCE: auto
 
 DATA_AUGMENTOR:              # the official Stage-2 config (REFERENCE_NOTES "Training sample")
   DISABLE_AUG_LIST: [placeholder]

@@ -1,7 +1,8 @@
 """Implementations register themselves on import (see pcdet_ev.registry)."""
 
-from . import ev_waymo
+from . import dsec3dod, ev_waymo
 from .dataset import DatasetTemplate
+from .dsec3dod import DSEC3DODDataset
 from .ev_waymo import EvWaymoDataset
 
-__all__ = ["DatasetTemplate", "EvWaymoDataset", "ev_waymo"]
+__all__ = ["DSEC3DODDataset", "DatasetTemplate", "EvWaymoDataset", "dsec3dod", "ev_waymo"]

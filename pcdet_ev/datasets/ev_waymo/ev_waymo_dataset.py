@@ -21,16 +21,21 @@ Sample (before prepare_data; after it see DatasetTemplate): points (N, F) float3
 is all zero), gt_boxes (G, 8) [x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq /
 gt_names_seq per blind time, frame_id, metadata {sequence_name, sample_idx, time_stamp,
 label_indices}. Object ids are remapped per sample to 1, 2, ... (0 is collate padding), the same
-object keeping one id at every t. Velocity columns are dropped. After prepare_data (what
+object keeping one id at every t. Velocity columns are dropped unless TRAIN_WITH_SPEED (then
+every box keeps (vx, vy) after the 7 box values, as OpenPCDet: gt_boxes (G, 10)
+[box 7, vx, vy, obj_id], and the augmentor rotates them). After prepare_data (what
 `__getitem__` returns): gt_boxes (G, 8) [box 7, class], gt_obj_ids (G,) int64, every
-gt_boxes_seq[t] (G_t, 9) [box 7, obj_id, class].
+gt_boxes_seq[t] (G_t, 9) [box 7, obj_id, class]; with TRAIN_WITH_SPEED (G, 10)
+[box 7, vx, vy, class] and (G_t, 11) [box 7, vx, vy, obj_id, class] (the official Ev-3DOD
+layout).
 
 Config (DATA_CONFIG): BLIND_TIMES {train, test}: `all` (every label time), an int k (a seeded
 random subset of k label times per sample, sorted) or a list of times; EVENTS.SOURCE `raw`
 (grids computed from raw_events) or `voxel` (read from voxel/, label times only);
 EVENTS.PERIOD_US (100000) and EVENTS.TIME_REFERENCE `time_stamp` (event t are absolute us, the
-window starts at the info's time_stamp) or `interval` (event t start at 0 for each interval);
-DROP_LAST_FRAME (True, as the official Stage-2 loader).
+window starts at the info's time_stamp), `interval` (event t start at 0 for each interval) or
+`auto` (per file, whichever of the two its times fall in); DROP_LAST_FRAME (True, as the
+official Stage-2 loader); TRAIN_WITH_SPEED (False, as OpenPCDet).
 
 Bad input: a missing split file / pkl / frame file raises FileNotFoundError naming it; a
 truncated or malformed file (pkl, npy, npz, png), events outside the sensor, decreasing event
@@ -48,7 +53,7 @@ import warnings
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -93,7 +98,14 @@ def _load_npy(path: Path, what: str) -> np.ndarray:
 
 @DATASET.register
 class EvWaymoDataset(DatasetTemplate):
-    """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring)."""
+    """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring).
+
+    Subclasses for other layouts (DSEC3DODDataset) override the hooks `split_file`,
+    `info_path`, `_sample_points`, `_image_and_calib` and `_event_voxels`, and may extend
+    EVENT_SOURCES; the sample contract stays the same.
+    """
+
+    EVENT_SOURCES: tuple = ("raw", "voxel")
 
     def __init__(
         self,
@@ -113,25 +125,35 @@ class EvWaymoDataset(DatasetTemplate):
         self.event_source = str(ev_cfg.get("SOURCE", "raw"))
         self.period_us = float(ev_cfg.get("PERIOD_US", 100000))
         self.time_reference = str(ev_cfg.get("TIME_REFERENCE", "time_stamp"))
-        if self.event_source not in ("raw", "voxel"):
-            raise ValueError(f"EVENTS.SOURCE: expected 'raw' or 'voxel', got {self.event_source!r}")
-        if self.time_reference not in ("time_stamp", "interval"):
+        if self.event_source not in self.EVENT_SOURCES:
+            expected = " or ".join(repr(s) for s in self.EVENT_SOURCES)
+            raise ValueError(f"EVENTS.SOURCE: expected {expected}, got {self.event_source!r}")
+        if self.time_reference not in ("time_stamp", "interval", "auto"):
             raise ValueError(
-                f"EVENTS.TIME_REFERENCE: expected 'time_stamp' or 'interval', got "
+                f"EVENTS.TIME_REFERENCE: expected 'time_stamp', 'interval' or 'auto', got "
                 f"{self.time_reference!r}"
             )
         self.blind_times_cfg = mode_value(dataset_cfg.get("BLIND_TIMES", "all"), self.training)
         self.drop_last_frame = bool(dataset_cfg.get("DROP_LAST_FRAME", True))
         self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
         self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
+        self.train_with_speed = bool(dataset_cfg.get("TRAIN_WITH_SPEED", False))
         self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
         self.infos: List[Dict[str, Any]] = []
         self.include_data(self.split)
 
     # ------------------------------------------------------------------------------ infos
+    def split_file(self, split: str) -> Path:
+        """The file listing the sequences of `split` (hook: Ev-Waymo's ImageSets layout)."""
+        return self.root_path / "ImageSets" / f"{split}_sample.txt"
+
+    def info_path(self, seq: str) -> Path:
+        """The 100 FPS info pkl of sequence `seq` (hook)."""
+        return self.root_path / seq / f"{seq}{INFO_SUFFIX}"
+
     def include_data(self, split: str) -> None:
-        """Reads ImageSets/{split}_sample.txt and every listed sequence's 100 FPS info pkl."""
-        split_file = self.root_path / "ImageSets" / f"{split}_sample.txt"
+        """Reads the split file and every listed sequence's 100 FPS info pkl."""
+        split_file = self.split_file(split)
         if not split_file.is_file():
             raise FileNotFoundError(f"{split_file}: split file not found")
         names = [ln.strip() for ln in split_file.read_text().splitlines() if ln.strip()]
@@ -143,17 +165,18 @@ class EvWaymoDataset(DatasetTemplate):
             for info in infos:
                 info = dict(info)
                 info["_seq_dir"] = str(self.root_path / seq)
-                info["_info_path"] = str(self.root_path / seq / f"{seq}{INFO_SUFFIX}")
+                info["_info_path"] = str(self.info_path(seq))
                 self.infos.append(info)
         self.logger.info(
-            "EvWaymoDataset %s: %d samples, %d sequences",
+            "%s %s: %d samples, %d sequences",
+            type(self).__name__,
             split,
             len(self.infos),
             len(self.sequences),
         )
 
     def _load_infos(self, seq: str) -> List[Dict[str, Any]]:
-        path = self.root_path / seq / f"{seq}{INFO_SUFFIX}"
+        path = self.info_path(seq)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: info pkl of sequence {seq!r} not found (no labels)")
         try:
@@ -207,7 +230,7 @@ class EvWaymoDataset(DatasetTemplate):
         pts = _load_npy(path, "LiDAR points")
         f = len(self.src_features)
         if pts.size == 0:
-            warnings.warn(f"{path}: empty LiDAR frame (the sample has no points)", stacklevel=3)
+            warnings.warn(f"{path}: empty LiDAR frame (the sample has no points)", stacklevel=4)
             return np.zeros((0, f), dtype=np.float32)
         if pts.ndim != 2 or pts.shape[1] < f or pts.dtype.kind not in "iuf":
             raise ValueError(
@@ -224,33 +247,53 @@ class EvWaymoDataset(DatasetTemplate):
     ) -> np.ndarray:
         h, w = shape
         if self.event_source == "voxel":
-            out = np.zeros((len(times), self.num_bins, h, w), np.float32)
-            for k, t in enumerate(times):
-                j = int(round(float(t) * 10))
-                if abs(t * 10 - j) > 1e-6:
-                    raise ValueError(f"EVENTS.SOURCE voxel: blind time {t} has no voxel file")
-                if j == 0:
-                    continue
-                path = seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz"
-                grid = self._read_voxel(path)
-                if grid.shape != (self.num_bins, h, w):
-                    raise ValueError(
-                        f"{path}: expected voxel shape {(self.num_bins, h, w)}, got {grid.shape}"
-                    )
-                out[k] = grid
-            return out
+            return self._read_voxel_windows(
+                times, lambda j: seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz", (h, w)
+            )
         path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
         events: Events = read_ev_waymo_events(path, height=h, width=w)
-        t0 = int(info["time_stamp"]) if self.time_reference == "time_stamp" else 0
-        if len(events) and (events.t[-1] < t0 or events.t[0] >= t0 + self.period_us):
-            # Relative timestamps read as absolute (or the reverse) would give all-zero grids.
-            raise ValueError(
-                f"{path}: event timestamps [{int(events.t[0])}, {int(events.t[-1])}] do not "
-                f"overlap the interval [{t0}, {t0 + int(self.period_us)}) "
-                f"(EVENTS.TIME_REFERENCE {self.time_reference!r}, PERIOD_US {self.period_us})"
-            )
+        t0 = self._window_start(info, events, path)
         windows = cumulative_windows(t0, self.period_us, times.tolist())
         return window_voxel_grids(events, windows, self.num_bins, h, w, self.normalize_events)
+
+    def _read_voxel_windows(
+        self, times: np.ndarray, path_of: Callable[[int], Path], shape: tuple
+    ) -> np.ndarray:
+        """(T, NUM_BINS, H, W) pre-computed grids of the label times (file j holds [0, j / 10));
+        t = 0 is all zero."""
+        out = np.zeros((len(times), self.num_bins) + tuple(shape), np.float32)
+        for k, t in enumerate(times):
+            j = int(round(float(t) * 10))
+            if abs(t * 10 - j) > 1e-6:
+                raise ValueError(f"EVENTS.SOURCE voxel: blind time {t} has no voxel file")
+            if j == 0:
+                continue
+            path = path_of(j)
+            grid = self._read_voxel(path)
+            if grid.shape != out.shape[1:]:
+                raise ValueError(f"{path}: expected voxel shape {out.shape[1:]}, got {grid.shape}")
+            out[k] = grid
+        return out
+
+    def _window_start(self, info: Mapping, events: Events, path: Path) -> int:
+        """Start (us, the events' clock) of the frame's interval, from EVENTS.TIME_REFERENCE:
+        `time_stamp` (absolute event times: the info's time_stamp), `interval` (times start at 0
+        for each interval) or `auto` (whichever of the two the file's times fall in)."""
+        stamp = int(info["time_stamp"])
+        candidates = {"time_stamp": [stamp], "interval": [0], "auto": [stamp, 0]}
+        starts = candidates[self.time_reference]
+        if not len(events):
+            return starts[0]
+        for t0 in starts:
+            if events.t[-1] >= t0 and events.t[0] < t0 + self.period_us:
+                return t0
+        # Relative timestamps read as absolute (or the reverse) would give all-zero grids.
+        raise ValueError(
+            f"{path}: event timestamps [{int(events.t[0])}, {int(events.t[-1])}] do not "
+            f"overlap the interval "
+            + " or ".join(f"[{t0}, {t0 + int(self.period_us)})" for t0 in starts)
+            + f" (EVENTS.TIME_REFERENCE {self.time_reference!r}, PERIOD_US {self.period_us})"
+        )
 
     @staticmethod
     def _read_voxel(path: Path) -> np.ndarray:
@@ -270,32 +313,33 @@ class EvWaymoDataset(DatasetTemplate):
         obj = np.asarray(anno["obj_ids"])
         if boxes.size == 0:
             boxes = boxes.reshape(0, 9)
+        width = 9 if self.train_with_speed else 7
         if (
             boxes.ndim != 2
-            or boxes.shape[1] < 7
+            or boxes.shape[1] < width
             or len(names) != len(boxes)
             or len(obj) != len(boxes)
         ):
+            need = " [.., vx, vy] (TRAIN_WITH_SPEED)" if self.train_with_speed else ""
             raise ValueError(
-                f"{where}: expected gt_boxes_lidar (G, >= 7) with G names and obj_ids, got "
-                f"{boxes.shape}, {len(names)} names, {len(obj)} ids"
+                f"{where}: expected gt_boxes_lidar (G, >= {width}){need} with G names and "
+                f"obj_ids, got {boxes.shape}, {len(names)} names, {len(obj)} ids"
             )
         col = np.array(
             [ids.setdefault(o.item() if hasattr(o, "item") else o, len(ids) + 1) for o in obj],
             dtype=np.float32,
         )
-        out = np.concatenate([boxes[:, :7].astype(np.float32), col[:, None]], axis=1)
+        out = np.concatenate([boxes[:, :width].astype(np.float32), col[:, None]], axis=1)
         return out, names
 
-    def get_raw_sample(self, index: int, rng: np.random.Generator) -> Dict[str, Any]:
-        """The sample of `index` before prepare_data (keys in the module docstring)."""
-        info = self.infos[index]
-        seq_dir = Path(info["_seq_dir"])
-        where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
-        idx = int(info["sample_idx"])
-        annos = info["annos"]
-        label_idx = self.select_blind_times(len(annos), rng)
-        times = label_idx.astype(np.float64) / len(annos)
+    def _sample_points(self, info: Mapping, seq_dir: Path, idx: int) -> np.ndarray:
+        """(N, len(src_feature_list)) float32 points of the active frame (hook)."""
+        return self._points(
+            self._file(info.get("lidar_path"), seq_dir / "lidar_fov" / f"{idx:04d}.npy")
+        )
+
+    def _image_and_calib(self, info: Mapping, seq_dir: Path, idx: int, where: str) -> tuple:
+        """(image (3, H, W) float32 RGB in [0, 1], Calibration of that image) (hook)."""
         img_info = info["image"]
         image_path = self._file(
             img_info.get("image_0_path"), seq_dir / "image_0" / f"{idx:04d}.png"
@@ -316,13 +360,24 @@ class EvWaymoDataset(DatasetTemplate):
             )
         except (KeyError, ValueError) as err:
             raise ValueError(f"{where}: bad camera calibration: {err}") from None
+        return image, calib
+
+    def get_raw_sample(self, index: int, rng: np.random.Generator) -> Dict[str, Any]:
+        """The sample of `index` before prepare_data (keys in the module docstring)."""
+        info = self.infos[index]
+        seq_dir = Path(info["_seq_dir"])
+        where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
+        idx = int(info["sample_idx"])
+        annos = info["annos"]
+        label_idx = self.select_blind_times(len(annos), rng)
+        times = label_idx.astype(np.float64) / len(annos)
+        image, calib = self._image_and_calib(info, seq_dir, idx, where)
+        h, w = image.shape[1:]
         ids: Dict[Any, int] = {}
         gt_boxes, gt_names = self._labels(annos[0], ids, where)
         seq = [self._labels(annos[int(k)], ids, where) for k in label_idx]
         return {
-            "points": self._points(
-                self._file(info.get("lidar_path"), seq_dir / "lidar_fov" / f"{idx:04d}.npy")
-            ),
+            "points": self._sample_points(info, seq_dir, idx),
             "frame_id": frame_id_of(info),
             "images": image,
             "calib": calib,
@@ -331,6 +386,7 @@ class EvWaymoDataset(DatasetTemplate):
             "gt_boxes": gt_boxes,
             "gt_names": gt_names,
             "gt_boxes_seq": [b for b, _ in seq],
+            "gt_boxes_with_velocity": self.train_with_speed,
             "gt_names_seq": [n for _, n in seq],
             "image_shape": np.array([h, w], dtype=np.int64),
             "metadata": {
@@ -350,10 +406,11 @@ class EvWaymoDataset(DatasetTemplate):
                 # gt_boxes keeps OpenPCDet's (G, 8) layout for the dense head; the ids travel
                 # beside it (and inside every gt_boxes_seq[t]).
                 boxes = data["gt_boxes"]
-                data["gt_obj_ids"] = boxes[:, 7].astype(np.int64)
-                data["gt_boxes"] = np.ascontiguousarray(boxes[:, [0, 1, 2, 3, 4, 5, 6, 8]])
+                id_col = 9 if data.pop("gt_boxes_with_velocity", False) else 7
+                data["gt_obj_ids"] = boxes[:, id_col].astype(np.int64)
+                data["gt_boxes"] = np.ascontiguousarray(np.delete(boxes, id_col, axis=1))
                 return data
             index = self.resample_index(rng)
         raise RuntimeError(
-            f"EvWaymoDataset: no sample with GT boxes after {self.max_resample} draws"
+            f"{type(self).__name__}: no sample with GT boxes after {self.max_resample} draws"
         )
