@@ -607,3 +607,20 @@ def test_disparity_png_of_a_plane(tmp_path):
     path.write_bytes(path.read_bytes()[:40])
     with pytest.raises(ValueError, match=str(path)):
         read_disparity_png(path)
+
+
+def test_raw_event_output_in_image_pixels(fixture_root):
+    """EVENTS.OUTPUT events: sensor pixels scaled by EVENT_SCALE, the same for raw and h5."""
+    root, written = fixture_root
+    out = {}
+    for source in ("raw", "h5"):
+        cfg = make_cfg(root, EVENTS_SOURCE=source, EVENTS_OUTPUT=["events"])
+        out[source] = DSEC3DODDataset(cfg, CLASSES, training=False)[1]
+    t, x, y, p = written[(0, 1)]["events"]
+    ts = written[(0, 1)]["ts"]
+    keep = (t >= ts) & (t < ts + 90_000)
+    ref = np.column_stack([x[keep] * 0.5, y[keep] * 0.5, t[keep] - ts, 2 * p[keep] - 1])
+    for source, s in out.items():
+        np.testing.assert_array_equal(s["events"], ref.astype(np.float32), err_msg=source)
+        assert "event_voxels" not in s
+    np.testing.assert_array_equal(out["raw"]["event_counts"], out["h5"]["event_counts"])

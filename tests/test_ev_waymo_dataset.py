@@ -609,3 +609,42 @@ def test_train_with_speed_keeps_and_rotates_velocities(fixture_root):
     ]
     with pytest.raises(ValueError, match="TRAIN_WITH_SPEED"):
         ds[1]
+
+
+def test_raw_event_output(fixture_root):
+    """EVENTS.OUTPUT events: the raw events of [t0, t0 + 0.9 P) with per-time counts."""
+    root, written = fixture_root
+    cfg = make_cfg(root)
+    cfg.EVENTS.OUTPUT = ["voxels", "events"]
+    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    s = ds[1]
+    ts = written["infos"][1]["time_stamp"]
+    x, y, p, t = written["events"][1].T
+    keep = (t >= ts) & (t < ts + 0.9 * PERIOD)
+    ref = np.column_stack([x[keep], y[keep], t[keep] - ts, 2 * p[keep] - 1])
+    assert s["events"].dtype == np.float32 and s["events"].shape == ref.shape
+    np.testing.assert_array_equal(s["events"], ref.astype(np.float32))
+    want = [np.count_nonzero(t[keep] < ts + j * PERIOD // 10) for j in range(10)]
+    np.testing.assert_array_equal(s["event_counts"], want)
+    assert s["event_counts"][0] == 0 and s["event_counts"][-1] == len(ref)
+    # The grids of the sample are those of events[:event_counts[k]].
+    h, w = written["h"], written["w"]
+    for k in (3, 9):
+        e = s["events"][: s["event_counts"][k]].astype(np.float64)
+        g = events_to_voxel_grid(e[:, 0], e[:, 1], e[:, 2], e[:, 3], 5, h, w, True, 0, k * 10_000)
+        np.testing.assert_allclose(s["event_voxels"][k], g, atol=1e-5)
+    batch = DatasetTemplate.collate_batch([s, ds[0]])
+    assert batch["events"].shape == (len(ref) + len(ds[0]["events"]), 5)
+    np.testing.assert_array_equal(batch["events"][: len(ref), 0], 0)
+    assert batch["event_counts"].shape == (2, 10)
+    # Events only: no grids are computed; a voxel source has no raw events to give.
+    cfg.EVENTS.OUTPUT = ["events"]
+    only = EvWaymoDataset(cfg, CLASSES, training=False)[1]
+    assert "event_voxels" not in only
+    np.testing.assert_array_equal(only["events"], s["events"])
+    cfg.EVENTS.SOURCE = "voxel"
+    with pytest.raises(ValueError, match="EVENTS.OUTPUT"):
+        EvWaymoDataset(cfg, CLASSES, training=False)
+    cfg.EVENTS.SOURCE, cfg.EVENTS.OUTPUT = "raw", ["grids"]
+    with pytest.raises(ValueError, match="EVENTS.OUTPUT"):
+        EvWaymoDataset(cfg, CLASSES, training=False)

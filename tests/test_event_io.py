@@ -11,6 +11,7 @@ from pcdet_ev.datasets.events import (
     cumulative_windows,
     read_dsec3dod_events,
     read_ev_waymo_events,
+    window_event_array,
     window_voxel_grids,
 )
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
@@ -278,3 +279,19 @@ def test_reader_rejects_wrong_column_order_and_bad_values(tmp_path):
         read_dsec3dod_events(tmp_path / "pol.npy", height=H, width=W)
     np.save(tmp_path / "empty.npy", np.zeros((0, 4)))
     assert len(read_dsec3dod_events(tmp_path / "empty.npy", height=H, width=W)) == 0
+
+
+def test_window_event_array_edges():
+    """No windows, no events, a t = 0 window, and windows with different starts."""
+    ev = Events(
+        np.array([1, 2, 3]), np.array([0, 1, 2]), np.array([10, 20, 30]), np.array([1, -1, 1])
+    )
+    arr, counts = window_event_array(ev, [])
+    assert arr.shape == (0, 4) and counts.shape == (0,)
+    arr, counts = window_event_array(ev, [(20, 20), (20, 31), (20, 25)], coord_scale=2.0)
+    np.testing.assert_array_equal(arr, [[4, 2, 0, -1], [6, 4, 10, 1]])
+    np.testing.assert_array_equal(counts, [0, 2, 1])
+    arr, counts = window_event_array(Events.empty(), [(0, 5)])
+    assert arr.shape == (0, 4) and counts.tolist() == [0]
+    with pytest.raises(ValueError, match="one start"):
+        window_event_array(ev, [(0, 5), (1, 5)])

@@ -24,6 +24,7 @@ EVENTS:
   NUM_BINS: 5
   NORMALIZE: True
   SOURCE: voxel              # voxel: voxel/{M}_{j}.npz (official); raw: raw_events/{M}.npy; h5
+  OUTPUT: [voxels]           # voxels (event_voxels) and / or events (raw; SOURCE raw or h5)
   PERIOD_US: 100000          # active period (10 Hz)
   TIME_REFERENCE: auto       # raw: time_stamp (absolute t), interval (t from 0) or auto (either)
   SENSOR_SIZE: [480, 640]    # DSEC event camera (H, W)

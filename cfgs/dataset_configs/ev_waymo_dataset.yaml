@@ -16,6 +16,7 @@ EVENTS:
   NUM_BINS: 5
   NORMALIZE: True
   SOURCE: raw                # raw: grids of raw_events/NNNN.npz on the fly; voxel: voxel/*.npz
+  OUTPUT: [voxels]           # what samples carry: voxels (event_voxels) and / or events (raw)
   PERIOD_US: 100000          # active period (10 Hz)
   # time_stamp: event t absolute (the window starts at the info's time_stamp); interval: t start
   # at 0 in each file; auto: whichever the file's times fall in (the clock of the real Ev-Waymo

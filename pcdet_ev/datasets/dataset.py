@@ -9,6 +9,7 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
                   (G_t, 7 + C) float32
     calib         optional Calibration (LiDAR -> image_0 / event camera)
     images        optional (3, H, W) float32; event_voxels optional (T, bins, H, W) float32;
+    events        optional (E, 4) float32 [x, y, t, p] with event_counts (T,) int64;
     blind_times   optional (T,) float32; anything else is passed through.
 
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
@@ -158,10 +159,11 @@ class DatasetTemplate(torch.utils.data.Dataset):
     @staticmethod
     def collate_batch(batch_list: List[Dict[str, Any]], _unused: bool = False) -> Dict[str, Any]:
         """Batches samples (numpy out, OpenPCDet layout):
-        points (sum N, 1 + F) and voxel_coords (sum M, 4) [b, z, y, x] with the batch index
-        left-padded; voxels / voxel_num_points concatenated; gt_boxes (B, maxG, 8 + C) and
-        gt_boxes_seq list over t of (B, maxG_t, 8 + C) and gt_obj_ids (B, maxG) int64 zero-padded
-        (0 = padding); images (B, 3, H, W),
+        points (sum N, 1 + F), voxel_coords (sum M, 4) [b, z, y, x] and events (sum E, 5)
+        [b, x, y, t, p] with the batch index left-padded; voxels / voxel_num_points
+        concatenated; gt_boxes (B, maxG, 8 + C) and gt_boxes_seq list over t of
+        (B, maxG_t, 8 + C) and gt_obj_ids (B, maxG) int64 zero-padded (0 = padding); images
+        (B, 3, H, W), event_counts (B, T),
         event_voxels (B, T, bins, H, W), blind_times (B, T) and other arrays stacked; calib,
         frame_id, names and *_seq lists kept as lists (frame_id as a str array); batch_size.
         """
@@ -176,7 +178,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
                 raise ValueError(f"collate_batch: key {key!r} is missing from some samples")
             if key in ("voxels", "voxel_num_points"):
                 ret[key] = np.concatenate(val, axis=0)
-            elif key in ("points", "voxel_coords"):
+            elif key in ("points", "voxel_coords", "events"):
                 ret[key] = np.concatenate(
                     [
                         np.pad(c, ((0, 0), (1, 0)), mode="constant", constant_values=i)

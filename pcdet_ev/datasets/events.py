@@ -31,6 +31,7 @@ __all__ = [
     "Events",
     "cumulative_windows",
     "window_voxel_grids",
+    "window_event_array",
     "read_ev_waymo_events",
     "read_dsec3dod_events",
     "EV_WAYMO_COLUMNS",
@@ -235,6 +236,34 @@ def window_voxel_grids(
             part.x, part.y, part.t, part.p, num_bins, height, width, normalize, t0, t1
         )
     return grids
+
+
+def window_event_array(
+    events: Events, windows: Sequence[Window], coord_scale: float = 1.0
+) -> Tuple[np.ndarray, np.ndarray]:
+    """The raw events of cumulative windows (all starting at the same t0) as one array.
+
+    Returns ``events (E, 4)`` float32 ``[x, y, t, p]`` (x, y times coord_scale, t in us since
+    t0, exact below 2**24 us; p +-1) of the widest window, and ``counts (T,)`` int64: the events
+    of window k are ``events[:counts[k]]`` (t sorted). No windows give (0, 4) and (0,).
+    """
+    if not windows:
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+    starts = {int(w[0]) for w in windows}
+    if len(starts) != 1:
+        raise ValueError(
+            f"windows: expected cumulative windows with one start, got {sorted(starts)}"
+        )
+    t0 = starts.pop()
+    t_end = max(int(w[1]) for w in windows)
+    part = events.slice_time(t0, t_end)
+    counts = np.searchsorted(part.t, [int(w[1]) for w in windows], side="left").astype(np.int64)
+    out = np.empty((len(part), 4), np.float32)
+    out[:, 0] = part.x * coord_scale
+    out[:, 1] = part.y * coord_scale
+    out[:, 2] = part.t - t0
+    out[:, 3] = part.p
+    return out, counts
 
 
 # --------------------------------------------------------------------------------------------

@@ -33,9 +33,10 @@ RECTIFY_MAP_PATH the events are rectified (float pixels, bilinear in the grid). 
 the official pre-computed grids (label times only).
 
 Sample: exactly EvWaymoDataset's (ev_waymo_dataset module docstring); event_voxels (T, bins,
-H, W) with (H, W) = images' size, e.g. 240 x 320 at scale 0.5. Bad input (missing / truncated
-files, events outside the sensor, decreasing timestamps) raises FileNotFoundError / ValueError
-naming the file. An empty disparity (or LiDAR) point file is valid.
+H, W) with (H, W) = images' size, e.g. 240 x 320 at scale 0.5; with EVENTS.OUTPUT `events` the
+raw events' x, y are scaled by EVENT_SCALE into image pixels (floats). Bad input (missing /
+truncated files, events outside the sensor, decreasing timestamps) raises FileNotFoundError /
+ValueError naming the file. An empty disparity (or LiDAR) point file is valid.
 """
 
 from __future__ import annotations
@@ -45,14 +46,14 @@ import math
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset, _load_npy, read_png
-from ..events import Events, cumulative_windows, read_dsec3dod_events, window_voxel_grids
+from ..events import Events, cumulative_windows, read_dsec3dod_events
 from .dsec_io import (
     DSEC_EVENT_HEIGHT,
     DSEC_EVENT_WIDTH,
@@ -273,33 +274,42 @@ class DSEC3DODDataset(EvWaymoDataset):
         x, y = rectify_events(events.x, events.y, rmap)
         return Events(x, y, events.t, events.p)
 
-    def _event_voxels(
-        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
-    ) -> np.ndarray:
-        where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
+    def _event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
+        """EVENTS.SENSOR_SIZE (480, 640), after checking that EVENT_SCALE maps it onto the image."""
         sh, sw = self.sensor_size
         out_h, out_w = int(sh * self.event_scale), int(sw * self.event_scale)
-        if (out_h, out_w) != tuple(shape):
+        if (out_h, out_w) != tuple(image_shape):
+            where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
             raise ValueError(
                 f"{where}: events {sw} x {sh} at EVENT_SCALE {self.event_scale} give "
-                f"{out_w} x {out_h} grids but the image is {shape[1]} x {shape[0]} at "
-                f"IMAGE_SCALE {self.image_scale}; set the scales so the sizes agree"
+                f"{out_w} x {out_h} grids but the image is {image_shape[1]} x {image_shape[0]} "
+                f"at IMAGE_SCALE {self.image_scale}; set the scales so the sizes agree"
             )
-        number = self._event_file_number(info, where)
-        if self.event_source == "voxel":
-            grids = self._read_voxel_windows(
-                times, lambda j: seq_dir / "voxel" / f"{number:06d}_{j}.npz", (sh, sw)
-            )
-            return resize_nearest(grids, out_h, out_w)
+        return self.sensor_size
+
+    def _to_image_grid(self, grids: np.ndarray, image_shape: tuple) -> np.ndarray:
+        """Sensor grids resized by EVENT_SCALE (nearest, as the official F.interpolate)."""
+        return resize_nearest(grids, *image_shape)
+
+    @property
+    def event_coord_scale(self) -> float:  # event pixels -> image pixels
+        return self.event_scale
+
+    def _voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
+        number = self._event_file_number(info, f"{info['_info_path']} (sample_idx {idx})")
+        return seq_dir / "voxel" / f"{number:06d}_{j}.npz"
+
+    def _window_events(
+        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
+    ) -> Tuple[Events, List[Tuple[int, int]]]:
+        """SOURCE h5: events.h5 sliced over [t0, t0 + max t * PERIOD_US); raw: the npy file."""
         if self.event_source == "h5":
             t0 = int(info["time_stamp"]) + self.h5_time_offset_us
             windows = cumulative_windows(t0, self.period_us, times.tolist())
             t_end = max([t1 for _, t1 in windows], default=t0)
-            events = self._h5_events(seq_dir, t0, t_end)
-        else:
-            path = seq_dir / "raw_events" / f"{number:06d}.npy"
-            events = read_dsec3dod_events(path, height=sh, width=sw)
-            t0 = self._window_start(info, events, path)
-            windows = cumulative_windows(t0, self.period_us, times.tolist())
-        grids = window_voxel_grids(events, windows, self.num_bins, sh, sw, self.normalize_events)
-        return resize_nearest(grids, out_h, out_w)
+            return self._h5_events(seq_dir, t0, t_end), windows
+        where = f"{info['_info_path']} (sample_idx {idx})"
+        path = seq_dir / "raw_events" / f"{self._event_file_number(info, where):06d}.npy"
+        events = read_dsec3dod_events(path, height=self.sensor_size[0], width=self.sensor_size[1])
+        t0 = self._window_start(info, events, path)
+        return events, cumulative_windows(t0, self.period_us, times.tolist())

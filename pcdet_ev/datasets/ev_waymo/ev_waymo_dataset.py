@@ -18,7 +18,10 @@ obj_ids (G,)}); the boxes of every t are in the LiDAR frame of the active timest
 Sample (before prepare_data; after it see DatasetTemplate): points (N, F) float32, images
 (3, H, W) float32 RGB in [0, 1], calib (Calibration), blind_times (T,) float32, event_voxels
 (T, NUM_BINS, H, W) float32 (window [t_start, t_start + t * PERIOD_US) per blind time; t = 0
-is all zero), gt_boxes (G, 8) [x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq /
+is all zero; EVENTS.OUTPUT `voxels`, the default), events (E, 4) float32 [x, y, t, p] (t in us
+since the window start t0, p +-1; the raw events of the widest window, sorted) and event_counts
+(T,) int64 (blind time k has events[:event_counts[k]]; EVENTS.OUTPUT `events`, raw sources
+only), gt_boxes (G, 8) [x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq /
 gt_names_seq per blind time, frame_id, metadata {sequence_name, sample_idx, time_stamp,
 label_indices}. Object ids are remapped per sample to 1, 2, ... (0 is collate padding), the same
 object keeping one id at every t. Velocity columns are dropped unless TRAIN_WITH_SPEED (then
@@ -53,7 +56,7 @@ import warnings
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -61,7 +64,13 @@ from ...evaluation.blind_time import frame_id_of, time_to_index
 from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..dataset import DatasetTemplate
-from ..events import Events, cumulative_windows, read_ev_waymo_events, window_voxel_grids
+from ..events import (
+    Events,
+    cumulative_windows,
+    read_ev_waymo_events,
+    window_event_array,
+    window_voxel_grids,
+)
 from ..processor import mode_value
 
 __all__ = ["EvWaymoDataset", "read_png"]
@@ -101,8 +110,9 @@ class EvWaymoDataset(DatasetTemplate):
     """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring).
 
     Subclasses for other layouts (DSEC3DODDataset) override the hooks `split_file`,
-    `info_path`, `_sample_points`, `_image_and_calib` and `_event_voxels`, and may extend
-    EVENT_SOURCES; the sample contract stays the same.
+    `info_path`, `_sample_points`, `_image_and_calib`, `_window_events`, `_voxel_file`,
+    `_event_sensor_shape` and `_to_image_grid`, and may extend EVENT_SOURCES; the sample
+    contract stays the same.
     """
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
@@ -125,6 +135,17 @@ class EvWaymoDataset(DatasetTemplate):
         self.event_source = str(ev_cfg.get("SOURCE", "raw"))
         self.period_us = float(ev_cfg.get("PERIOD_US", 100000))
         self.time_reference = str(ev_cfg.get("TIME_REFERENCE", "time_stamp"))
+        outputs = ev_cfg.get("OUTPUT", ["voxels"])
+        self.event_outputs = tuple([outputs] if isinstance(outputs, str) else outputs)
+        if not self.event_outputs or not set(self.event_outputs) <= {"voxels", "events"}:
+            raise ValueError(
+                f"EVENTS.OUTPUT: expected a non-empty list of 'voxels' and / or 'events', got "
+                f"{outputs!r}"
+            )
+        if "events" in self.event_outputs and self.event_source == "voxel":
+            raise ValueError(
+                "EVENTS.OUTPUT 'events' needs raw events: EVENTS.SOURCE 'voxel' has only grids"
+            )
         if self.event_source not in self.EVENT_SOURCES:
             expected = " or ".join(repr(s) for s in self.EVENT_SOURCES)
             raise ValueError(f"EVENTS.SOURCE: expected {expected}, got {self.event_source!r}")
@@ -242,19 +263,55 @@ class EvWaymoDataset(DatasetTemplate):
             raise ValueError(f"{path}: non-finite point values")
         return pts
 
-    def _event_voxels(
+    # ------------------------------------------------------------------------------ events
+    def _window_events(
         self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
-    ) -> np.ndarray:
-        h, w = shape
-        if self.event_source == "voxel":
-            return self._read_voxel_windows(
-                times, lambda j: seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz", (h, w)
-            )
+    ) -> Tuple[Events, List[Tuple[int, int]]]:
+        """The raw events of the frame's interval (pixels of the event sensor) and the window
+        [t0, t0 + t * PERIOD_US) of each blind time (hook)."""
+        h, w = self._event_sensor_shape(info, shape)
         path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
-        events: Events = read_ev_waymo_events(path, height=h, width=w)
+        events = read_ev_waymo_events(path, height=h, width=w)
         t0 = self._window_start(info, events, path)
-        windows = cumulative_windows(t0, self.period_us, times.tolist())
-        return window_voxel_grids(events, windows, self.num_bins, h, w, self.normalize_events)
+        return events, cumulative_windows(t0, self.period_us, times.tolist())
+
+    def _voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
+        """The pre-computed grid of window [0, j / 10) (hook; official naming)."""
+        return seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz"
+
+    def _event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
+        """(H, W) of the event sensor (hook): Ev-Waymo's events are pixel-aligned with image_0."""
+        return tuple(image_shape)
+
+    def _to_image_grid(self, grids: np.ndarray, image_shape: tuple) -> np.ndarray:
+        """Sensor-size grids (T, bins, h, w) -> image-size (T, bins, H, W) (hook: identity)."""
+        return grids
+
+    event_coord_scale = 1.0  # event pixel -> image pixel (DSEC: EVENT_SCALE)
+
+    def _event_data(
+        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
+    ) -> Dict[str, np.ndarray]:
+        """EVENTS.OUTPUT of the blind times: `event_voxels (T, bins, H, W)` and / or `events
+        (E, 4)` [x, y, t us since t0, p] with `event_counts (T,)` (see window_event_array)."""
+        sensor = self._event_sensor_shape(info, shape)
+        if self.event_source == "voxel":
+            grids = self._read_voxel_windows(
+                times, lambda j: self._voxel_file(info, seq_dir, idx, j), sensor
+            )
+            return {"event_voxels": self._to_image_grid(grids, shape)}
+        events, windows = self._window_events(info, seq_dir, idx, times, shape)
+        out: Dict[str, np.ndarray] = {}
+        if "voxels" in self.event_outputs:
+            grids = window_voxel_grids(
+                events, windows, self.num_bins, sensor[0], sensor[1], self.normalize_events
+            )
+            out["event_voxels"] = self._to_image_grid(grids, shape)
+        if "events" in self.event_outputs:
+            out["events"], out["event_counts"] = window_event_array(
+                events, windows, self.event_coord_scale
+            )
+        return out
 
     def _read_voxel_windows(
         self, times: np.ndarray, path_of: Callable[[int], Path], shape: tuple
@@ -382,7 +439,7 @@ class EvWaymoDataset(DatasetTemplate):
             "images": image,
             "calib": calib,
             "blind_times": times.astype(np.float32),
-            "event_voxels": self._event_voxels(info, seq_dir, idx, times, (h, w)),
+            **self._event_data(info, seq_dir, idx, times, (h, w)),
             "gt_boxes": gt_boxes,
             "gt_names": gt_names,
             "gt_boxes_seq": [b for b, _ in seq],
