@@ -12,6 +12,11 @@ from pcdet_ev.ops.voxelize import (
     points_to_voxels,
     voxel_point_centroids,
 )
+from pcdet_ev.ops.voxelize.kernels import (
+    MAX_SPECIALISED_VOXEL_FLOATS,
+    _generic_points_to_voxels_kernel,
+    points_to_voxels_kernel_for,
+)
 
 VOXEL = [0.1, 0.1, 0.15]
 PCR = [0.0, -4.0, -2.0, 4.0, 4.0, 4.0]
@@ -79,6 +84,23 @@ def test_matches_reference_random(seed, dtype):
     pts = random_points(rng, 3000, c=5, dtype=dtype)
     ours = points_to_voxels(pts, VOXEL, PCR, 4, 100000)
     assert_same_voxels(ours, reference_voxelize(pts, VOXEL, PCR, 4, 100000))
+
+
+@pytest.mark.parametrize("max_points,c", [(5, 3), (5, 4), (17, 4), (3, 7)])
+def test_specialised_and_generic_kernels_match_reference(max_points, c):
+    """Voxel sizes up to MAX_SPECIALISED_VOXEL_FLOATS get a kernel compiled for them, larger
+    ones (17 x 4) the generic one; non-contiguous points (a column slice) work too."""
+    rng = np.random.default_rng(max_points * 10 + c)
+    wide = random_points(rng, 2500, c=c + 2)
+    pts = wide[:, :c]  # a strided view
+    assert not pts.flags.c_contiguous
+    ours = points_to_voxels(pts, VOXEL, PCR, max_points, 100000)
+    assert_same_voxels(
+        ours, reference_voxelize(np.ascontiguousarray(pts), VOXEL, PCR, max_points, 100000)
+    )
+    assert (max_points * c > MAX_SPECIALISED_VOXEL_FLOATS) == (
+        points_to_voxels_kernel_for(max_points, c) is _generic_points_to_voxels_kernel
+    )
 
 
 @pytest.mark.parametrize("max_points,max_voxels", [(1, 50), (3, 200), (5, 1), (2, 0)])

@@ -8,6 +8,8 @@ A voxel is identified by a packed key ``(z << (bx + by)) | (y << bx) | x`` with 
 widths of the grid's x and y sizes, so coordinates decode with shifts instead of divisions.
 """
 
+from functools import cache
+
 import numpy as np
 from numba import njit
 
@@ -15,6 +17,8 @@ from .hash_table import EMPTY, lookup_or_insert, new_table, prefetch_key, table_
 
 # How many points ahead the hash probe is prefetched (measured: 8-32 all give ~20 %).
 PREFETCH_AHEAD = 16
+# Points whose voxel keys are computed at a time (the key buffer stays in L1).
+KEY_CHUNK = 1024
 
 
 def key_bits(grid_size) -> tuple:
@@ -57,54 +61,114 @@ def voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys):
         keys[i] = key if ok else -1
 
 
-@njit(cache=True)
-def points_to_voxels_kernel(
-    points, pc_min, voxel_size, grid_size, max_points, max_voxels, bx, by, table_buf, keys_buf
-):
-    """points (N, C) float32/64 -> voxels (M, T, C), coords (M, 3) int32 zyx, num_points (M,).
+# Kernels specialised for a (max_points, num_features) pair up to this many floats per voxel:
+# with the voxel size a compile-time constant LLVM writes a voxel with a few vector stores
+# instead of a loop (measured 1.5x faster in total); larger voxels use the generic kernel.
+MAX_SPECIALISED_VOXEL_FLOATS = 64
 
-    spconv's order semantics: voxels in order of first appearance, each keeping its first T
-    points; after max_voxels voxels exist, points of new voxels are dropped. The outputs are
-    allocated for min(N, max_voxels) voxels and trimmed by the caller. table_buf (>=
-    table_capacity(min(N, max_voxels)),) and keys_buf (>= N,) int64 are scratch space that a
-    VoxelGenerator reuses between calls.
-    """
-    n, c = points.shape
-    keys = keys_buf[:n]
-    voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys)
-    cap = min(n, max_voxels)
-    table = table_buf[: table_capacity(cap)]
-    table[:] = EMPTY
-    voxels = np.empty((cap, max_points, c), dtype=points.dtype)
-    coords = np.empty((cap, 3), dtype=np.int32)
-    num_points = np.zeros(cap, dtype=np.int32)
-    mask_x = (np.int64(1) << bx) - 1
-    mask_y = (np.int64(1) << by) - 1
-    m = 0
+
+def _make_points_to_voxels_kernel(fixed_points: int, fixed_features: int):
+    """The voxelization kernel with max_points / the feature count fixed at compile time (> 0)
+    or read from the arguments (0). Closures are cached per value (numba keys the on-disk cache
+    by the closure variables)."""
+
+    @njit(cache=True)
+    def kernel(
+        points, pc_min, voxel_size, grid_size, max_points, max_voxels, bx, by, table_buf, keys_buf
+    ):
+        """points (N, C) C-contiguous float32/64 -> voxels (M, T, C), coords (M, 3) int32 zyx,
+        num_points (M,) int32, M.
+
+        spconv's order semantics: voxels in order of first appearance, each keeping its first
+        T points; after max_voxels voxels exist, points of new voxels are dropped. The outputs
+        are allocated for min(N, max_voxels) voxels and trimmed by the caller. table_buf (>=
+        table_capacity(min(N, max_voxels)),) and keys_buf (>= KEY_CHUNK + PREFETCH_AHEAD,)
+        int64 are scratch space that a VoxelGenerator reuses between calls.
+        """
+        n = points.shape[0]
+        t_max = fixed_points if fixed_points > 0 else max_points
+        c = fixed_features if fixed_features > 0 else points.shape[1]
+        flat = points.reshape(-1)
+        cap = min(n, max_voxels)
+        table = table_buf[: table_capacity(cap)]
+        table[:] = EMPTY
+        voxels = np.empty((cap, t_max, c), dtype=points.dtype)
+        coords = np.empty((cap, 3), dtype=np.int32)
+        num_points = np.zeros(cap, dtype=np.int32)
+        mask_x = (np.int64(1) << bx) - 1
+        mask_y = (np.int64(1) << by) - 1
+        m = 0
+        # Keys are computed per chunk (plus the prefetch look-ahead) into a buffer that stays in
+        # L1, instead of one (N,) array that has to travel through memory twice.
+        for i0 in range(0, n, KEY_CHUNK):
+            i1 = min(i0 + KEY_CHUNK, n)
+            e1 = min(i1 + PREFETCH_AHEAD, n)
+            keys = keys_buf[: e1 - i0]
+            _flat_voxel_keys(
+                flat[i0 * c : e1 * c], e1 - i0, c, pc_min, voxel_size, grid_size, bx, by, keys
+            )
+            for i in range(i0, i1):
+                key = keys[i - i0]
+                if key < 0:
+                    continue
+                ahead = i - i0 + PREFETCH_AHEAD
+                if ahead < e1 - i0 and keys[ahead] >= 0:
+                    prefetch_key(table, keys[ahead])
+                vid = lookup_or_insert(table, key, m if m < max_voxels else -1)
+                if vid < 0:  # a new voxel after max_voxels was reached
+                    continue
+                if vid == m:
+                    # a new voxel: its first point and the zero padding in one pass
+                    for j in range(c):
+                        voxels[m, 0, j] = flat[i * c + j]
+                    for k in range(1, t_max):
+                        for j in range(c):
+                            voxels[m, k, j] = 0
+                    coords[m, 0] = key >> (bx + by)
+                    coords[m, 1] = (key >> bx) & mask_y
+                    coords[m, 2] = key & mask_x
+                    num_points[m] = 1
+                    m += 1
+                    continue
+                k = num_points[vid]
+                if k < t_max:
+                    for j in range(c):
+                        voxels[vid, k, j] = flat[i * c + j]
+                    num_points[vid] = k + 1
+        return voxels, coords, num_points, m
+
+    return kernel
+
+
+@njit(cache=True)
+def _flat_voxel_keys(flat, n, c, pc_min, voxel_size, grid_size, bx, by, keys):
+    """voxel_keys_into for the flat view (N * c,) of C-contiguous points (vectorises better)."""
+    gx = grid_size[0]
+    gy = grid_size[1]
+    gz = grid_size[2]
+    m0, m1, m2 = pc_min[0], pc_min[1], pc_min[2]
+    v0, v1, v2 = voxel_size[0], voxel_size[1], voxel_size[2]
     for i in range(n):
-        key = keys[i]
-        if key < 0:
-            continue
-        if i + PREFETCH_AHEAD < n and keys[i + PREFETCH_AHEAD] >= 0:
-            prefetch_key(table, keys[i + PREFETCH_AHEAD])
-        vid = lookup_or_insert(table, key, m if m < max_voxels else -1)
-        if vid < 0:  # a new voxel after max_voxels was reached
-            continue
-        if vid == m:
-            # zero the new voxel now, while its cache lines are about to be written anyway
-            for k in range(max_points):
-                for j in range(c):
-                    voxels[m, k, j] = 0
-            coords[m, 0] = key >> (bx + by)
-            coords[m, 1] = (key >> bx) & mask_y
-            coords[m, 2] = key & mask_x
-            m += 1
-        k = num_points[vid]
-        if k < max_points:
-            for j in range(c):
-                voxels[vid, k, j] = points[i, j]
-            num_points[vid] = k + 1
-    return voxels, coords, num_points, m
+        q0 = (flat[c * i] - m0) / v0
+        q1 = (flat[c * i + 1] - m1) / v1
+        q2 = (flat[c * i + 2] - m2) / v2
+        ok = (q0 >= 0) & (q0 < gx) & (q1 >= 0) & (q1 < gy) & (q2 >= 0) & (q2 < gz)
+        c0 = np.int64(q0 if ok else 0)
+        c1 = np.int64(q1 if ok else 0)
+        c2 = np.int64(q2 if ok else 0)
+        key = (c2 << (bx + by)) | (c1 << bx) | c0
+        keys[i] = key if ok else -1
+
+
+_generic_points_to_voxels_kernel = _make_points_to_voxels_kernel(0, 0)
+
+
+@cache
+def points_to_voxels_kernel_for(max_points: int, num_features: int):
+    """The voxelization kernel for voxels (max_points, num_features): specialised when small."""
+    if max_points * num_features <= MAX_SPECIALISED_VOXEL_FLOATS:
+        return _make_points_to_voxels_kernel(int(max_points), int(num_features))
+    return _generic_points_to_voxels_kernel
 
 
 @njit(cache=True)

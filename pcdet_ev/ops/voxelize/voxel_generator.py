@@ -23,7 +23,13 @@ import numpy as np
 
 from ...utils.array_utils import ArrayLike, as_float_vector, as_numpy, like
 from .hash_table import KEY_BITS, table_capacity
-from .kernels import key_bits, points_to_voxels_kernel, voxel_centroids_kernel
+from .kernels import (
+    KEY_CHUNK,
+    PREFETCH_AHEAD,
+    key_bits,
+    points_to_voxels_kernel_for,
+    voxel_centroids_kernel,
+)
 
 
 def compute_grid_size(
@@ -59,14 +65,12 @@ class _Scratch:
 
     def __init__(self) -> None:
         self.table = np.empty(0, dtype=np.int64)
-        self.keys = np.empty(0, dtype=np.int64)
+        self.keys = np.empty(KEY_CHUNK + PREFETCH_AHEAD, dtype=np.int64)
 
     def get(self, num_points: int, max_voxels: int) -> Tuple[np.ndarray, np.ndarray]:
         need = int(table_capacity(min(num_points, max_voxels)))
         if self.table.shape[0] < need:
             self.table = np.empty(need, dtype=np.int64)
-        if self.keys.shape[0] < num_points:
-            self.keys = np.empty(max(num_points, 2 * self.keys.shape[0]), dtype=np.int64)
         return self.table, self.keys
 
 
@@ -95,8 +99,9 @@ def points_to_voxels(
     vs = np.asarray(voxel_size, dtype=pts.dtype)
     pc_min = np.asarray(point_cloud_range, dtype=pts.dtype)[:3]
     table_buf, keys_buf = (_scratch or _Scratch()).get(pts.shape[0], int(max_voxels))
-    voxels, coords, num_points, m = points_to_voxels_kernel(
-        pts,
+    kernel = points_to_voxels_kernel_for(int(max_points_per_voxel), pts.shape[1])
+    voxels, coords, num_points, m = kernel(
+        np.ascontiguousarray(pts),
         pc_min,
         vs,
         grid,
