@@ -28,37 +28,14 @@ def key_bits(grid_size) -> tuple:
 
 @njit(cache=True)
 def voxel_keys(points, pc_min, voxel_size, grid_size, bx, by):
-    """(N,) int64 packed key of each point's voxel, -1 outside the grid (see voxel_keys_into)."""
-    keys = np.empty(points.shape[0], dtype=np.int64)
-    voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys)
-    return keys
-
-
-@njit(cache=True)
-def voxel_keys_into(points, pc_min, voxel_size, grid_size, bx, by, keys):
-    """Writes the packed key of each point's voxel into keys (>= N,), -1 outside the grid.
-
-    points (N, >=3) float32/64, pc_min and voxel_size (3,) of the same dtype: the arithmetic
-    runs in the points' precision, as spconv's, so float32 points land in exactly spconv's
-    voxels, on voxel borders too. ``floor`` is a truncation here because only q >= 0 is kept;
-    NaN fails every comparison and inf the upper bound. Branch-free so that LLVM vectorises it.
-    """
+    """(N,) int64 packed key of each point's voxel (points (N, >=3) C-contiguous), -1 outside
+    the grid (see voxel_keys_into_flat)."""
     n = points.shape[0]
-    gx = grid_size[0]
-    gy = grid_size[1]
-    gz = grid_size[2]
-    m0, m1, m2 = pc_min[0], pc_min[1], pc_min[2]
-    v0, v1, v2 = voxel_size[0], voxel_size[1], voxel_size[2]
-    for i in range(n):
-        q0 = (points[i, 0] - m0) / v0
-        q1 = (points[i, 1] - m1) / v1
-        q2 = (points[i, 2] - m2) / v2
-        ok = (q0 >= 0) & (q0 < gx) & (q1 >= 0) & (q1 < gy) & (q2 >= 0) & (q2 < gz)
-        c0 = np.int64(q0 if ok else 0)
-        c1 = np.int64(q1 if ok else 0)
-        c2 = np.int64(q2 if ok else 0)
-        key = (c2 << (bx + by)) | (c1 << bx) | c0
-        keys[i] = key if ok else -1
+    keys = np.empty(n, dtype=np.int64)
+    voxel_keys_into_flat(
+        points.reshape(-1), n, points.shape[1], pc_min, voxel_size, grid_size, bx, by, keys
+    )
+    return keys
 
 
 # Kernels specialised for a (max_points, num_features) pair up to this many floats per voxel:
@@ -104,7 +81,7 @@ def _make_points_to_voxels_kernel(fixed_points: int, fixed_features: int):
             i1 = min(i0 + KEY_CHUNK, n)
             e1 = min(i1 + PREFETCH_AHEAD, n)
             keys = keys_buf[: e1 - i0]
-            _flat_voxel_keys(
+            voxel_keys_into_flat(
                 flat[i0 * c : e1 * c], e1 - i0, c, pc_min, voxel_size, grid_size, bx, by, keys
             )
             for i in range(i0, i1):
@@ -141,8 +118,15 @@ def _make_points_to_voxels_kernel(fixed_points: int, fixed_features: int):
 
 
 @njit(cache=True)
-def _flat_voxel_keys(flat, n, c, pc_min, voxel_size, grid_size, bx, by, keys):
-    """voxel_keys_into for the flat view (N * c,) of C-contiguous points (vectorises better)."""
+def voxel_keys_into_flat(flat, n, c, pc_min, voxel_size, grid_size, bx, by, keys):
+    """Writes the packed key of each of n points into keys (>= n,), -1 outside the grid.
+
+    flat (n * c,) is the flat view of C-contiguous (n, c >= 3) float32/64 points; pc_min and
+    voxel_size (3,) of the same dtype: the arithmetic runs in the points' precision, as
+    spconv's, so float32 points land in exactly spconv's voxels, on voxel borders too. ``floor``
+    is a truncation here because only q >= 0 is kept; NaN fails every comparison and inf the
+    upper bound. Branch-free so that LLVM vectorises it.
+    """
     gx = grid_size[0]
     gy = grid_size[1]
     gz = grid_size[2]

@@ -225,7 +225,7 @@ def voxel_point_centroids(
     num_batches = int(bidx.max()) + 1 if bidx.size else 1
     bx, by, bz = _checked_key_bits(grid, max(num_batches - 1, 0).bit_length())
     coords, centroids, counts, m = voxel_centroids_kernel(
-        pts,
+        np.ascontiguousarray(pts),
         bidx,
         np.asarray(point_cloud_range, dtype=pts.dtype)[:3],
         np.asarray(voxel_size, dtype=pts.dtype),
