@@ -648,3 +648,24 @@ def test_raw_event_output(fixture_root):
     cfg.EVENTS.SOURCE, cfg.EVENTS.OUTPUT = "raw", ["grids"]
     with pytest.raises(ValueError, match="EVENTS.OUTPUT"):
         EvWaymoDataset(cfg, CLASSES, training=False)
+
+
+def test_dataloader_workers_give_the_same_batches(fixture_root):
+    """Two forked DataLoader workers (numba kernels, per-sample seeds) = the main process."""
+    import torch
+
+    root, _ = fixture_root
+    cfg = make_cfg(root, DATA_AUGMENTOR=AUG)
+    ds = EvWaymoDataset(cfg, CLASSES, training=True)
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=2,
+        num_workers=2,
+        collate_fn=DatasetTemplate.collate_batch,
+        multiprocessing_context="fork",
+    )
+    batches = list(loader)
+    assert len(batches) == 1
+    ref = DatasetTemplate.collate_batch([ds[0], ds[1]])
+    for key in ("points", "voxels", "voxel_coords", "gt_boxes", "event_voxels", "aug_matrix"):
+        np.testing.assert_array_equal(batches[0][key], ref[key], err_msg=key)
