@@ -71,7 +71,7 @@ def test_translation_is_affine_and_keeps_projections():
         d = aug.forward(d)
         A = d["aug_matrix"]
         np.testing.assert_array_equal(A[3], [0, 0, 0, 1])
-        shifts.append(A[:3, 3] - 0)
+        shifts.append(A[:3, 3])
         pts_h = np.column_stack([before["points"][:, :3], np.ones(len(before["points"]))])
         np.testing.assert_allclose(d["points"][:, :3], (pts_h @ A.T)[:, :3], atol=1e-9)
         aug_calib = calib.transformed(A)

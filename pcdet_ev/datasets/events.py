@@ -270,7 +270,7 @@ def window_event_array(
 # Readers of the official raw-event files.
 
 # np.load's failure modes on a truncated / corrupt file, which all become one ValueError.
-_LOAD_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError)
+NPY_LOAD_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError)
 
 
 def _check_file(path: PathLike) -> str:
@@ -348,7 +348,7 @@ def read_ev_waymo_events(
     path = _check_file(path)
     try:
         archive = np.load(path, allow_pickle=False)
-    except _LOAD_ERRORS as err:
+    except NPY_LOAD_ERRORS as err:
         raise ValueError(
             f"{path}: cannot read the event archive (truncated or corrupt?): {err}"
         ) from None
@@ -359,7 +359,7 @@ def read_ev_waymo_events(
             raise ValueError(f"{path}: no key 'data' in the archive (keys: {archive.files})")
         try:
             data = archive["data"]
-        except _LOAD_ERRORS as err:
+        except NPY_LOAD_ERRORS as err:
             raise ValueError(
                 f"{path}: cannot read key 'data' (truncated or corrupt?): {err}"
             ) from None
@@ -376,7 +376,7 @@ def read_dsec3dod_events(
     path = _check_file(path)
     try:
         data = np.load(path, allow_pickle=False)
-    except _LOAD_ERRORS as err:
+    except NPY_LOAD_ERRORS as err:
         raise ValueError(
             f"{path}: cannot read the event array (truncated or corrupt?): {err}"
         ) from None

@@ -53,8 +53,6 @@ import logging
 import os
 import pickle
 import warnings
-import zipfile
-import zlib
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -65,6 +63,7 @@ from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..dataset import DatasetTemplate
 from ..events import (
+    NPY_LOAD_ERRORS,
     Events,
     cumulative_windows,
     read_ev_waymo_events,
@@ -76,7 +75,6 @@ from ..processor import mode_value
 __all__ = ["EvWaymoDataset", "read_png"]
 
 INFO_SUFFIX = "_interpolate_fov_bbox_lidar_check.pkl"
-_LOAD_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError)
 
 
 def read_png(path: Path) -> np.ndarray:
@@ -101,7 +99,7 @@ def _load_npy(path: Path, what: str) -> np.ndarray:
         raise FileNotFoundError(f"{path}: {what} not found")
     try:
         return np.load(path, allow_pickle=False)
-    except _LOAD_ERRORS as err:
+    except NPY_LOAD_ERRORS as err:
         raise ValueError(f"{path}: cannot read {what} (truncated or corrupt?): {err}") from None
 
 
@@ -359,7 +357,7 @@ class EvWaymoDataset(DatasetTemplate):
         try:
             with np.load(path, allow_pickle=False) as archive:
                 return np.asarray(archive["voxel"], dtype=np.float32)
-        except _LOAD_ERRORS as err:
+        except NPY_LOAD_ERRORS as err:
             raise ValueError(
                 f"{path}: cannot read key 'voxel' (truncated or corrupt?): {err}"
             ) from None
