@@ -26,6 +26,7 @@ This module must stay cheap to import: no torch.
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Mapping
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Set
 
@@ -46,6 +47,7 @@ __all__ = [
     "VFE",
     "Registry",
     "UnknownModuleError",
+    "accepted_kwargs",
     "import_implementations",
 ]
 
@@ -78,6 +80,20 @@ def import_implementations(packages: Optional[Sequence[str]] = None) -> None:
         except BaseException:
             _imported_packages.discard(package)
             raise
+
+
+def accepted_kwargs(cls: Any, candidates: Mapping[str, Any]) -> Dict[str, Any]:
+    """The entries of `candidates` that `cls`'s constructor names (all of them when it takes
+    `**kwargs`): builders offer every module of a kind the same arguments (OpenPCDet's builder
+    contract), while keyword-only constructors take only what they use, so a misspelled
+    argument cannot be swallowed."""
+    try:
+        params = inspect.signature(cls).parameters
+    except (TypeError, ValueError):  # no signature to read (a builtin): offer everything
+        return dict(candidates)
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(candidates)
+    return {k: v for k, v in candidates.items() if k in params}
 
 
 def _describe(obj: Any) -> str:
@@ -211,7 +227,7 @@ class Registry:
             cls = self.get(cfg[self._name_key])
         except UnknownModuleError as exc:
             raise UnknownModuleError(f"{where}.{self._name_key}: {exc}") from None
-        return cls(**{self._cfg_kwarg: cfg}, **kwargs)
+        return cls(**{self._cfg_kwarg: cfg}, **accepted_kwargs(cls, kwargs))
 
     def names(self) -> List[str]:
         """Every registered name, sorted (implementation packages imported first)."""

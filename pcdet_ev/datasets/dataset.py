@@ -217,3 +217,61 @@ class DatasetTemplate(torch.utils.data.Dataset):
                     raise ValueError(f"collate_batch: cannot stack key {key!r}: {err}") from None
         ret["batch_size"] = batch_size
         return ret
+
+    # ------------------------------------------------------------------------------------------
+    @staticmethod
+    def generate_prediction_dicts(
+        batch_dict: Mapping[str, Any],
+        pred_dicts: Sequence[Mapping[str, Any]],
+        class_names: Sequence[str],
+        output_path: Optional[Path] = None,
+        time_index: int = 0,
+    ) -> List[Dict[str, Any]]:
+        """Detector outputs -> the prediction entries the evaluation takes (OpenPCDet's name).
+
+        pred_dicts: one per sample {pred_boxes (K, 7), pred_scores (K,), pred_labels (K,)
+        1-based}, tensors or arrays. Returns one dict per sample {frame_id, time_index, t, name
+        (K,) str, score (K,), boxes_lidar (K, 7), pred_labels (K,), metadata}, the format of
+        `evaluation.blind_time` (frame ids as `frame_id_of` gives them, carried by the batch).
+        `time_index` is the label index of the outputs (0: the active time).
+        """
+        names_table = np.asarray(list(class_names), dtype=str)
+        num_steps = 10
+        annos = []
+
+        def arr(pred: Mapping[str, Any], key: str) -> np.ndarray:
+            val = pred[key]
+            return val.detach().cpu().numpy() if isinstance(val, torch.Tensor) else np.asarray(val)
+
+        for k, pred in enumerate(pred_dicts):
+            boxes = arr(pred, "pred_boxes").astype(np.float64).reshape(-1, 7)
+            scores = arr(pred, "pred_scores").astype(np.float64).reshape(-1)
+            labels = arr(pred, "pred_labels").astype(np.int64).reshape(-1)
+            if len(labels) and (labels.min() < 1 or labels.max() > len(names_table)):
+                raise ValueError(
+                    f"pred_labels: expected 1-based labels in [1, {len(names_table)}], got "
+                    f"[{labels.min()}, {labels.max()}]"
+                )
+            metadata = batch_dict["metadata"][k] if "metadata" in batch_dict else {}
+            labels_idx = metadata.get("label_indices") if isinstance(metadata, Mapping) else None
+            if labels_idx is not None and len(labels_idx):
+                num_steps = max(num_steps, int(np.max(labels_idx)) + 1)
+            annos.append(
+                {
+                    "frame_id": str(batch_dict["frame_id"][k]),
+                    "time_index": int(time_index),
+                    "t": round(int(time_index) / num_steps, 6),
+                    "name": names_table[labels - 1] if len(labels) else np.zeros(0, dtype=str),
+                    "score": scores,
+                    "boxes_lidar": boxes,
+                    "pred_labels": labels,
+                    "metadata": metadata,
+                }
+            )
+        if output_path is not None:
+            import pickle
+
+            Path(output_path).parent.mkdir(parents=True, exist_ok=True)
+            with open(output_path, "wb") as f:
+                pickle.dump(annos, f)
+        return annos

@@ -21,16 +21,18 @@ Sample (before prepare_data; after it see DatasetTemplate): points (N, F) float3
 is all zero; EVENTS.OUTPUT `voxels`, the default), events (E, 4) float32 [x, y, t, p] (t in us
 since the window start t0, p +-1; the raw events of the widest window, sorted) and event_counts
 (T,) int64 (blind time k has events[:event_counts[k]]; EVENTS.OUTPUT `events`, raw sources
-only), gt_boxes (G, 8) [x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq /
-gt_names_seq per blind time, frame_id, metadata {sequence_name, sample_idx, time_stamp,
-label_indices}. Object ids are remapped per sample to 1, 2, ... (0 is collate padding), the same
-object keeping one id at every t. Velocity columns are dropped unless TRAIN_WITH_SPEED (then
+only; EVENTS.OUTPUT [] reads no events, for the active-time detector), gt_boxes (G, 8)
+[x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq / gt_names_seq per blind time,
+frame_id, metadata {sequence_name, sample_idx, time_stamp, label_indices}. Object ids are
+remapped per sample to 1, 2, ... (0 is collate padding), the same object keeping one id at
+every t. Velocity columns are dropped unless TRAIN_WITH_SPEED (then
 every box keeps (vx, vy) after the 7 box values, as OpenPCDet: gt_boxes (G, 10)
 [box 7, vx, vy, obj_id], and the augmentor rotates them). After prepare_data (what
 `__getitem__` returns): gt_boxes (G, 8) [box 7, class], gt_obj_ids (G,) int64, every
 gt_boxes_seq[t] (G_t, 9) [box 7, obj_id, class]; with TRAIN_WITH_SPEED (G, 10)
 [box 7, vx, vy, class] and (G_t, 11) [box 7, vx, vy, obj_id, class] (the official Ev-3DOD
-layout).
+layout). `calib_K (3, 3)` and `T_cam_lidar (4, 4)` float32 are the sample's calibration after
+augmentation (collated to (B, 3, 3) / (B, 4, 4) for the RoI heads).
 
 Config (DATA_CONFIG): BLIND_TIMES {train, test}: `all` (every label time), an int k (a seeded
 random subset of k label times per sample, sorted) or a list of times; EVENTS.SOURCE `raw`
@@ -135,10 +137,11 @@ class EvWaymoDataset(DatasetTemplate):
         self.time_reference = str(ev_cfg.get("TIME_REFERENCE", "time_stamp"))
         outputs = ev_cfg.get("OUTPUT", ["voxels"])
         self.event_outputs = tuple([outputs] if isinstance(outputs, str) else outputs)
-        if not self.event_outputs or not set(self.event_outputs) <= {"voxels", "events"}:
+        # An empty list reads no events at all: the stage-1 (active-time) detector needs none.
+        if outputs is None or not set(self.event_outputs) <= {"voxels", "events"}:
             raise ValueError(
-                f"EVENTS.OUTPUT: expected a non-empty list of 'voxels' and / or 'events', got "
-                f"{outputs!r}"
+                f"EVENTS.OUTPUT: expected a list of 'voxels' and / or 'events' ([] for none), "
+                f"got {outputs!r}"
             )
         if "events" in self.event_outputs and self.event_source == "voxel":
             raise ValueError(
@@ -292,6 +295,8 @@ class EvWaymoDataset(DatasetTemplate):
     ) -> Dict[str, np.ndarray]:
         """EVENTS.OUTPUT of the blind times: `event_voxels (T, bins, H, W)` and / or `events
         (E, 4)` [x, y, t us since t0, p] with `event_counts (T,)` (see window_event_array)."""
+        if not self.event_outputs:
+            return {}
         sensor = self._event_sensor_shape(info, shape)
         if self.event_source == "voxel":
             grids = self._read_voxel_windows(
@@ -464,6 +469,11 @@ class EvWaymoDataset(DatasetTemplate):
                 id_col = 9 if data.pop("gt_boxes_with_velocity", False) else 7
                 data["gt_obj_ids"] = boxes[:, id_col].astype(np.int64)
                 data["gt_boxes"] = np.ascontiguousarray(np.delete(boxes, id_col, axis=1))
+                # The (augmented) calibration as arrays, so a batch carries it as tensors.
+                calib = data.get("calib")
+                if calib is not None:
+                    data["calib_K"] = calib.K.astype(np.float32)
+                    data["T_cam_lidar"] = calib.T_cam_lidar.astype(np.float32)
                 return data
             index = self.resample_index(rng)
         raise RuntimeError(

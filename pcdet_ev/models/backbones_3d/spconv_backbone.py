@@ -285,6 +285,14 @@ class VoxelBackBone8x(_SparseBackbone8xBase):
     ``sparse_shape``.
     """
 
+    CONFIG_KEYS = {
+        "NUM_FILTERS": "list of 4 int, default [16, 32, 64, 64]: widths of x_conv1..x_conv4",
+        "CHANNELS": "list of 4 int, default none: another name for NUM_FILTERS (LoGoNet / "
+        "Ev-3DOD configs); must agree with it when both are given",
+        "NUM_OUT_FEATURES": "int, default 128: width of conv_out (the encoded tensor)",
+        "last_pad": "int or list of 3 int, default 0: padding of conv_out (OpenPCDet's key)",
+    }
+
     def __init__(
         self,
         model_cfg: Optional[Mapping[str, Any]],
@@ -337,6 +345,15 @@ class VoxelResBackBone8x(_SparseBackbone8xBase):
     ``CHANNELS [8, 16, 32, 64]`` gives 64). ``USE_BIAS`` sets the block conv bias (default
     True). Attributes as VoxelBackBone8x.
     """
+
+    CONFIG_KEYS = {
+        "NUM_FILTERS": "list of 4 int, default [16, 32, 64, 128]: widths of x_conv1..x_conv4",
+        "CHANNELS": "list of 4 int, default none: another name for NUM_FILTERS (LoGoNet's "
+        "Backbone3D_align); must agree with it when both are given",
+        "NUM_OUT_FEATURES": "int, default = the x_conv4 width: width of conv_out",
+        "last_pad": "int or list of 3 int, default 0: padding of conv_out (OpenPCDet's key)",
+        "USE_BIAS": "bool or null, default null (= true): conv bias of the SparseBasicBlocks",
+    }
 
     def __init__(
         self,

@@ -24,6 +24,11 @@ class HeightCompression(nn.Module):
         ``spatial_features_stride`` int (= encoded_spconv_tensor_stride).
     """
 
+    CONFIG_KEYS = {
+        "NUM_BEV_FEATURES": "int, required: BEV channels = the 3D backbone's output channels x "
+        "its output depth (e.g. 128 * 2 = 256); checked at the first forward",
+    }
+
     def __init__(
         self,
         model_cfg: Mapping[str, Any],

@@ -1,5 +1,6 @@
 """Voxel feature encoders (VFE registry): map the points of each voxel to one feature vector."""
 
 from .mean_vfe import MeanVFE
+from .pillar_vfe import PFNLayer, PillarVFE
 
-__all__ = ["MeanVFE"]
+__all__ = ["MeanVFE", "PFNLayer", "PillarVFE"]

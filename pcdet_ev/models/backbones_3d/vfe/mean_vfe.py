@@ -24,6 +24,9 @@ class MeanVFE(nn.Module):
     voxel with 0 points gets a zero feature (the count is clamped to 1, as in OpenPCDet).
     """
 
+    # MeanVFE reads no key besides NAME (explicitly empty: any other key is an error).
+    CONFIG_KEYS: dict = {}
+
     def __init__(
         self, model_cfg: Optional[Mapping[str, Any]], num_point_features: int, **kwargs: Any
     ) -> None:

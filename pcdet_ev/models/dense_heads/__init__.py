@@ -1,0 +1,5 @@
+"""Dense (BEV) detection heads (DENSE_HEAD registry)."""
+
+from .center_head import CenterHead
+
+__all__ = ["CenterHead"]

@@ -1,0 +1,6 @@
+"""Detectors (DETECTOR registry): wire the modules of MODEL, compute nothing themselves."""
+
+from .centerpoint import CenterPoint
+from .detector3d_template import Detector3DTemplate
+
+__all__ = ["CenterPoint", "Detector3DTemplate"]

@@ -1,0 +1,1 @@
+"""Second-stage RoI heads (ROI_HEAD registry)."""

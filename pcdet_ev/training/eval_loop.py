@@ -1,0 +1,171 @@
+"""Evaluation of a stage-1 detector (tools/test.py, and train.py after training).
+
+The detector runs once per active frame of the split. Its t = 0 detections are scored with the
+Waymo metric at the active time, and the blind-time baselines built from them (online_hold,
+online_const_velocity, offline_box_interp; docs/EVALUATION.md) are scored under the 100 FPS
+protocol. Predictions are gathered across ranks under torch.distributed and de-duplicated by
+frame id (the eval sampler pads ranks to equal length). Rank 0 writes into `result_dir`:
+result.pkl (the t = 0 predictions), metrics.json (blind-time table, with the active-time
+metrics in meta.active_time), table.md and the AP-vs-time plots, and logs the table.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import pickle
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional
+
+import torch
+
+from ..evaluation.baselines import offline_box_interp, online_const_velocity, online_hold
+from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time
+from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
+from ..models.builder import load_data_to_gpu
+from .distributed import gather_objects, get_dist_info
+
+__all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
+
+BASELINE_METHODS = {
+    "online_hold": online_hold,
+    "online_const_velocity": online_const_velocity,
+    "offline_box_interp": offline_box_interp,
+}
+
+
+def predict_dataset(
+    model: torch.nn.Module,
+    loader: Any,
+    device: torch.device,
+    *,
+    show_progress: bool = True,
+    logger: Optional[logging.Logger] = None,
+) -> Dict[str, Any]:
+    """Runs the model over `loader` in eval mode; returns {'annos': prediction entries of this
+    rank's frames, 'recall': summed recall record, 'seconds': wall time, 'frames': count}."""
+    from tqdm import tqdm
+
+    dataset = loader.dataset
+    rank, _ = get_dist_info()
+    model.eval()
+    annos: List[Dict[str, Any]] = []
+    recall: Dict[str, int] = {}
+    start = time.time()
+    for batch in tqdm(
+        loader, desc="eval", dynamic_ncols=True, leave=False, disable=not show_progress or rank != 0
+    ):
+        load_data_to_gpu(batch, device)
+        with torch.no_grad():
+            pred_dicts, recall_dict = model(batch)
+        for key, val in recall_dict.items():
+            recall[key] = recall.get(key, 0) + int(val)
+        annos += dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)
+    return {"annos": annos, "recall": recall, "seconds": time.time() - start, "frames": len(annos)}
+
+
+def _merge_ranks(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
+    seen, annos, recall = set(), [], {}
+    for part in parts:
+        for anno in part["annos"]:
+            if anno["frame_id"] not in seen:  # the eval sampler repeats frames to pad ranks
+                seen.add(anno["frame_id"])
+                annos.append(anno)
+        for key, val in part["recall"].items():
+            recall[key] = recall.get(key, 0) + val
+    return {
+        "annos": annos,
+        "recall": recall,
+        "seconds": max(p["seconds"] for p in parts),
+        "frames": len(annos),
+    }
+
+
+def score_predictions(
+    infos: List[Mapping[str, Any]],
+    annos: List[Mapping[str, Any]],
+    class_names: List[str],
+    methods: Optional[List[str]] = None,
+) -> Dict[str, Any]:
+    """{'active_time': Waymo metrics at t = 0, 'blind_time': {method: evaluate_blind_time
+    result}} of the t = 0 predictions `annos` and the baselines built from them."""
+    active = evaluate_blind_time(infos, annos, class_names, times=[0.0], warn=False)
+    detections = {a["frame_id"]: a for a in annos}
+    blind = {}
+    for name in methods or list(BASELINE_METHODS):
+        preds = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
+        blind[name] = evaluate_blind_time(infos, preds, class_names, warn=False)
+    return {"active_time": active, "blind_time": blind}
+
+
+def eval_one_epoch(
+    model: torch.nn.Module,
+    loader: Any,
+    epoch_id: Any,
+    result_dir: Path,
+    device: torch.device,
+    *,
+    logger: Optional[logging.Logger] = None,
+    save_to_file: bool = False,
+    show_progress: bool = True,
+) -> Optional[Dict[str, Any]]:
+    """Predicts, gathers, scores and writes the reports; returns the scores on rank 0."""
+    logger = logger or logging.getLogger(__name__)
+    result_dir = Path(result_dir)
+    dataset = loader.dataset
+    rank, world = get_dist_info()
+    logger.info("*************** EPOCH %s EVALUATION *****************", epoch_id)
+    part = predict_dataset(model, loader, device, show_progress=show_progress, logger=logger)
+    merged = _merge_ranks(gather_objects(part))
+    if rank != 0:
+        return None
+    result_dir.mkdir(parents=True, exist_ok=True)
+    annos = merged["annos"]
+    logger.info(
+        "%d frames in %.1f s (%.3f s/frame over %d process(es))",
+        merged["frames"],
+        merged["seconds"],
+        merged["seconds"] / max(len(annos), 1) * world,
+        world,
+    )
+    with open(result_dir / "result.pkl", "wb") as f:
+        pickle.dump(annos, f)
+    if save_to_file:
+        (result_dir / "final_result" / "data").mkdir(parents=True, exist_ok=True)
+        with open(result_dir / "final_result" / "data" / "predictions.pkl", "wb") as f:
+            pickle.dump(annos, f)
+    recall = merged["recall"]
+    gt = max(recall.get("gt", 0), 1)
+    for key in sorted(k for k in recall if k != "gt"):
+        logger.info("recall_%s: %.4f", key, recall[key] / gt)
+    class_names = list(dataset.class_names)
+    scores = score_predictions(dataset.infos, annos, class_names)
+    active = scores["active_time"]["pooled"]
+    logger.info(
+        "active time (t = 0): %s",
+        json.dumps({k: round(v, 4) for k, v in active.items() if k.startswith("m")}),
+    )
+    table_active = format_results_table({"detector (t = 0)": scores["active_time"]}, class_names)
+    table_blind = format_results_table(scores["blind_time"], class_names)
+    text = (
+        f"## Active time (t = 0), {len(annos)} frames\n\n{table_active}\n\n"
+        f"## Blind time (t = 0 ... 0.9), baselines from the detector's t = 0 boxes\n\n"
+        f"{table_blind}\n"
+    )
+    (result_dir / "table.md").write_text(text)
+    logger.info("\n%s", text)
+    write_metrics_json(
+        result_dir / "metrics.json",
+        scores["blind_time"],
+        meta={
+            "epoch": str(epoch_id),
+            "frames": len(annos),
+            "active_time": {k: float(v) for k, v in active.items()},
+            "recall": {k: v / gt for k, v in recall.items() if k != "gt"},
+            "seconds_per_frame": merged["seconds"] / max(len(annos), 1) * world,
+        },
+    )
+    plot_ap_vs_time(scores["blind_time"], result_dir / "plots", class_names)
+    logger.info("results written to %s", result_dir)
+    return scores

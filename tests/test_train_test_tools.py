@@ -1,0 +1,124 @@
+"""tools/train.py and tools/test.py end to end on a tiny synthetic dataset, as a user runs them
+(subprocesses started from another working directory): train, checkpoint, resume, evaluate."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pcdet_ev.config import ROOT_DIR
+
+STAGE1_CONFIGS = sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("centerpoint*.yaml"))
+STAGE1_CONFIGS += sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("stage1*rcnn*.yaml"))
+
+
+def run_tool(tool: str, args: list, cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, str(ROOT_DIR / "tools" / tool), *args]
+    return subprocess.run(
+        cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env, check=False
+    )
+
+
+def tiny_args(cfg: Path, data: Path, out: Path) -> list:
+    return [
+        "--cfg_file",
+        str(cfg),
+        "--batch_size",
+        "2",
+        "--workers",
+        "0",
+        "--output_dir",
+        str(out),
+        "--no_progress",
+        "--threads",
+        "1",
+    ]
+
+
+def data_set(data: Path) -> list:
+    return ["--set", "DATA_CONFIG.DATA_PATH", str(data)]
+
+
+@pytest.mark.parametrize("cfg", STAGE1_CONFIGS, ids=lambda p: p.stem)
+def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_path):
+    out = tmp_path / "exp"
+    res = run_tool(
+        "train.py",
+        tiny_args(cfg, tiny_synth_root, out) + ["--epochs", "1"] + data_set(tiny_synth_root),
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpt = out / "ckpt" / "checkpoint_epoch_1.pth"
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert set(state) >= {"epoch", "it", "model_state", "optimizer_state", "version"}
+    assert state["epoch"] == 1 and state["it"] == 3  # 6 train samples / batch 2
+    assert list(out.glob("log_train_*.txt")) and (out / "tensorboard" / "scalars.csv").is_file()
+    assert (out / f"{cfg.stem}.yaml").is_file()
+    metrics = out / "eval" / "eval_with_train" / "epoch_1" / "val" / "metrics.json"
+    doc = json.loads(metrics.read_text())
+    assert set(doc["methods"]) == {"online_hold", "online_const_velocity", "offline_box_interp"}
+    assert "mAPH_L2" in doc["meta"]["active_time"]
+
+    res = run_tool(
+        "test.py",
+        tiny_args(cfg, tiny_synth_root, out) + ["--ckpt", str(ckpt)] + data_set(tiny_synth_root),
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    eval_dir = out / "eval" / "epoch_1" / "val"
+    for name in ("result.pkl", "metrics.json", "table.md"):
+        assert (eval_dir / name).is_file(), name
+    assert list((eval_dir / "plots").glob("*.png"))
+    with open(eval_dir / "result.pkl", "rb") as f:
+        preds = pickle.load(f)
+    assert len(preds) == 3 and all(p["time_index"] == 0 for p in preds)  # 1 val seq x 3 frames
+    # the same weights give the same numbers in train.py's evaluation and test.py's
+    assert (
+        json.loads((eval_dir / "metrics.json").read_text())["meta"]["active_time"]
+        == doc["meta"]["active_time"]
+    )
+
+
+def test_resume_continues_where_training_stopped(tiny_synth_root, tmp_path):
+    cfg = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
+    out = tmp_path / "exp"
+    base = tiny_args(cfg, tiny_synth_root, out) + ["--skip_eval", "--fix_random_seed"]
+    res = run_tool("train.py", base + ["--epochs", "1"] + data_set(tiny_synth_root), tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    res = run_tool("train.py", base + ["--epochs", "2"] + data_set(tiny_synth_root), tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    log = sorted(out.glob("log_train_*.txt"))[-1].read_text()
+    assert "resumed from" in log and "epoch 1, iteration 3" in log
+    state = torch.load(
+        out / "ckpt" / "checkpoint_epoch_2.pth", map_location="cpu", weights_only=False
+    )
+    assert state["epoch"] == 2 and state["it"] == 6
+
+
+def test_tools_print_one_error_line(tmp_path):
+    res = run_tool("train.py", ["--cfg_file", str(tmp_path / "missing.yaml")], tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "missing.yaml" in res.stderr, res.stderr
+    res = run_tool(
+        "test.py",
+        [
+            "--cfg_file",
+            str(STAGE1_CONFIGS[0]),
+            "--ckpt",
+            str(tmp_path / "none.pth"),
+            "--set",
+            "DATA_CONFIG.DATA_PATH",
+            str(tmp_path),
+        ],
+        tmp_path,
+    )
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 2 and last.startswith("error:") and "split file" in last, last
