@@ -7,9 +7,9 @@ OpenPCDet familiarity only; the loader never writes to it unless it is passed in
 
 `_BASE_CONFIG_` may appear in any mapping of the tree (the usual `DATA_CONFIG: {_BASE_CONFIG_: ..}`
 or at the top level), and bases may have bases. A base path is looked up relative to the including
-file's folder, then relative to each folder in `CONFIG_SEARCH_ROOTS` (the repo root, so that
-`cfgs/dataset_configs/x.yaml` works as in OpenPCDet, then the repo's `cfgs/`); never relative to
-the working directory alone. The base mapping is loaded first, then the including mapping's other
+file's folder, then to each folder above it (so OpenPCDet's own tree loads unchanged: its bases
+are relative to its tools/ folder), then to each folder in `CONFIG_SEARCH_ROOTS` (the repo root,
+then the repo's `cfgs/`); never relative to the working directory alone. The base mapping is loaded first, then the including mapping's other
 keys are merged on top: mappings merge key by key, every other value (lists included) replaces the
 base value whole. The resolved config has no `_BASE_CONFIG_` keys left in it.
 
@@ -197,9 +197,10 @@ def _candidates(name: PathLike, including_dir: Optional[Path]) -> List[Path]:
     rel = Path(name).expanduser()
     if rel.is_absolute():
         return [rel]
-    dirs = ([including_dir] if including_dir is not None else []) + [
-        Path(r) for r in CONFIG_SEARCH_ROOTS
-    ]
+    # The including file's folder, then each folder above it (OpenPCDet's configs name bases
+    # relative to its tools/ folder, an ancestor of the including file), then the search roots.
+    ancestors = [including_dir, *including_dir.parents] if including_dir is not None else []
+    dirs = ancestors + [Path(r) for r in CONFIG_SEARCH_ROOTS]
     out: List[Path] = []
     for d in dirs:
         cand = d / rel

@@ -8,7 +8,7 @@ type specialisation. Semantics are documented in `iou3d_nms_utils`.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 # Boxes whose footprint (volume) is at or below these are degenerate and get IoU 0. They are far
 # below any physical object (a 1e-10 m square), so tiny but real boxes (1 mm) keep exact IoUs.
@@ -179,7 +179,10 @@ def iou_normal_pair(ga, i, gb, j):
     return iou_from_intersection(inter, ga[i, _AREA], gb[j, _AREA])
 
 
-@njit(cache=True, parallel=True)
+# Single-threaded on purpose: a parallel numba kernel starts numba's OpenMP pool, which resets
+# the thread count torch was given (set_num_threads(1) became 2) and then spins against torch's
+# own pool; training and evaluation steps that call it ran 5-15x slower (see ops/sparse/rulebook).
+@njit(cache=True)
 def pairwise_kernel(boxes_a, boxes_b, mode):
     """(N, 7), (M, 7) float64 -> (N, M) float64 overlap area, BEV IoU or 3D IoU (see MODE_*)."""
     ga = box_geometry(boxes_a)
@@ -187,7 +190,7 @@ def pairwise_kernel(boxes_a, boxes_b, mode):
     n = ga.shape[0]
     m = gb.shape[0]
     out = np.zeros((n, m))
-    for i in prange(n):
+    for i in range(n):
         if ga[i, _AREA] <= 0.0 or (mode == MODE_IOU_3D and ga[i, _VOL] <= 0.0):
             continue
         pu = np.empty(_MAX_VERTS)

@@ -1,0 +1,161 @@
+"""Drop-in: the MODEL sections of OpenPCDet's Waymo CenterPoint configs build with build_network
+on an Ev-Waymo-layout dataset and train (one iteration here), every key accepted and honoured.
+
+The sections below are those of OpenPCDet's tools/cfgs/waymo_models/centerpoint.yaml (MeanVFE +
+VoxelResBackBone8x), centerpoint_without_resnet.yaml (VoxelBackBone8x) and
+centerpoint_pillar_1x.yaml (PillarVFE + PointPillarScatter) at open-mmlab/OpenPCDet 8cacccec,
+key for key; only the YAML layout is ours.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import yaml
+from easydict import EasyDict
+
+from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_list, cfg_from_yaml_file
+from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
+from pcdet_ev.models import build_network, load_data_to_gpu
+
+CENTER_HEAD = """
+  NAME: CenterHead
+  CLASS_AGNOSTIC: False
+  CLASS_NAMES_EACH_HEAD: [['Vehicle', 'Pedestrian', 'Cyclist']]
+  SHARED_CONV_CHANNEL: 64
+  USE_BIAS_BEFORE_NORM: True
+  NUM_HM_CONV: 2
+  SEPARATE_HEAD_CFG:
+    HEAD_ORDER: ['center', 'center_z', 'dim', 'rot']
+    HEAD_DICT: {'center': {'out_channels': 2, 'num_conv': 2},
+                'center_z': {'out_channels': 1, 'num_conv': 2},
+                'dim': {'out_channels': 3, 'num_conv': 2},
+                'rot': {'out_channels': 2, 'num_conv': 2}}
+  TARGET_ASSIGNER_CONFIG:
+    FEATURE_MAP_STRIDE: @STRIDE@
+    NUM_MAX_OBJS: 500
+    GAUSSIAN_OVERLAP: 0.1
+    MIN_RADIUS: 2
+  LOSS_CONFIG:
+    LOSS_WEIGHTS: {'cls_weight': 1.0, 'loc_weight': 2.0,
+                   'code_weights': [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]}
+  POST_PROCESSING:
+    SCORE_THRESH: 0.1
+    POST_CENTER_LIMIT_RANGE: @LIMIT@
+    MAX_OBJ_PER_SAMPLE: 500
+    NMS_CONFIG: {NMS_TYPE: nms_gpu, NMS_THRESH: 0.7, NMS_PRE_MAXSIZE: 4096,
+                 NMS_POST_MAXSIZE: 500}
+"""
+POST = "POST_PROCESSING: {RECALL_THRESH_LIST: [0.3, 0.5, 0.7], EVAL_METRIC: waymo}"
+
+
+def center_head(stride: int, limit: str) -> str:
+    return CENTER_HEAD.replace("@STRIDE@", str(stride)).replace("@LIMIT@", limit)
+
+
+def _indent(text: str) -> str:
+    return "\n".join("  " + line if line.strip() else line for line in text.splitlines())
+
+
+def voxel_model(backbone: str) -> str:
+    head = center_head(8, "[-75.2, -75.2, -2, 75.2, 75.2, 4]")
+    return f"""
+NAME: CenterPoint
+VFE: {{NAME: MeanVFE}}
+BACKBONE_3D: {{NAME: {backbone}}}
+MAP_TO_BEV: {{NAME: HeightCompression, NUM_BEV_FEATURES: 256}}
+BACKBONE_2D:
+  NAME: BaseBEVBackbone
+  LAYER_NUMS: [5, 5]
+  LAYER_STRIDES: [1, 2]
+  NUM_FILTERS: [128, 256]
+  UPSAMPLE_STRIDES: [1, 2]
+  NUM_UPSAMPLE_FILTERS: [256, 256]
+DENSE_HEAD:{_indent(head)}
+{POST}
+"""
+
+
+PILLAR_MODEL = f"""
+NAME: CenterPoint
+VFE: {{NAME: PillarVFE, WITH_DISTANCE: False, USE_ABSLOTE_XYZ: True, USE_NORM: True,
+      NUM_FILTERS: [64, 64]}}
+MAP_TO_BEV: {{NAME: PointPillarScatter, NUM_BEV_FEATURES: 64}}
+BACKBONE_2D:
+  NAME: BaseBEVBackbone
+  LAYER_NUMS: [3, 5, 5]
+  LAYER_STRIDES: [1, 2, 2]
+  NUM_FILTERS: [64, 128, 256]
+  UPSAMPLE_STRIDES: [1, 2, 4]
+  NUM_UPSAMPLE_FILTERS: [128, 128, 128]
+DENSE_HEAD:{_indent(center_head(1, "[-80, -80, -10.0, 80, 80, 10.0]"))}
+{POST}
+"""
+PILLAR_DATA = """
+POINT_CLOUD_RANGE: [-74.88, -74.88, -2, 74.88, 74.88, 4.0]
+DATA_PROCESSOR:
+  - {NAME: mask_points_and_boxes_outside_range, REMOVE_OUTSIDE_BOXES: True}
+  - {NAME: shuffle_points, SHUFFLE_ENABLED: {'train': True, 'test': True}}
+  - NAME: transform_points_to_voxels
+    VOXEL_SIZE: [0.32, 0.32, 6.0]
+    MAX_POINTS_PER_VOXEL: 20
+    MAX_NUMBER_OF_VOXELS: {'train': 150000, 'test': 150000}
+"""
+
+CASES = {
+    "centerpoint": (voxel_model("VoxelResBackBone8x"), ""),
+    "centerpoint_without_resnet": (voxel_model("VoxelBackBone8x"), ""),
+    "centerpoint_pillar_1x": (PILLAR_MODEL, PILLAR_DATA),
+}
+
+
+def _dataset(root, data_overrides: str, training: bool) -> EvWaymoDataset:
+    cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "dataset_configs" / "ev_waymo_dataset.yaml")
+    cfg_from_list(["DATA_PATH", str(root)], cfg)
+    cfg.EVENTS.OUTPUT = []
+    cfg.BLIND_TIMES = {"train": [0.0], "test": [0.0]}
+    cfg.update(yaml.safe_load(data_overrides) or {})
+    return EvWaymoDataset(cfg, ["Vehicle", "Pedestrian", "Cyclist"], training=training)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_openpcdet_model_section_builds_and_trains(name, tiny_synth_root):
+    torch.set_num_threads(1)
+    model_yaml, data_yaml = CASES[name]
+    model_cfg = EasyDict(yaml.safe_load(model_yaml))
+    train_set = _dataset(tiny_synth_root, data_yaml, True)
+    torch.manual_seed(0)
+    model = build_network(model_cfg, 3, train_set)
+    model.train()
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
+    ret, tb, _ = model(batch)
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"]) and tb["rpn_loss"] > 0
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert len(grads) == sum(1 for p in model.parameters() if p.requires_grad)
+    model.eval()
+    test_set = _dataset(tiny_synth_root, data_yaml, False)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
+    with torch.no_grad():
+        preds, recall = model(batch)
+    assert preds[0]["pred_boxes"].shape[1] == 7 and recall["gt"] > 0
+
+
+def test_unsupported_and_misspelled_keys_fail_at_build(tiny_synth_root):
+    train_set = _dataset(tiny_synth_root, "", True)
+    cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))
+    cfg.BACKBONE_2D.LAYER_NUM = [5, 5]
+    with pytest.raises(ConfigError, match=r"MODEL.BACKBONE_2D: unknown key 'LAYER_NUM'"):
+        build_network(cfg, 3, train_set)
+    cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))
+    cfg.DENSE_HEAD.SEPARATE_HEAD_CFG.HEAD_DICT["vel"] = {"out_channels": 2, "num_conv": 2}
+    with pytest.raises(ConfigError, match="not supported"):
+        build_network(cfg, 3, train_set)
+    cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))
+    cfg.PFE = {"NAME": "VoxelSetAbstraction"}
+    with pytest.raises(ConfigError, match=r"MODEL.PFE: not supported"):
+        build_network(cfg, 3, train_set)
+    cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))
+    cfg.POST_PROCESSING.RECALL_THRESH = [0.5]
+    with pytest.raises(ConfigError, match=r"MODEL.POST_PROCESSING: unknown key"):
+        build_network(cfg, 3, train_set)
