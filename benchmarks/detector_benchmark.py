@@ -72,9 +72,9 @@ def main(argv: List[str]) -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         model.eval()
-        k = iter(range(10**9))
+        counter = iter(range(10**9))
 
-        def active_step() -> None:
+        def active_step(k=counter) -> None:
             batch = test_set.collate_batch([samples[next(k) % len(samples)]])
             load_data_to_gpu(batch, device)
             with torch.no_grad():
@@ -98,9 +98,9 @@ def main(argv: List[str]) -> None:
     model.train()
     for threads in args.threads:
         torch.set_num_threads(threads)
-        j = iter(range(10**9))
+        counter = iter(range(10**9))
 
-        def train_step() -> None:
+        def train_step(j=counter) -> None:
             batch = dict(batches[next(j) % len(batches)])
             load_data_to_gpu(batch, device)
             optim.zero_grad()

@@ -9,9 +9,9 @@ OpenPCDet familiarity only; the loader never writes to it unless it is passed in
 or at the top level), and bases may have bases. A base path is looked up relative to the including
 file's folder, then to each folder above it (so OpenPCDet's own tree loads unchanged: its bases
 are relative to its tools/ folder), then to each folder in `CONFIG_SEARCH_ROOTS` (the repo root,
-then the repo's `cfgs/`); never relative to the working directory alone. The base mapping is loaded first, then the including mapping's other
-keys are merged on top: mappings merge key by key, every other value (lists included) replaces the
-base value whole. The resolved config has no `_BASE_CONFIG_` keys left in it.
+then the repo's `cfgs/`); never relative to the working directory alone. The base mapping is
+loaded first, then the including mapping's other keys are merged on top: mappings merge key by
+key, every other value (lists included) replaces the base value whole. The resolved config has no `_BASE_CONFIG_` keys left in it.
 
 Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config.
 """
