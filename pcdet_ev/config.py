@@ -11,7 +11,8 @@ file's folder, then to each folder above it (so OpenPCDet's own tree loads uncha
 are relative to its tools/ folder), then to each folder in `CONFIG_SEARCH_ROOTS` (the repo root,
 then the repo's `cfgs/`); never relative to the working directory alone. The base mapping is
 loaded first, then the including mapping's other keys are merged on top: mappings merge key by
-key, every other value (lists included) replaces the base value whole. The resolved config has no `_BASE_CONFIG_` keys left in it.
+key, every other value (lists included) replaces the base value whole. The resolved config has
+no `_BASE_CONFIG_` keys left in it.
 
 Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config.
 """
