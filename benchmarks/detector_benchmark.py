@@ -59,8 +59,9 @@ def main(argv: List[str]) -> None:
         cfg_from_list(["DATA_CONFIG.DATA_PATH", args.data], cfg)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {device}")
-    test_set, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, 1, False, workers=0,
-                                      training=False)
+    test_set, _, _ = build_dataloader(
+        cfg.DATA_CONFIG, cfg.CLASS_NAMES, 1, False, workers=0, training=False
+    )
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), test_set).to(device)
     if args.ckpt:
         model.load_params_from_file(args.ckpt, to_cpu=True)
@@ -81,14 +82,17 @@ def main(argv: List[str]) -> None:
                 model(batch)
 
         times = timed(active_step, 3, args.iters)
-        print(f"  active step, batch 1, {threads} thread(s)     "
-              f"{statistics.median(times) * 1e3:8.1f} ms median (min {min(times) * 1e3:.1f}), "
-              f"target <= 500 ms; peak RSS {peak_rss_mb():.0f} MB")
+        print(
+            f"  active step, batch 1, {threads} thread(s)     "
+            f"{statistics.median(times) * 1e3:8.1f} ms median (min {min(times) * 1e3:.1f}), "
+            f"target <= 500 ms; peak RSS {peak_rss_mb():.0f} MB"
+        )
     if args.skip_train:
         return
     bs = int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU)
-    train_set, train_loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, bs, False,
-                                                  workers=0, training=True)
+    train_set, train_loader, _ = build_dataloader(
+        cfg.DATA_CONFIG, cfg.CLASS_NAMES, bs, False, workers=0, training=True
+    )
     batches = []
     for batch in train_loader:
         batches.append(batch)
@@ -109,9 +113,11 @@ def main(argv: List[str]) -> None:
             optim.step()
 
         times = timed(train_step, 2, max(args.iters // 2, 3))
-        print(f"  train iteration, batch {bs}, {threads} thread(s)  "
-              f"{statistics.median(times):8.2f} s median (min {min(times):.2f}); "
-              f"peak RSS {peak_rss_mb():.0f} MB")
+        print(
+            f"  train iteration, batch {bs}, {threads} thread(s)  "
+            f"{statistics.median(times):8.2f} s median (min {min(times):.2f}); "
+            f"peak RSS {peak_rss_mb():.0f} MB"
+        )
 
 
 if __name__ == "__main__":

@@ -66,8 +66,9 @@ def _ddp_worker(rank: int, world: int, port: int, root: str, out: str) -> None:
     ret, _, _ = ddp(batch)
     ret["loss"].backward()
     if rank == 0:
-        grads = {n: p.grad.detach().clone() for n, p in model.named_parameters()
-                 if p.grad is not None}
+        grads = {
+            n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None
+        }
         torch.save(grads, out)
     torch.distributed.destroy_process_group()
 
@@ -75,8 +76,13 @@ def _ddp_worker(rank: int, world: int, port: int, root: str, out: str) -> None:
 def test_ddp_gradients_are_the_mean_of_the_per_rank_gradients(tiny_synth_root, tmp_path):
     out = tmp_path / "ddp_grads.pt"
     port = _free_port()
-    mp.start_processes(_ddp_worker, args=(2, port, str(tiny_synth_root), str(out)), nprocs=2,
-                       join=True, start_method="spawn")
+    mp.start_processes(
+        _ddp_worker,
+        args=(2, port, str(tiny_synth_root), str(out)),
+        nprocs=2,
+        join=True,
+        start_method="spawn",
+    )
     ddp = torch.load(out)
     torch.set_num_threads(1)
     model, samples = _model_and_samples(tiny_synth_root)
@@ -110,17 +116,42 @@ def test_training_sampler_splits_the_epoch_across_ranks_and_resumes():
 @pytest.mark.skipif(sys.platform != "linux", reason="torchrun with gloo is tested on linux")
 def test_train_py_under_torchrun_two_processes(tiny_synth_root, tmp_path):
     out = tmp_path / "exp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-           "--master_port", str(_free_port()), str(ROOT_DIR / "tools" / "train.py"),
-           "--launcher", "pytorch", "--cfg_file", str(CFG), "--batch_size", "2", "--workers", "0",
-           "--epochs", "1", "--output_dir", str(out), "--no_progress", "--threads", "1",
-           "--set", "DATA_CONFIG.DATA_PATH", str(tiny_synth_root)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        str(_free_port()),
+        str(ROOT_DIR / "tools" / "train.py"),
+        "--launcher",
+        "pytorch",
+        "--cfg_file",
+        str(CFG),
+        "--batch_size",
+        "2",
+        "--workers",
+        "0",
+        "--epochs",
+        "1",
+        "--output_dir",
+        str(out),
+        "--no_progress",
+        "--threads",
+        "1",
+        "--set",
+        "DATA_CONFIG.DATA_PATH",
+        str(tiny_synth_root),
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env,
-                         check=False)
+    res = subprocess.run(
+        cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env, check=False
+    )
     assert res.returncode == 0, res.stderr[-4000:]
-    state = torch.load(out / "ckpt" / "checkpoint_epoch_1.pth", map_location="cpu",
-                       weights_only=False)
+    state = torch.load(
+        out / "ckpt" / "checkpoint_epoch_1.pth", map_location="cpu", weights_only=False
+    )
     assert state["it"] == 3  # 6 samples, 2 ranks x 1 per iteration
     log = sorted(out.glob("log_train_*.txt"))[-1].read_text()
     assert "processes: 2 (DDP gloo)" in log
