@@ -545,15 +545,36 @@ def add_set_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _describe_registered(name: str) -> str:
+    """The declared keys of every registered module called `name` (any registry)."""
+    from .models.module_config import describe_module
+    from .registry import REGISTRIES
+
+    found = [(kind, reg.get(name)) for kind, reg in REGISTRIES.items() if name in reg]
+    if not found:
+        known = sorted({n for reg in REGISTRIES.values() for n in reg.names()})
+        print(f"error: no registered module {name!r} (known: {', '.join(known)})", file=sys.stderr)
+        sys.exit(2)
+    return "\n".join(f"[{kind}] {describe_module(cls)}" for kind, cls in found)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
     """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config."""
     parser = argparse.ArgumentParser(
         prog="python -m pcdet_ev.config",
         description="Print a config with every _BASE_CONFIG_ and --set override applied.",
     )
-    parser.add_argument("cfg_file", help="YAML config file")
+    parser.add_argument("cfg_file", nargs="?", help="YAML config file")
+    parser.add_argument(
+        "--describe", metavar="NAME", help="print the config keys a registered module reads"
+    )
     add_set_argument(parser)
     args = parser.parse_args(argv)
+    if args.describe:
+        sys.stdout.write(_describe_registered(args.describe) + "\n")
+        return
+    if args.cfg_file is None:
+        parser.error("give a config file (or --describe NAME)")
     try:
         config = cfg_from_yaml_file(args.cfg_file)
         if args.set_cfgs:

@@ -13,10 +13,20 @@ from pcdet_ev.datasets.synthetic.generate import GeneratorConfig
 @pytest.fixture(scope="session")
 def tiny_synth_root(tmp_path_factory) -> Path:
     """A tiny synthetic Ev-Waymo dataset: 2 train + 1 val sequences x 4 frames, 60 x 80 px,
-    written once per test session (about 10 s)."""
+    with the oracle/ sensors at every blind time, written once per test session (about 15 s)."""
     from pcdet_ev.datasets.synthetic.writer import write_dataset
 
     root = tmp_path_factory.mktemp("tiny_synth")
     config = replace(GeneratorConfig(image_shape=(60, 80)), max_substeps=2)
-    write_dataset(str(root), 3, frames=4, seed=11, workers=1, val=1, config=config, progress=False)
+    write_dataset(
+        str(root),
+        3,
+        frames=4,
+        seed=11,
+        workers=1,
+        val=1,
+        oracle=True,
+        config=config,
+        progress=False,
+    )
     return Path(root)

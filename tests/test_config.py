@@ -682,3 +682,28 @@ def test_import_custom_modules_errors(user_module):
 def test_config_error_is_one_line_and_a_value_error():
     err = ConfigError("a\n  b\nc")
     assert str(err) == "a b c" and isinstance(err, ValueError)
+
+
+def test_describe_prints_a_modules_declared_keys(tmp_path):
+    import subprocess
+    import sys
+
+    res = subprocess.run(
+        [sys.executable, "-m", "pcdet_ev.config", "--describe", "CenterHead"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("[DENSE_HEAD] CenterHead")
+    for key in ("SHARED_CONV_CHANNEL", "TARGET_ASSIGNER_CONFIG", "POST_PROCESSING"):
+        assert f"  {key}: " in res.stdout
+    bad = subprocess.run(
+        [sys.executable, "-m", "pcdet_ev.config", "--describe", "CenterHeed"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode == 2 and "CenterHead" in bad.stderr and bad.stderr.count("\n") == 1

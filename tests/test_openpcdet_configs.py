@@ -159,3 +159,31 @@ def test_unsupported_and_misspelled_keys_fail_at_build(tiny_synth_root):
     cfg.POST_PROCESSING.RECALL_THRESH = [0.5]
     with pytest.raises(ConfigError, match=r"MODEL.POST_PROCESSING: unknown key"):
         build_network(cfg, 3, train_set)
+
+
+EV_WAYMO_CONFIGS = sorted((ROOT_DIR / "cfgs" / "ev_waymo_models").glob("*.yaml"))
+
+
+@pytest.mark.parametrize(
+    "path", [p for p in EV_WAYMO_CONFIGS if p.stem != "stage1_dataset"], ids=lambda p: p.stem
+)
+def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
+    """The Ev-Waymo configs (the official range) on data in the Ev-Waymo layout: build, one
+    training iteration, one eval forward. train.py / test.py themselves are run end to end on
+    the synthetic configs (test_train_test_tools.py), which share every module and key."""
+    torch.set_num_threads(1)
+    cfg = cfg_from_yaml_file(path)
+    cfg_from_list(["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)], cfg)
+    train_set = EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    torch.manual_seed(0)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
+    ret, _, _ = model(batch)
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"])
+    model.eval()
+    test_set = EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
+    with torch.no_grad():
+        preds, _ = model(batch)
+    assert preds[0]["pred_boxes"].shape[1] == 7

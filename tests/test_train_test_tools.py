@@ -64,7 +64,13 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
     assert (out / f"{cfg.stem}.yaml").is_file()
     metrics = out / "eval" / "eval_with_train" / "epoch_1" / "val" / "metrics.json"
     doc = json.loads(metrics.read_text())
-    assert set(doc["methods"]) == {"online_hold", "online_const_velocity", "offline_box_interp"}
+    # the tiny dataset has oracle/ sensors, so the oracle_sensor row is there too
+    assert set(doc["methods"]) == {
+        "online_hold",
+        "online_const_velocity",
+        "offline_box_interp",
+        "oracle_sensor",
+    }
     assert "mAPH_L2" in doc["meta"]["active_time"]
 
     res = run_tool(
@@ -122,3 +128,96 @@ def test_tools_print_one_error_line(tmp_path):
     )
     last = res.stderr.strip().splitlines()[-1]
     assert res.returncode == 2 and last.startswith("error:") and "split file" in last, last
+
+
+def test_seeded_training_losses_repeat_exactly(tiny_synth_root):
+    """Two runs from the same seed give identical losses (the loss-regression guard)."""
+    from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
+    from pcdet_ev.datasets import build_dataloader
+    from pcdet_ev.models import build_network, load_data_to_gpu
+    from pcdet_ev.training.optimization import build_optimizer
+    from pcdet_ev.utils.common_utils import set_random_seed
+
+    torch.set_num_threads(1)
+    cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "ev_synth_models" / "stage1_rcnn.yaml")
+    cfg_from_list(["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)], cfg)
+
+    def run() -> list:
+        set_random_seed(666)
+        dataset, loader, sampler = build_dataloader(
+            cfg.DATA_CONFIG, cfg.CLASS_NAMES, 2, False, workers=0
+        )
+        model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
+        optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+        model.train()
+        losses = []
+        sampler.set_epoch(0)
+        for batch in loader:
+            load_data_to_gpu(batch, "cpu")
+            optimizer.zero_grad()
+            ret, tb, _ = model(batch)
+            ret["loss"].backward()
+            optimizer.step()
+            losses.append((float(ret["loss"].detach()), tb["rcnn_loss_cls"]))
+        return losses
+
+    first, second = run(), run()
+    assert len(first) == 3
+    assert first == second
+    assert first[0] != first[1]  # the optimizer really stepped
+
+
+def test_killed_run_resumes_from_its_last_checkpoint(tiny_synth_root, tmp_path):
+    """kill -9 mid-epoch, restart: training continues at the batch the newest readable
+    checkpoint stopped after, and ends where an uninterrupted run ends."""
+    import signal
+    import time
+
+    cfg = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
+    out = tmp_path / "exp"
+    args = [
+        "--cfg_file",
+        str(cfg),
+        "--batch_size",
+        "1",
+        "--workers",
+        "0",
+        "--output_dir",
+        str(out),
+        "--no_progress",
+        "--threads",
+        "1",
+        "--epochs",
+        "2",
+        "--skip_eval",
+        "--ckpt_save_time_interval",
+        "0",
+    ] + data_set(tiny_synth_root)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT_DIR / "tools" / "train.py"), *args],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    latest = out / "ckpt" / "latest_model.pth"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if latest.exists() and torch.load(latest, weights_only=False)["it"] >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "training ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    # a torn file left by some other crash must be skipped, never read as a checkpoint
+    (out / "ckpt" / "checkpoint_epoch_7.pth").write_bytes(b"PK\x03\x04 truncated")
+    killed_at = torch.load(latest, weights_only=False)
+    assert 0 < killed_at["iter_in_epoch"] < 6 or killed_at["epoch"] == 1
+    res = run_tool("train.py", args, tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    log = sorted(out.glob("log_train_*.txt"))[-1].read_text()
+    assert "resumed from" in log and "latest_model.pth" in log
+    assert "skipping" in log and "checkpoint_epoch_7.pth" in log
+    final = torch.load(out / "ckpt" / "checkpoint_epoch_2.pth", weights_only=False)
+    assert final["it"] == 12  # 6 samples x 2 epochs, none repeated or skipped

@@ -4,7 +4,9 @@ The detector runs once per active frame of the split. Its t = 0 detections are s
 Waymo metric at the active time, and the blind-time baselines built from them (online_hold,
 online_const_velocity, offline_box_interp; docs/EVALUATION.md) are scored under the 100 FPS
 protocol. Predictions are gathered across ranks under torch.distributed and de-duplicated by
-frame id (the eval sampler pads ranks to equal length). Rank 0 writes into `result_dir`:
+frame id (the eval sampler pads ranks to equal length). Where the dataset has `oracle/` sensor
+data (synthetic `--oracle`), `oracle_sensor` runs the detector on the true sensors at every
+blind time (rank 0). Rank 0 writes into `result_dir`:
 result.pkl (the t = 0 predictions), metrics.json (blind-time table, with the active-time
 metrics in meta.active_time), table.md and the AP-vs-time plots, and logs the table.
 """
@@ -21,7 +23,7 @@ from typing import Any, Dict, List, Mapping, Optional
 import torch
 
 from ..evaluation.baselines import offline_box_interp, online_const_velocity, online_hold
-from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time
+from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
 from ..models.builder import load_data_to_gpu
 from .distributed import gather_objects, get_dist_info
@@ -65,6 +67,62 @@ def predict_dataset(
     return {"annos": annos, "recall": recall, "seconds": time.time() - start, "frames": len(annos)}
 
 
+def oracle_predictions(
+    model: torch.nn.Module,
+    dataset: Any,
+    device: torch.device,
+    annos: List[Mapping[str, Any]],
+    *,
+    show_progress: bool = True,
+) -> List[Dict[str, Any]]:
+    """`oracle_sensor`: the detector run on the true LiDAR and image at every blind time
+    (synthetic `oracle/` data), its boxes moved from the LiDAR frame of time t into the active
+    frame with the two poses; t = 0 reuses the active-time predictions `annos`."""
+    from tqdm import tqdm
+
+    from ..evaluation.association import relative_transform, transform_boxes
+    from ..evaluation.baselines import oracle_sensor
+
+    by_frame = {a["frame_id"]: a for a in annos}
+    index_of = {frame_id_of(info): k for k, info in enumerate(dataset.infos)}
+    model.eval()
+    bar = tqdm(
+        total=len(dataset.infos) * (len(BLIND_TIMES) - 1),
+        desc="oracle_sensor",
+        dynamic_ncols=True,
+        leave=False,
+        disable=not show_progress,
+    )
+
+    def detect(info: Mapping[str, Any], t: float) -> Dict[str, Any]:
+        frame_id = frame_id_of(info)
+        if t == 0.0:
+            return by_frame.get(frame_id, _no_detections())
+        index = index_of[frame_id]
+        j = time_to_index(t, len(info["annos"]))
+        sample = dataset.oracle_sample(index, j)
+        batch = load_data_to_gpu(dataset.collate_batch([sample]), device)
+        with torch.no_grad():
+            pred_dicts, _ = model(batch)
+        anno = dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)[0]
+        move = relative_transform(info["pose_at_t"][j], info["pose"])
+        anno["boxes_lidar"] = transform_boxes(anno["boxes_lidar"], move)
+        bar.update(1)
+        return anno
+
+    preds = oracle_sensor(detect, dataset.infos, BLIND_TIMES)
+    bar.close()
+    return preds
+
+
+def _no_detections() -> Dict[str, Any]:
+    return {"name": [], "score": [], "boxes_lidar": []}
+
+
+def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
 def _merge_ranks(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
     seen, annos, recall = set(), [], {}
     for part in parts:
@@ -87,15 +145,19 @@ def score_predictions(
     annos: List[Mapping[str, Any]],
     class_names: List[str],
     methods: Optional[List[str]] = None,
+    oracle: Optional[List[Mapping[str, Any]]] = None,
 ) -> Dict[str, Any]:
     """{'active_time': Waymo metrics at t = 0, 'blind_time': {method: evaluate_blind_time
-    result}} of the t = 0 predictions `annos` and the baselines built from them."""
+    result}} of the t = 0 predictions `annos`, the baselines built from them and, if given,
+    the `oracle_sensor` predictions."""
     active = evaluate_blind_time(infos, annos, class_names, times=[0.0], warn=False)
     detections = {a["frame_id"]: a for a in annos}
     blind = {}
     for name in methods or list(BASELINE_METHODS):
         preds = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
         blind[name] = evaluate_blind_time(infos, preds, class_names, warn=False)
+    if oracle is not None:
+        blind["oracle_sensor"] = evaluate_blind_time(infos, oracle, class_names, warn=False)
     return {"active_time": active, "blind_time": blind}
 
 
@@ -140,7 +202,18 @@ def eval_one_epoch(
     for key in sorted(k for k in recall if k != "gt"):
         logger.info("recall_%s: %.4f", key, recall[key] / gt)
     class_names = list(dataset.class_names)
-    scores = score_predictions(dataset.infos, annos, class_names)
+    oracle = None
+    if hasattr(dataset, "has_oracle") and dataset.has_oracle():
+        logger.info(
+            "the dataset has oracle/ sensor data: running oracle_sensor (%d frames x %d "
+            "blind times)",
+            len(annos),
+            len(BLIND_TIMES) - 1,
+        )
+        oracle = oracle_predictions(
+            _unwrap(model), dataset, device, annos, show_progress=show_progress
+        )
+    scores = score_predictions(dataset.infos, annos, class_names, oracle=oracle)
     active = scores["active_time"]["pooled"]
     logger.info(
         "active time (t = 0): %s",

@@ -150,8 +150,8 @@ def train_model(
     ckpt_save_dir = Path(ckpt_save_dir)
     batch_size = int(train_loader.batch_size)
     dataset = train_loader.dataset
-    if merge_all_iters_to_one_epoch:
-        total_epochs = 1 if start_epoch == 0 else start_epoch
+    if merge_all_iters_to_one_epoch:  # the sampler walks every epoch's shuffle in one pass
+        total_epochs = 1
     accumulated_iter = int(start_iter)
 
     def save_latest(it: int, iter_in_epoch: int) -> None:

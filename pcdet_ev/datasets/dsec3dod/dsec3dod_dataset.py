@@ -42,11 +42,10 @@ ValueError naming the file. An empty disparity (or LiDAR) point file is valid.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -54,6 +53,7 @@ from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset, _load_npy, read_png
 from ..events import Events, cumulative_windows, read_dsec3dod_events
+from ..image_resize import positive_scale, resize_bilinear, resize_nearest
 from .dsec_io import (
     DSEC_EVENT_HEIGHT,
     DSEC_EVENT_WIDTH,
@@ -79,53 +79,12 @@ def rigid_inverse(T: np.ndarray) -> np.ndarray:  # noqa: N803
     return out
 
 
-def _axis_weights(n_in: int, n_out: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    # cv2 INTER_LINEAR: source coordinate (dst + 0.5) * in / out - 0.5, clamped to the edges.
-    src = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
-    src = np.clip(src, 0.0, n_in - 1)
-    i0 = np.floor(src).astype(np.int64)
-    i1 = np.minimum(i0 + 1, n_in - 1)
-    return i0, i1, src - i0
-
-
-def resize_bilinear(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """image (C, H, W) float32 -> (C, height, width) float32, bilinear with half-pixel centres
-    (cv2.resize INTER_LINEAR semantics, no anti-aliasing)."""
-    c, h, w = image.shape
-    if (h, w) == (height, width):
-        return image
-    r0, r1, wr = _axis_weights(h, height)
-    c0, c1, wc = _axis_weights(w, width)
-    img = image.astype(np.float64)
-    rows = img[:, r0] * (1 - wr)[None, :, None] + img[:, r1] * wr[None, :, None]
-    out = rows[:, :, c0] * (1 - wc) + rows[:, :, c1] * wc
-    return np.ascontiguousarray(out, dtype=np.float32)
-
-
-def resize_nearest(grids: np.ndarray, height: int, width: int) -> np.ndarray:
-    """grids (..., H, W) -> (..., height, width), nearest with source index floor(dst * in / out)
-    (torch F.interpolate mode 'nearest')."""
-    h, w = grids.shape[-2:]
-    if (h, w) == (height, width):
-        return grids
-    rows = (np.arange(height) * h) // height
-    cols = (np.arange(width) * w) // width
-    return np.ascontiguousarray(grids[..., rows[:, None], cols[None, :]])
-
-
-def _scale(value: Any, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{key}: expected a positive number, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{key}: expected a positive number, got {value}")
-    return float(value)
-
-
 @DATASET.register
 class DSEC3DODDataset(EvWaymoDataset):
     """DSEC-3DOD samples in EvWaymoDataset's contract (layout and keys in the module docstring)."""
 
     EVENT_SOURCES = ("raw", "voxel", "h5")
+    DEFAULT_IMAGE_SCALE = 0.5  # the official DSEC-3DOD configs
 
     def __init__(
         self,
@@ -142,9 +101,8 @@ class DSEC3DODDataset(EvWaymoDataset):
         if self.pcd_source not in PCD_SOURCES:
             raise ValueError(f"PCD_SOURCE: expected one of {PCD_SOURCES}, got {self.pcd_source!r}")
         max_dist = dataset_cfg.get("MAX_DIST", None)
-        self.max_dist = None if max_dist is None else _scale(max_dist, "MAX_DIST")
-        self.image_scale = _scale(dataset_cfg.get("IMAGE_SCALE", 0.5), "IMAGE_SCALE")
-        self.event_scale = _scale(dataset_cfg.get("EVENT_SCALE", 0.5), "EVENT_SCALE")
+        self.max_dist = None if max_dist is None else positive_scale(max_dist, "MAX_DIST")
+        self.event_scale = positive_scale(dataset_cfg.get("EVENT_SCALE", 0.5), "EVENT_SCALE")
         ev_cfg = dataset_cfg.get("EVENTS", {}) or {}
         size = ev_cfg.get("SENSOR_SIZE", [DSEC_EVENT_HEIGHT, DSEC_EVENT_WIDTH])
         if len(size) != 2 or any(int(v) < 1 for v in size):

@@ -72,6 +72,7 @@ from ..events import (
     window_event_array,
     window_voxel_grids,
 )
+from ..image_resize import positive_scale, resize_bilinear, resize_nearest, scaled_shape
 from ..processor import mode_value
 
 __all__ = ["EvWaymoDataset", "read_png"]
@@ -116,6 +117,7 @@ class EvWaymoDataset(DatasetTemplate):
     """
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
+    DEFAULT_IMAGE_SCALE = 1.0  # the official Ev-Waymo configs use 0.5 on the 1920 x 1280 camera
 
     def __init__(
         self,
@@ -160,6 +162,9 @@ class EvWaymoDataset(DatasetTemplate):
         self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
         self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
         self.train_with_speed = bool(dataset_cfg.get("TRAIN_WITH_SPEED", False))
+        self.image_scale = positive_scale(
+            dataset_cfg.get("IMAGE_SCALE", self.DEFAULT_IMAGE_SCALE), "IMAGE_SCALE"
+        )
         self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
         self.infos: List[Dict[str, Any]] = []
         self.include_data(self.split)
@@ -281,14 +286,23 @@ class EvWaymoDataset(DatasetTemplate):
         return seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz"
 
     def _event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
-        """(H, W) of the event sensor (hook): Ev-Waymo's events are pixel-aligned with image_0."""
-        return tuple(image_shape)
+        """(H, W) of the event sensor (hook): Ev-Waymo's events are pixel-aligned with image_0
+        at its file resolution, before IMAGE_SCALE."""
+        if self.image_scale == 1.0:
+            return tuple(image_shape)
+        given = info["image"].get("image_shape_0")
+        if given is not None:
+            return tuple(int(v) for v in given)
+        return tuple(int(round(v / self.image_scale)) for v in image_shape)
 
     def _to_image_grid(self, grids: np.ndarray, image_shape: tuple) -> np.ndarray:
-        """Sensor-size grids (T, bins, h, w) -> image-size (T, bins, H, W) (hook: identity)."""
-        return grids
+        """Sensor-size grids (T, bins, h, w) -> image-size (T, bins, H, W) (hook): resized by
+        nearest, as the official loader's F.interpolate, when IMAGE_SCALE is not 1."""
+        return resize_nearest(grids, *image_shape)
 
-    event_coord_scale = 1.0  # event pixel -> image pixel (DSEC: EVENT_SCALE)
+    @property
+    def event_coord_scale(self) -> float:  # event pixel -> image pixel (DSEC: EVENT_SCALE)
+        return self.image_scale
 
     def _event_data(
         self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
@@ -420,6 +434,9 @@ class EvWaymoDataset(DatasetTemplate):
             )
         except (KeyError, ValueError) as err:
             raise ValueError(f"{where}: bad camera calibration: {err}") from None
+        if self.image_scale != 1.0:  # the official Ev-Waymo loader halves the 1920 x 1280 image
+            image = resize_bilinear(image, *scaled_shape(h, w, self.image_scale))
+            calib = calib.scaled(self.image_scale)
         return image, calib
 
     def get_raw_sample(self, index: int, rng: np.random.Generator) -> Dict[str, Any]:
@@ -457,6 +474,43 @@ class EvWaymoDataset(DatasetTemplate):
             },
             "rng": rng,
         }
+
+    # ------------------------------------------------------------------------------ oracle
+    def has_oracle(self) -> bool:
+        """True when every sequence has `oracle/` sensor data (synthetic `--oracle` datasets)."""
+        return bool(self.sequences) and all(
+            (self.root_path / seq / "oracle" / "lidar_fov").is_dir() for seq in self.sequences
+        )
+
+    def oracle_sample(self, index: int, label_index: int) -> Dict[str, Any]:
+        """The test sample of `index` with the true LiDAR and image at label time
+        `label_index` / len(annos) (`oracle/lidar_fov/NNNN_j.npy`, `oracle/image_0/NNNN_j.png`,
+        points in the LiDAR frame of that time) instead of the active frame's; GT boxes of that
+        time. The `oracle_sensor` method runs the detector on it."""
+        info = self.infos[index]
+        seq_dir = Path(info["_seq_dir"])
+        idx, j = int(info["sample_idx"]), int(label_index)
+        where = f"{info['_info_path']} (sample_idx {idx}, oracle j = {j})"
+        data = self.get_raw_sample(index, self.sample_rng(index))
+        data["points"] = self._points(seq_dir / "oracle" / "lidar_fov" / f"{idx:04d}_{j}.npy")
+        data["images"] = read_png(seq_dir / "oracle" / "image_0" / f"{idx:04d}_{j}.png")
+        if data["images"].shape[1:] != tuple(data["image_shape"]):
+            raise ValueError(
+                f"{where}: oracle image {data['images'].shape[1:]} differs from "
+                f"image_0 {tuple(data['image_shape'])}"
+            )
+        ids: Dict[Any, int] = {}
+        data["gt_boxes"], data["gt_names"] = self._labels(info["annos"][j], ids, where)
+        for key in ("gt_boxes_seq", "gt_names_seq", "event_voxels", "events", "event_counts"):
+            data.pop(key, None)
+        data["blind_times"] = np.zeros(0, np.float32)
+        data = self.prepare_data(data)
+        data.pop("gt_boxes_with_velocity", None)
+        id_col = data["gt_boxes"].shape[1] - 2
+        data["gt_boxes"] = np.ascontiguousarray(np.delete(data["gt_boxes"], id_col, axis=1))
+        data["calib_K"] = data["calib"].K.astype(np.float32)
+        data["T_cam_lidar"] = data["calib"].T_cam_lidar.astype(np.float32)
+        return data
 
     def __getitem__(self, index: int) -> Dict[str, Any]:
         for attempt in range(self.max_resample):

@@ -11,6 +11,9 @@ Steps and their keys:
   and every `gt_boxes_seq[t] (G_t, 7 + C)` / `gt_names_seq[t]` (boxes whose centre leaves the
   range are dropped).
 - `shuffle_points`: modifies `points` (row order; uses `data_dict["rng"]` when present).
+- `pad_image` (TARGET_SHAPE [W, H], the official loaders' step): zero-pads `images` (3, H, W)
+  and `event_voxels` (T, bins, H, W) at the bottom and right to (H_t, W_t), so pixel
+  coordinates and K are unchanged; `image_shape` keeps the true size (projection bounds).
 - `transform_points_to_voxels`: requires `points (N, 3 + C)` float32; adds `voxels (M, T, 3 + C)`
   float32, `voxel_coords (M, 3)` int32 `[z, y, x]`, `voxel_num_points (M,)` int32.
 """
@@ -129,6 +132,33 @@ class DataProcessor:
         data_dict["voxel_num_points"] = num_points
         return data_dict
 
+    def pad_image(self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None) -> Any:
+        if data_dict is None:
+            target = config.get("TARGET_SHAPE") if config else None
+            if (
+                not isinstance(target, (list, tuple))
+                or len(target) != 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in target)
+            ):
+                raise ValueError(
+                    f"DATA_PROCESSOR pad_image.TARGET_SHAPE: expected [W, H] positive ints, "
+                    f"got {target!r}"
+                )
+            return partial(self.pad_image, config=config)
+        width, height = config["TARGET_SHAPE"]
+        for key in ("images", "event_voxels"):
+            if key not in data_dict:
+                continue
+            arr = data_dict[key]
+            h, w = arr.shape[-2:]
+            if h > height or w > width:
+                raise ValueError(
+                    f"pad_image: {key} is {w} x {h}, larger than TARGET_SHAPE {width} x {height}"
+                )
+            pad = [(0, 0)] * (arr.ndim - 2) + [(0, height - h), (0, width - w)]
+            data_dict[key] = np.pad(arr, pad)  # zeros at the bottom / right: pixels keep their K
+        return data_dict
+
     def forward(self, data_dict: Dict[str, Any]) -> Dict[str, Any]:
         """Runs every configured step in order (keys: see the module docstring)."""
         for step in self.data_processor_queue:
@@ -139,6 +169,7 @@ class DataProcessor:
 
 
 _STEPS = {
+    "pad_image",
     "mask_points_and_boxes_outside_range",
     "shuffle_points",
     "transform_points_to_voxels",

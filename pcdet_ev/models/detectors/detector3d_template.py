@@ -165,15 +165,18 @@ class Detector3DTemplate(nn.Module):
         self.global_step += 1
 
     # ------------------------------------------------------------------------------ building
-    def build_networks(self) -> nn.ModuleList:
-        """Builds every configured module; returns them (also registered as attributes)."""
+    def build_networks(self) -> List[nn.Module]:
+        """Builds every configured module; returns them in order. They are registered once, as
+        the topology attributes (`vfe`, `backbone_3d`, ...): the list is a plain list, as in
+        OpenPCDet, so state-dict keys are OpenPCDet's (`backbone_3d.conv1...`), never doubled
+        under `module_list.N`."""
         info = self.model_info_dict
         for attr, section, registry in MODULE_TOPOLOGY:
             module = self._build_module(attr, section, registry, info)
             self.add_module(attr, module)
             if module is not None:
                 info["module_list"].append(module)
-        return nn.ModuleList(info["module_list"])
+        return list(info["module_list"])
 
     def _candidates(self, attr: str, info: Dict[str, Any]) -> Dict[str, Any]:
         """The keyword arguments a module of topology entry `attr` may take."""
@@ -391,6 +394,8 @@ class Detector3DTemplate(nn.Module):
         update: Dict[str, torch.Tensor] = {}
         report: Dict[str, List[str]] = {"missing": [], "unexpected": [], "mismatched": []}
         for key, val in model_state.items():
+            if key.startswith("module_list."):
+                continue  # checkpoints of pcdet_ev < 0.2 held every module twice
             if key not in own:
                 report["unexpected"].append(key)
                 continue

@@ -1,0 +1,7 @@
+# Ev-Waymo as the stage-1 (active-time) detector reads it: the official front-half range and
+# voxels (cfgs/dataset_configs/ev_waymo_dataset.yaml), no events, only the t = 0 labels.
+_BASE_CONFIG_: cfgs/dataset_configs/ev_waymo_dataset.yaml
+
+BLIND_TIMES: {train: [0.0], test: [0.0]}
+EVENTS:
+  OUTPUT: []            # the active-time detector reads no events

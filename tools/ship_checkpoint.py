@@ -1,0 +1,38 @@
+"""Copy a training checkpoint without its optimizer state, for shipping under checkpoints/.
+
+    python tools/ship_checkpoint.py output/.../ckpt/checkpoint_epoch_8.pth \\
+        checkpoints/ev_synth_models/centerpoint_res.pth
+
+The result is still OpenPCDet's checkpoint dict (epoch, it, model_state, version;
+optimizer_state None), so `tools/test.py --ckpt` and `--pretrained_model` read it; it cannot
+resume training (no optimizer state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pcdet_ev.training.checkpoint import read_checkpoint, save_checkpoint
+from pcdet_ev.training.tool_utils import run_tool
+
+
+def main(argv: list) -> None:
+    parser = argparse.ArgumentParser(description="Strip a checkpoint's optimizer state")
+    parser.add_argument("src")
+    parser.add_argument("dst")
+    args = parser.parse_args(argv)
+    state = read_checkpoint(args.src)
+    state["optimizer_state"] = None
+    # pcdet_ev < 0.2 also stored every module under module_list.N: the weights once suffice
+    state["model_state"] = {
+        k: v for k, v in state["model_state"].items() if not k.startswith("module_list.")
+    }
+    path = save_checkpoint(state, Path(args.dst))
+    size = path.stat().st_size / 2**20
+    print(f"{path}: epoch {state.get('epoch')}, iteration {state.get('it')}, {size:.1f} MB")
+
+
+if __name__ == "__main__":
+    run_tool(main, sys.argv[1:])
