@@ -4,6 +4,9 @@ _BASE_CONFIG_: cfgs/ev_synth_models/centerpoint_pillar.yaml
 
 DATA_CONFIG:
   _BASE_CONFIG_: cfgs/ev_waymo_models/stage1_dataset.yaml
+  # 0.32 m pillars need a grid divisible by the BEV strides' product 4 (OpenPCDet's pillar
+  # configs use +-74.88 for the same reason): 236 x 468 pillars
+  POINT_CLOUD_RANGE: [0, -74.88, -2, 75.52, 74.88, 4]
   DATA_PROCESSOR:
     - NAME: mask_points_and_boxes_outside_range
       REMOVE_OUTSIDE_BOXES: True

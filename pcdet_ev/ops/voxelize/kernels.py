@@ -46,10 +46,12 @@ MAX_SPECIALISED_VOXEL_FLOATS = 64
 
 def _make_points_to_voxels_kernel(fixed_points: int, fixed_features: int):
     """The voxelization kernel with max_points / the feature count fixed at compile time (> 0)
-    or read from the arguments (0). Closures are cached per value (numba keys the on-disk cache
-    by the closure variables)."""
+    or read from the arguments (0). Each variant gets its own qualified name, so its on-disk
+    cache (index and data files) is its own: numba numbers a function's cache entries by the
+    length of its index, so two processes compiling two variants of one shared index at the same
+    time wrote different kernels under the same file name, and a third process then loaded the
+    wrong machine code ("NRT_adapt_ndarray_to_python: descr is NULL")."""
 
-    @njit(cache=True)
     def kernel(
         points, pc_min, voxel_size, grid_size, max_points, max_voxels, bx, by, table_buf, keys_buf
     ):
@@ -114,7 +116,9 @@ def _make_points_to_voxels_kernel(fixed_points: int, fixed_features: int):
                     num_points[vid] = k + 1
         return voxels, coords, num_points, m
 
-    return kernel
+    kernel.__name__ = f"points_to_voxels_{fixed_points}x{fixed_features}"
+    kernel.__qualname__ = kernel.__name__
+    return njit(cache=True)(kernel)
 
 
 @njit(cache=True)
