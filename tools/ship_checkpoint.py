@@ -5,7 +5,9 @@
 
 The result is still OpenPCDet's checkpoint dict (epoch, it, model_state, version;
 optimizer_state None), so `tools/test.py --ckpt` and `--pretrained_model` read it; it cannot
-resume training (no optimizer state).
+resume training (no optimizer state). `--half` stores the float weights as float16 (half the
+size; loading casts them back to the model's float32), for models above the 20 MB the
+repository ships; evaluate the shipped file itself for the figures you publish.
 """
 
 from __future__ import annotations
@@ -22,12 +24,15 @@ def main(argv: list) -> None:
     parser = argparse.ArgumentParser(description="Strip a checkpoint's optimizer state")
     parser.add_argument("src")
     parser.add_argument("dst")
+    parser.add_argument("--half", action="store_true", help="store float weights as float16")
     args = parser.parse_args(argv)
     state = read_checkpoint(args.src)
     state["optimizer_state"] = None
     # pcdet_ev < 0.2 also stored every module under module_list.N: the weights once suffice
     state["model_state"] = {
-        k: v for k, v in state["model_state"].items() if not k.startswith("module_list.")
+        k: (v.half() if args.half and v.is_floating_point() else v)
+        for k, v in state["model_state"].items()
+        if not k.startswith("module_list.")
     }
     path = save_checkpoint(state, Path(args.dst))
     size = path.stat().st_size / 2**20
