@@ -226,6 +226,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
         class_names: Sequence[str],
         output_path: Optional[Path] = None,
         time_index: int = 0,
+        num_steps: int = 10,
     ) -> List[Dict[str, Any]]:
         """Detector outputs -> the prediction entries the evaluation takes (OpenPCDet's name).
 
@@ -233,10 +234,10 @@ class DatasetTemplate(torch.utils.data.Dataset):
         1-based}, tensors or arrays. Returns one dict per sample {frame_id, time_index, t, name
         (K,) str, score (K,), boxes_lidar (K, 7), pred_labels (K,), metadata}, the format of
         `evaluation.blind_time` (frame ids as `frame_id_of` gives them, carried by the batch).
-        `time_index` is the label index of the outputs (0: the active time).
+        `time_index` is the label index of the outputs (0: the active time) among `num_steps`
+        label times per interval (Ev-Waymo's 100 FPS labels: 10).
         """
         names_table = np.asarray(list(class_names), dtype=str)
-        num_steps = 10
         annos = []
 
         def arr(pred: Mapping[str, Any], key: str) -> np.ndarray:
@@ -253,9 +254,6 @@ class DatasetTemplate(torch.utils.data.Dataset):
                     f"[{labels.min()}, {labels.max()}]"
                 )
             metadata = batch_dict["metadata"][k] if "metadata" in batch_dict else {}
-            labels_idx = metadata.get("label_indices") if isinstance(metadata, Mapping) else None
-            if labels_idx is not None and len(labels_idx):
-                num_steps = max(num_steps, int(np.max(labels_idx)) + 1)
             annos.append(
                 {
                     "frame_id": str(batch_dict["frame_id"][k]),

@@ -411,11 +411,8 @@ class Detector3DTemplate(nn.Module):
                 )
                 continue
             update[key] = val
-        report["missing"] = [
-            k
-            for k in own
-            if k not in update and k not in {m.split(" ")[0] for m in report["mismatched"]}
-        ]
+        mismatched = {m.split(" ")[0] for m in report["mismatched"]}
+        report["missing"] = [k for k in own if k not in update and k not in mismatched]
         own.update(update)
         self.load_state_dict(own)
         report["loaded"] = sorted(update)
