@@ -309,7 +309,9 @@ IMAGE_BACKBONE = Registry(
 EVENT_BACKBONE = Registry(
     "EVENT_BACKBONE",
     "cls(model_cfg=MODEL.EVENT_BACKBONE, input_channels=int (event voxel bins, 5)); "
-    "forward maps event voxels (B, bins, H, W) to stride-4 event features.",
+    "forward(event_voxels (N, bins, H, W) float) -> (N, C, ceil(H / 4), ceil(W / 4)) (N: the "
+    "blind-time windows of a batch, flattened); attributes num_event_features (C) and "
+    "feature_stride (4).",
 )
 DETECTOR = Registry(
     "DETECTOR",

@@ -186,4 +186,5 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
     with torch.no_grad():
         preds, _ = model(batch)
-    assert preds[0]["pred_boxes"].shape[1] == 7
+    first = preds[0][0] if isinstance(preds[0], list) else preds[0]  # Ev3DOD: one per t
+    assert first["pred_boxes"].shape[1] == 7

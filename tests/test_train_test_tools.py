@@ -68,6 +68,7 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
     assert set(doc["methods"]) == {
         "online_hold",
         "online_const_velocity",
+        "online_kalman",
         "offline_box_interp",
         "oracle_sensor",
     }

@@ -2,7 +2,7 @@
 
     python tools/eval_predictions.py --gt data/ev_synth/*/*_interpolate_fov_bbox_lidar_check.pkl \\
         --pred output/preds.pkl --out output/eval --method ev3dod \\
-        [--baselines online_hold online_const_velocity offline_box_interp]
+        [--baselines online_hold online_const_velocity online_kalman offline_box_interp]
 
 --gt takes pickles of 100 FPS info lists (a folder is searched for *interpolate*.pkl); --pred
 pickles hold a list of prediction dicts (docs/EVALUATION.md), or a dict {"predictions": [...],

@@ -20,7 +20,7 @@ from typing import Optional
 
 import torch
 
-from pcdet_ev.config import add_set_argument, log_config_to_file
+from pcdet_ev.config import ROOT_DIR, add_set_argument, log_config_to_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network
 from pcdet_ev.training.checkpoint import list_epoch_checkpoints, read_checkpoint
@@ -46,6 +46,12 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
         type=str,
         default=None,
         help="--eval_all: folder of checkpoint_epoch_N.pth (default the experiment's ckpt/)",
+    )
+    parser.add_argument(
+        "--oracle_cache",
+        default=str(ROOT_DIR / "output" / "cache" / "oracle_sensor"),
+        help="folder of cached oracle_sensor predictions, keyed by the stage-1 weights and "
+        "the data ('none': always recompute)",
     )
     parser.add_argument("--eval_all", action="store_true", help="evaluate every epoch checkpoint")
     parser.add_argument("--eval_tag", type=str, default="default", help="evaluation sub-folder")
@@ -113,6 +119,7 @@ def main(argv: Optional[list] = None) -> None:
             logger=logger,
             save_to_file=args.save_to_file,
             show_progress=not args.no_progress,
+            oracle_cache_dir=None if args.oracle_cache == "none" else Path(args.oracle_cache),
         )
         if scores is not None:
             active = scores["active_time"]["pooled"]

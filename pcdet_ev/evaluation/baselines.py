@@ -9,6 +9,11 @@ score, boxes_lidar (K, 7)), so it is scored exactly like Ev-3DOD:
   (Hungarian on BEV centre distance, class-gated), then each associated box extrapolated with a
   constant turn rate and velocity model (CTRV); unassociated boxes are held. Online: it uses the
   past only. The paper does not report it.
+- ``online_kalman``: a Kalman tracker over all past frames of the sequence (AB3DMOT-style:
+  predict, associate as above, update, birth, death after ``max_age`` missed periods) in the
+  world frame, constant velocity with the heading filter's turn rate; each detection's box at t
+  is its track's filtered box propagated by t, or the detection held while the track is new.
+  What one would deploy without an event camera; online. The paper does not report it.
 - ``offline_box_interp``: the current and the next active frame's detections associated, centre
   and size interpolated linearly, heading by SLERP (shortest arc); unassociated boxes are held.
   It uses the future, so it is an oracle.
@@ -25,6 +30,7 @@ active period; frames ``g`` samples apart are ``g`` periods apart.
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -329,6 +335,245 @@ def offline_box_interp(
     )
 
 
+# ---------------------------------------------------------------- online Kalman tracker
+
+# Motion uncertainty of the tracker, per active period (0.1 s). acceleration: sigma of the white
+# acceleration noise (m/period^2; 0.03 is 3 m/s^2, a firm brake); yaw_acceleration: the same for
+# the turn rate (rad/period^2); size: random walk of the box sizes (m/period); initial_velocity /
+# initial_yaw_rate: sigma of a new track's (zero) velocity and turn rate.
+DEFAULT_PROCESS_NOISE: Dict[str, float] = {
+    "acceleration": 0.03,
+    "yaw_acceleration": 0.01,
+    "size": 0.01,
+    "initial_velocity": 1.0,
+    "initial_vertical_velocity": 0.1,
+    "initial_yaw_rate": 0.05,
+}
+# Detector noise the tracker assumes: sigma of the centre (m, each axis), heading (rad) and size
+# (m) of a detection.
+DEFAULT_MEASUREMENT_NOISE: Dict[str, float] = {"position": 0.1, "heading": 0.05, "size": 0.1}
+
+
+def _noise_params(
+    given: Mapping[str, float], default: Mapping[str, float], label: str
+) -> Dict[str, float]:
+    """The defaults updated by `given`, or ValueError naming an unknown key or a bad value."""
+    if not isinstance(given, Mapping):
+        raise ValueError(f"{label}: expected a dict with keys from {sorted(default)}, got {given}")
+    out = dict(default)
+    for key, value in given.items():
+        if key not in default:
+            raise ValueError(f"{label}: unknown key '{key}' (known: {sorted(default)})")
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = math.nan
+        if not (math.isfinite(number) and number > 0):
+            raise ValueError(f"{label}['{key}']: expected a finite number > 0, got {value!r}")
+        out[key] = number
+    return out
+
+
+def turn_matrices(omega: float, dt: float) -> Tuple[np.ndarray, np.ndarray]:
+    """(A (2, 2), R (2, 2)) of a BEV velocity v turning at omega for dt: moves A v, ends R v."""
+    angle = omega * dt
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    if abs(angle) < 1e-6:
+        # The series of sin(a) / omega and (1 - cos(a)) / omega: no 0 / 0 when not turning.
+        return dt * np.array([[1.0, -0.5 * angle], [0.5 * angle, 1.0]]), rot
+    return np.array([[s, c - 1.0], [1.0 - c, s]]) / omega, rot
+
+
+class _Track:
+    """One object's filtered state in the world frame: three small linear Kalman filters.
+
+    Centre [x, y, z, vx, vy, vz] with the BEV velocity turning at the heading filter's rate
+    (constant velocity and turn rate, linear once the rate is given); [heading, yaw rate] with
+    constant rate; the sizes as a random walk.
+    """
+
+    def __init__(self, name: str, box: np.ndarray, q: Mapping[str, float], r: Mapping[str, float]):
+        self.name = name
+        self.x = np.concatenate([box[0:3], np.zeros(3)])
+        v0 = [q["initial_velocity"] ** 2] * 2 + [q["initial_vertical_velocity"] ** 2]
+        self.p = np.diag([r["position"] ** 2] * 3 + v0)
+        self.h = np.array([box[6], 0.0])
+        self.ph = np.diag([r["heading"] ** 2, q["initial_yaw_rate"] ** 2])
+        self.size = box[3:6].copy()
+        self.size_var = np.full(3, r["size"] ** 2)
+        self.hits = 1
+        self.since_update = 0
+
+    def predict(self, dt: float, q: Mapping[str, float]) -> None:
+        """Moves the state dt periods on, adding the process noise."""
+        a, rot = turn_matrices(float(self.h[1]), dt)
+        f = np.eye(6)
+        f[0:2, 3:5] = a
+        f[3:5, 3:5] = rot
+        f[2, 5] = dt
+        g = np.array([0.5 * dt * dt, dt])
+        gg = np.outer(g, g)
+        qa = np.zeros((6, 6))
+        for i in range(3):  # white acceleration noise per axis
+            qa[np.ix_([i, i + 3], [i, i + 3])] = q["acceleration"] ** 2 * gg
+        self.x = f @ self.x
+        self.p = f @ self.p @ f.T + qa
+        fh = np.array([[1.0, dt], [0.0, 1.0]])
+        self.h = fh @ self.h
+        self.ph = fh @ self.ph @ fh.T + q["yaw_acceleration"] ** 2 * gg
+        self.size_var = self.size_var + q["size"] ** 2 * dt
+        self.since_update += int(dt)
+
+    def update(self, box: np.ndarray, r: Mapping[str, float]) -> None:
+        """Folds in one detection box (7,) in the world frame."""
+        s = self.p[0:3, 0:3] + r["position"] ** 2 * np.eye(3)
+        gain = np.linalg.solve(s, self.p[0:3]).T  # P H^T S^-1, S symmetric
+        self.x = self.x + gain @ (box[0:3] - self.x[0:3])
+        self.p = self.p - gain @ self.p[0:3]
+        self.p = 0.5 * (self.p + self.p.T)
+        # The heading residual modulo pi: a detector's heading flip is not a half turn.
+        gain_h = self.ph[:, 0] / (self.ph[0, 0] + r["heading"] ** 2)
+        self.h = self.h + gain_h * float(wrap_half_turn(box[6] - self.h[0]))
+        self.h[0] = float(wrap_angle(self.h[0]))
+        self.ph = self.ph - np.outer(gain_h, self.ph[0])
+        gain_s = self.size_var / (self.size_var + r["size"] ** 2)
+        self.size = self.size + gain_s * (box[3:6] - self.size)
+        self.size_var = (1.0 - gain_s) * self.size_var
+        self.hits += 1
+        self.since_update = 0
+
+    def box(self) -> np.ndarray:
+        """The filtered box (7,) in the world frame."""
+        return np.concatenate([self.x[0:3], self.size, self.h[0:1]])
+
+    def propagate(self, ts: np.ndarray, heading: float) -> np.ndarray:
+        """World boxes (T, 7) ts (T,) periods on; the heading starts at `heading` (its branch)."""
+        out = np.empty((len(ts), 7))
+        for j, t in enumerate(ts):
+            a, _ = turn_matrices(float(self.h[1]), float(t))
+            out[j, 0:2] = self.x[0:2] + a @ self.x[3:5]
+            out[j, 2] = self.x[2] + self.x[5] * t
+        out[:, 3:6] = self.size
+        out[:, 6] = wrap_angle(heading + self.h[1] * ts)
+        return out
+
+
+def _sequences(
+    infos: Sequence[Mapping[str, Any]], table: _FrameTable
+) -> Dict[str, List[Tuple[int, Mapping[str, Any]]]]:
+    """{sequence_name: [(sample_idx, info)] sorted} of every predicted and context frame."""
+    for info in infos:
+        if "sequence_name" not in info or "sample_idx" not in info:
+            raise ValueError(
+                f"info of frame '{frame_id_of(info)}': needs 'sequence_name' and 'sample_idx' "
+                "to order the frames of its sequence"
+            )
+        _sample_index(info)
+    by_seq: Dict[str, List[Tuple[int, Mapping[str, Any]]]] = {}
+    for (seq, idx), info in table.by_seq.items():
+        by_seq.setdefault(seq, []).append((idx, info))
+    return {seq: sorted(frames, key=lambda item: item[0]) for seq, frames in by_seq.items()}
+
+
+def _track_step(
+    tracks: List[_Track],
+    det: Mapping[str, np.ndarray],
+    pose: np.ndarray,
+    limits: MaxDistance,
+    q: Mapping[str, float],
+    r: Mapping[str, float],
+) -> Tuple[List[_Track], List[Optional[_Track]]]:
+    """Associates and updates predicted tracks with one frame; returns (tracks, track per det)."""
+    to_lidar = relative_transform(np.eye(4), pose)
+    world = transform_boxes(det["boxes_lidar"], pose)
+    predicted = np.array([t.box() for t in tracks]).reshape(-1, 7)
+    names = np.array([t.name for t in tracks], dtype=str)
+    ia, ib = associate_boxes(
+        det["boxes_lidar"], det["name"], transform_boxes(predicted, to_lidar), names, limits
+    )
+    of_det: List[Optional[_Track]] = [None] * len(world)
+    for i, j in zip(ia, ib):
+        tracks[j].update(world[i], r)
+        of_det[i] = tracks[j]
+    for i in np.setdiff1d(np.arange(len(world)), ia):
+        track = _Track(str(det["name"][i]), world[i], q, r)
+        tracks.append(track)
+        of_det[i] = track
+    return tracks, of_det
+
+
+def online_kalman(
+    infos: Sequence[Mapping[str, Any]],
+    detections: Detections,
+    times: Sequence[float] = BLIND_TIMES,
+    *,
+    num_steps: int = 10,
+    max_distance: MaxDistance = DEFAULT_MAX_DISTANCE,
+    max_frame_gap: int = 1,
+    context_infos: Sequence[Mapping[str, Any]] = (),
+    process_noise: Mapping[str, float] = DEFAULT_PROCESS_NOISE,
+    measurement_noise: Mapping[str, float] = DEFAULT_MEASUREMENT_NOISE,
+    max_age: int = 2,
+    min_hits: int = 2,
+) -> List[Dict[str, Any]]:
+    """Predictions for every (info, t): a Kalman tracker over the detections up to the frame.
+
+    Each sequence is walked in sample_idx order (infos and context_infos); tracks live in the
+    world frame, are predicted to each frame, associated with its detections (Hungarian on BEV
+    centre distance, class-gated, max_distance per period scaled by the gap) and updated;
+    unmatched detections start tracks, tracks missed more than max_age periods end, and a gap
+    over max_frame_gap samples ends them all. Each detection's box at t is its track's filtered
+    box propagated t periods (in the detection's heading branch), or the detection held while its
+    track has fewer than min_hits updates. process_noise / measurement_noise override keys of
+    DEFAULT_PROCESS_NOISE / DEFAULT_MEASUREMENT_NOISE.
+    """
+    if int(max_frame_gap) < 1:
+        raise ValueError(f"max_frame_gap: expected an int >= 1, got {max_frame_gap}")
+    if int(max_age) < 0 or int(min_hits) < 1:
+        raise ValueError(f"max_age >= 0 and min_hits >= 1 expected, got {max_age}, {min_hits}")
+    q = _noise_params(process_noise, DEFAULT_PROCESS_NOISE, "process_noise")
+    r = _noise_params(measurement_noise, DEFAULT_MEASUREMENT_NOISE, "measurement_noise")
+    table = _FrameTable(infos, context_infos)
+    indices = _time_indices(times, num_steps)
+    ts = np.array([index_to_time(k, num_steps) for k in indices], dtype=np.float64)
+    wanted = set(table.frame_ids)
+    missing: Dict[str, None] = {}
+    entries: Dict[str, List[Dict[str, Any]]] = {}
+    for frames in _sequences(infos, table).values():
+        tracks: List[_Track] = []
+        last = None
+        for idx, info in frames:
+            frame_id = frame_id_of(info)
+            det = _frame_detections(detections, frame_id, missing)
+            pose = check_pose(info.get("pose"), f"info of frame '{frame_id}': field 'pose'")
+            gap = 1 if last is None else idx - last
+            if gap > int(max_frame_gap):
+                tracks = []
+            for track in tracks:
+                track.predict(float(gap), q)
+            last = idx
+            limits = _scaled_limits(max_distance, gap)
+            tracks, of_det = _track_step(tracks, det, pose, limits, q, r)
+            tracks = [t for t in tracks if t.since_update <= int(max_age)]
+            if frame_id not in wanted:
+                continue
+            boxes = np.broadcast_to(det["boxes_lidar"], (len(ts),) + det["boxes_lidar"].shape)
+            boxes = boxes.copy()
+            to_lidar = relative_transform(np.eye(4), pose)
+            world = transform_boxes(det["boxes_lidar"], pose)
+            for i, track in enumerate(of_det):
+                if track is None or track.hits < int(min_hits):
+                    continue  # tentative: held
+                heading = world[i, 6] + float(wrap_half_turn(track.h[0] - world[i, 6]))
+                boxes[:, i] = transform_boxes(track.propagate(ts, heading), to_lidar)
+            entries[frame_id] = [
+                _entry(frame_id, k, num_steps, det, boxes[j]) for j, k in enumerate(indices)
+            ]
+    _warn_missing(missing, "online_kalman")
+    return [entry for frame_id in table.frame_ids for entry in entries[frame_id]]
+
+
 def oracle_sensor(
     detect_fn: DetectFn,
     infos: Sequence[Mapping[str, Any]],
@@ -409,5 +654,6 @@ def detections_at_time(
 BASELINES: Dict[str, Callable[..., List[Dict[str, Any]]]] = {
     "online_hold": online_hold,
     "online_const_velocity": online_const_velocity,
+    "online_kalman": online_kalman,
     "offline_box_interp": offline_box_interp,
 }

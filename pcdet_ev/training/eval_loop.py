@@ -1,18 +1,21 @@
-"""Evaluation of a stage-1 detector (tools/test.py, and train.py after training).
+"""Evaluation of a detector (tools/test.py, and train.py after training).
 
 The detector runs once per active frame of the split. Its t = 0 detections are scored with the
 Waymo metric at the active time, and the blind-time baselines built from them (online_hold,
-online_const_velocity, offline_box_interp; docs/EVALUATION.md) are scored under the 100 FPS
-protocol. Predictions are gathered across ranks under torch.distributed and de-duplicated by
-frame id (the eval sampler pads ranks to equal length). Where the dataset has `oracle/` sensor
-data (synthetic `--oracle`), `oracle_sensor` runs the detector on the true sensors at every
-blind time (rank 0). Rank 0 writes into `result_dir`:
-result.pkl (the t = 0 predictions), metrics.json (blind-time table, with the active-time
-metrics in meta.active_time), table.md and the AP-vs-time plots, and logs the table.
+online_const_velocity, online_kalman, offline_box_interp; docs/EVALUATION.md) are scored under
+the 100 FPS protocol; a blind-time detector (Ev3DOD) is scored beside them on its own
+predictions at every t. Predictions are gathered across ranks under torch.distributed and
+de-duplicated by (frame id, time index) (the eval sampler pads ranks to equal length). Where
+the dataset has `oracle/` sensor data (synthetic `--oracle`), `oracle_sensor` runs the (stage-1)
+detector on the true sensors at every blind time (rank 0, cached by `active_fingerprint`).
+Rank 0 writes into `result_dir`: result.pkl (all predictions), metrics.json (blind-time table,
+with the active-time metrics in meta.active_time), table.md and the AP-vs-time plots, and logs
+the table.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import pickle
@@ -22,7 +25,12 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import torch
 
-from ..evaluation.baselines import offline_box_interp, online_const_velocity, online_hold
+from ..evaluation.baselines import (
+    offline_box_interp,
+    online_const_velocity,
+    online_hold,
+    online_kalman,
+)
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
 from ..models.builder import load_data_to_gpu
@@ -33,6 +41,7 @@ __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predi
 BASELINE_METHODS = {
     "online_hold": online_hold,
     "online_const_velocity": online_const_velocity,
+    "online_kalman": online_kalman,
     "offline_box_interp": offline_box_interp,
 }
 
@@ -63,8 +72,29 @@ def predict_dataset(
             pred_dicts, recall_dict = model(batch)
         for key, val in recall_dict.items():
             recall[key] = recall.get(key, 0) + int(val)
-        annos += dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)
-    return {"annos": annos, "recall": recall, "seconds": time.time() - start, "frames": len(annos)}
+        annos += prediction_entries(dataset, batch, pred_dicts)
+    frames = len({a["frame_id"] for a in annos})
+    return {"annos": annos, "recall": recall, "seconds": time.time() - start, "frames": frames}
+
+
+def prediction_entries(
+    dataset: Any, batch: Mapping[str, Any], pred_dicts: List[Any]
+) -> List[Dict[str, Any]]:
+    """Prediction entries of one batch: a stage-1 detector gives one dict per sample (t = 0);
+    a blind-time detector (Ev3DOD) one list per sample over its `blind_times` (B, T)."""
+    if not pred_dicts or isinstance(pred_dicts[0], Mapping):
+        return dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)
+    times = batch["blind_times"]
+    times = times.detach().cpu().numpy() if torch.is_tensor(times) else times
+    entries = []
+    for b, per_time in enumerate(pred_dicts):
+        one = {k: batch[k][b : b + 1] for k in ("frame_id", "metadata") if k in batch}
+        for k, pred in enumerate(per_time):
+            index = time_to_index(float(times[b][k]), len(BLIND_TIMES))
+            entries += dataset.generate_prediction_dicts(
+                one, [pred], dataset.class_names, time_index=index
+            )
+    return entries
 
 
 def oracle_predictions(
@@ -103,7 +133,10 @@ def oracle_predictions(
         sample = dataset.oracle_sample(index, j)
         batch = load_data_to_gpu(dataset.collate_batch([sample]), device)
         with torch.no_grad():
-            pred_dicts, _ = model(batch)
+            if hasattr(model, "active_predictions"):  # a blind-time detector's stage 1
+                pred_dicts = model.active_predictions(batch)
+            else:
+                pred_dicts, _ = model(batch)
         anno = dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)[0]
         move = relative_transform(info["pose_at_t"][j], info["pose"])
         anno["boxes_lidar"] = transform_boxes(anno["boxes_lidar"], move)
@@ -127,8 +160,9 @@ def _merge_ranks(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
     seen, annos, recall = set(), [], {}
     for part in parts:
         for anno in part["annos"]:
-            if anno["frame_id"] not in seen:  # the eval sampler repeats frames to pad ranks
-                seen.add(anno["frame_id"])
+            key = (anno["frame_id"], anno.get("time_index", 0))
+            if key not in seen:  # the eval sampler repeats frames to pad ranks
+                seen.add(key)
                 annos.append(anno)
         for key, val in part["recall"].items():
             recall[key] = recall.get(key, 0) + val
@@ -136,7 +170,7 @@ def _merge_ranks(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
         "annos": annos,
         "recall": recall,
         "seconds": max(p["seconds"] for p in parts),
-        "frames": len(annos),
+        "frames": len({a["frame_id"] for a in annos}),
     }
 
 
@@ -146,19 +180,89 @@ def score_predictions(
     class_names: List[str],
     methods: Optional[List[str]] = None,
     oracle: Optional[List[Mapping[str, Any]]] = None,
+    model_name: Optional[str] = None,
 ) -> Dict[str, Any]:
     """{'active_time': Waymo metrics at t = 0, 'blind_time': {method: evaluate_blind_time
-    result}} of the t = 0 predictions `annos`, the baselines built from them and, if given,
-    the `oracle_sensor` predictions."""
-    active = evaluate_blind_time(infos, annos, class_names, times=[0.0], warn=False)
-    detections = {a["frame_id"]: a for a in annos}
+    result}} of the predictions `annos`: their t = 0 entries give the active-time metrics and
+    the baselines; with `model_name` (a blind-time detector) all of them are scored as that
+    method too. The `oracle_sensor` predictions are scored when given."""
+    active_annos = [a for a in annos if int(a.get("time_index", 0)) == 0]
+    active = evaluate_blind_time(infos, active_annos, class_names, times=[0.0], warn=False)
+    detections = {a["frame_id"]: a for a in active_annos}
     blind = {}
+    if model_name is not None:
+        blind[model_name] = evaluate_blind_time(infos, annos, class_names, warn=False)
     for name in methods or list(BASELINE_METHODS):
         preds = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
         blind[name] = evaluate_blind_time(infos, preds, class_names, warn=False)
     if oracle is not None:
         blind["oracle_sensor"] = evaluate_blind_time(infos, oracle, class_names, warn=False)
     return {"active_time": active, "blind_time": blind}
+
+
+def active_fingerprint(model: torch.nn.Module, dataset: Any) -> str:
+    """sha1 of what the active-time detections depend on: the stage-1 weights (those of
+    `model.active_state_dict()` where the model has it, e.g. Ev3DOD's frozen stage 1) and the
+    dataset's frames and point / image processing, so a stage-1 detector and an Ev3DOD built on
+    it share their `oracle_sensor` predictions."""
+    model = _unwrap(model)
+    state = model.active_state_dict() if hasattr(model, "active_state_dict") else model.state_dict()
+    digest = hashlib.sha1()
+    for key in sorted(state):
+        if key == "global_step":
+            continue
+        digest.update(key.encode())
+        digest.update(state[key].detach().float().cpu().numpy().tobytes())
+    cfg = dataset.dataset_cfg
+    facts = {
+        "root": str(Path(dataset.root_path).resolve()),
+        "frames": [frame_id_of(info) for info in dataset.infos],
+        **{
+            k: cfg.get(k)
+            for k in (
+                "POINT_CLOUD_RANGE",
+                "DATA_PROCESSOR",
+                "POINT_FEATURE_ENCODING",
+                "IMAGE_SCALE",
+            )
+        },
+    }
+    digest.update(json.dumps(facts, sort_keys=True, default=str).encode())
+    return digest.hexdigest()[:16]
+
+
+def cached_oracle_predictions(
+    model: torch.nn.Module,
+    dataset: Any,
+    device: torch.device,
+    annos: List[Mapping[str, Any]],
+    cache_dir: Optional[Path],
+    logger: logging.Logger,
+    show_progress: bool = True,
+) -> List[Dict[str, Any]]:
+    """`oracle_predictions`, read from / written to `cache_dir/<active_fingerprint>.pkl`
+    (None: no cache). It costs one stage-1 run per (frame, blind time)."""
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{active_fingerprint(model, dataset)}.pkl"
+        if path.is_file():
+            logger.info("oracle_sensor: predictions of this stage-1 detector read from %s", path)
+            with open(path, "rb") as f:
+                return pickle.load(f)
+    logger.info(
+        "the dataset has oracle/ sensor data: running oracle_sensor (%d frames x %d blind times)",
+        len(dataset.infos),
+        len(BLIND_TIMES) - 1,
+    )
+    oracle = oracle_predictions(_unwrap(model), dataset, device, annos, show_progress=show_progress)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(oracle, f)
+        tmp.replace(path)
+        logger.info("oracle_sensor predictions cached in %s", path)
+    return oracle
 
 
 def eval_one_epoch(
@@ -171,12 +275,17 @@ def eval_one_epoch(
     logger: Optional[logging.Logger] = None,
     save_to_file: bool = False,
     show_progress: bool = True,
+    oracle_cache_dir: Optional[Path] = None,
 ) -> Optional[Dict[str, Any]]:
-    """Predicts, gathers, scores and writes the reports; returns the scores on rank 0."""
+    """Predicts, gathers, scores and writes the reports; returns the scores on rank 0.
+
+    A blind-time detector (one with `BLIND_TIME_METHOD`, e.g. Ev3DOD: "ev3dod") predicts every
+    (frame, t) and is scored beside the baselines built from its own t = 0 boxes."""
     logger = logger or logging.getLogger(__name__)
     result_dir = Path(result_dir)
     dataset = loader.dataset
     rank, world = get_dist_info()
+    method = getattr(_unwrap(model), "BLIND_TIME_METHOD", None)
     logger.info("*************** EPOCH %s EVALUATION *****************", epoch_id)
     part = predict_dataset(model, loader, device, show_progress=show_progress, logger=logger)
     merged = _merge_ranks(gather_objects(part))
@@ -184,11 +293,13 @@ def eval_one_epoch(
         return None
     result_dir.mkdir(parents=True, exist_ok=True)
     annos = merged["annos"]
+    frames = merged["frames"]
     logger.info(
-        "%d frames in %.1f s (%.3f s/frame over %d process(es))",
-        merged["frames"],
+        "%d frames (%d predictions) in %.1f s (%.3f s/frame over %d process(es))",
+        frames,
+        len(annos),
         merged["seconds"],
-        merged["seconds"] / max(len(annos), 1) * world,
+        merged["seconds"] / max(frames, 1) * world,
         world,
     )
     with open(result_dir / "result.pkl", "wb") as f:
@@ -204,16 +315,11 @@ def eval_one_epoch(
     class_names = list(dataset.class_names)
     oracle = None
     if hasattr(dataset, "has_oracle") and dataset.has_oracle():
-        logger.info(
-            "the dataset has oracle/ sensor data: running oracle_sensor (%d frames x %d "
-            "blind times)",
-            len(annos),
-            len(BLIND_TIMES) - 1,
+        active_annos = [a for a in annos if int(a.get("time_index", 0)) == 0]
+        oracle = cached_oracle_predictions(
+            model, dataset, device, active_annos, oracle_cache_dir, logger, show_progress
         )
-        oracle = oracle_predictions(
-            _unwrap(model), dataset, device, annos, show_progress=show_progress
-        )
-    scores = score_predictions(dataset.infos, annos, class_names, oracle=oracle)
+    scores = score_predictions(dataset.infos, annos, class_names, oracle=oracle, model_name=method)
     active = scores["active_time"]["pooled"]
     logger.info(
         "active time (t = 0): %s",
@@ -221,9 +327,10 @@ def eval_one_epoch(
     )
     table_active = format_results_table({"detector (t = 0)": scores["active_time"]}, class_names)
     table_blind = format_results_table(scores["blind_time"], class_names)
+    source = f"{method} and the" if method else "the"
     text = (
-        f"## Active time (t = 0), {len(annos)} frames\n\n{table_active}\n\n"
-        f"## Blind time (t = 0 ... 0.9), baselines from the detector's t = 0 boxes\n\n"
+        f"## Active time (t = 0), {frames} frames\n\n{table_active}\n\n"
+        f"## Blind time (t = 0 ... 0.9): {source} baselines from the detector's t = 0 boxes\n\n"
         f"{table_blind}\n"
     )
     (result_dir / "table.md").write_text(text)
@@ -233,10 +340,10 @@ def eval_one_epoch(
         scores["blind_time"],
         meta={
             "epoch": str(epoch_id),
-            "frames": len(annos),
+            "frames": frames,
             "active_time": {k: float(v) for k, v in active.items()},
             "recall": {k: v / gt for k, v in recall.items() if k != "gt"},
-            "seconds_per_frame": merged["seconds"] / max(len(annos), 1) * world,
+            "seconds_per_frame": merged["seconds"] / max(frames, 1) * world,
         },
     )
     plot_ap_vs_time(scores["blind_time"], result_dir / "plots", class_names)

@@ -225,13 +225,13 @@ def build_optimizer(model: nn.Module, optim_cfg: Mapping) -> torch.optim.Optimiz
     weight_decay=WEIGHT_DECAY)`; adam_onecycle / adam_cosineanneal: `AdamW(lr=LR, betas=BETAS or
     (0.9, 0.99), weight_decay=WEIGHT_DECAY)`, whose lr and beta1 the scheduler drives (see the
     module docstring for what of OpenPCDet's fastai wrapper this reproduces). Frozen parameters
-    are included but never updated: torch skips parameters without a gradient.
+    (requires_grad False, e.g. Ev3DOD's stage 1) are left out, so they carry no optimizer state.
     """
     check_optimization_cfg(optim_cfg)
     name = optim_cfg["OPTIMIZER"]
     lr = float(optim_cfg["LR"])
     weight_decay = float(optim_cfg["WEIGHT_DECAY"])
-    params = list(model.parameters())
+    params = [p for p in model.parameters() if p.requires_grad]
     if name == "adam":
         return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     if name == "sgd":

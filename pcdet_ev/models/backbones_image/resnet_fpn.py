@@ -275,17 +275,8 @@ class ResNetFPN(nn.Module):
             )
         self.load_state_dict(state, strict=True)
 
-    def forward(self, batch_dict: dict) -> dict:
-        """images (B, C, H, W) float in [0, 1] -> adds image_features (B, OUT_CHANNELS,
-        ceil(H / 4), ceil(W / 4)) and image_features_stride = 4."""
-        images = batch_dict["images"]
-        if images.dim() != 4 or images.shape[1] != self.input_channels:
-            raise ValueError(
-                f"images: expected shape (B, {self.input_channels}, H, W), "
-                f"got {tuple(images.shape)}"
-            )
-        if not images.is_floating_point():
-            raise ValueError(f"images: expected a float tensor in [0, 1], got {images.dtype}")
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) float -> (B, OUT_CHANNELS, ceil(H / 4), ceil(W / 4)) stride-4 features."""
         x = (images - self.pixel_mean.to(images.dtype)) / self.pixel_std.to(images.dtype)
         x = self.stem(x)
         feats = []
@@ -298,6 +289,19 @@ class ResNetFPN(nn.Module):
         for i in range(len(feats) - 2, -1, -1):
             lateral = self.lateral_convs[i](feats[i])
             top = lateral + F.interpolate(top, size=lateral.shape[-2:], mode="nearest")
-        batch_dict["image_features"] = self.reduce(self.fpn_conv(top))
+        return self.reduce(self.fpn_conv(top))
+
+    def forward(self, batch_dict: dict) -> dict:
+        """images (B, C, H, W) float in [0, 1] -> adds image_features (B, OUT_CHANNELS,
+        ceil(H / 4), ceil(W / 4)) and image_features_stride = 4."""
+        images = batch_dict["images"]
+        if images.dim() != 4 or images.shape[1] != self.input_channels:
+            raise ValueError(
+                f"images: expected shape (B, {self.input_channels}, H, W), "
+                f"got {tuple(images.shape)}"
+            )
+        if not images.is_floating_point():
+            raise ValueError(f"images: expected a float tensor in [0, 1], got {images.dtype}")
+        batch_dict["image_features"] = self.encode(images)
         batch_dict["image_features_stride"] = OUTPUT_STRIDE
         return batch_dict

@@ -23,7 +23,7 @@ convolutions run as matrix products on (rows, C) tensors.
 
 from __future__ import annotations
 
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -150,9 +150,41 @@ def apply_pointwise(layers: nn.Module, x: torch.Tensor, owned: bool = False) -> 
 
 def _pool(x: torch.Tensor, method: str) -> torch.Tensor:
     """(P, nsample, C) -> (P, C)."""
-    # amax: no argmax indices; ties (the first hit repeated in the padding slots) share one
-    # source row, so splitting the gradient among them changes nothing downstream.
-    return x.amax(dim=1) if method == "max_pool" else x.mean(dim=1)
+    if method != "max_pool":
+        return x.mean(dim=1)
+    # Ties (the first hit repeated in the padding slots) share one source row, so where the
+    # gradient of a tie goes changes nothing downstream: without autograd amax (no indices);
+    # with it max, whose backward is one scatter (amax's re-finds the ties: ~3x slower).
+    return x.max(dim=1).values if torch.is_grad_enabled() else x.amax(dim=1)
+
+
+def _max_pool_hits(
+    rest: Sequence[nn.Module],
+    table: torch.Tensor,
+    per_query: Optional[torch.Tensor],
+    idx: torch.Tensor,
+    empty: torch.Tensor,
+) -> torch.Tensor:
+    """Max pooling over the real hits of each ball only: the slots after a ball's hits repeat
+    its first hit (identical rows, so the same maximum) and empty balls pool to zeros, so the
+    MLP runs on the (query, hit) pairs alone (about half the rows of the padded layout).
+    table (M, C) first-layer source terms, per_query (P, C) / (C,) / None, idx (P, nsample),
+    empty (P,) -> (P, C_out)."""
+    p = idx.shape[0]
+    hit = torch.ones_like(idx, dtype=torch.bool)
+    hit[:, 1:] = idx[:, 1:] != idx[:, :1]
+    hit &= ~empty[:, None]
+    query, slot = torch.nonzero(hit, as_tuple=True)
+    h = table.index_select(0, idx[query, slot].long())
+    if per_query is not None:
+        h = h - (per_query.index_select(0, query) if per_query.dim() == 2 else per_query)
+    out = apply_pointwise(rest, h, owned=True)
+    pooled = out.new_zeros(p, out.shape[1])
+    if query.numel() == 0:
+        return pooled
+    return pooled.scatter_reduce(
+        0, query[:, None].expand(-1, out.shape[1]), out, "amax", include_self=False
+    )
 
 
 def _check_msg(radii: Sequence[float], nsamples: Sequence[int], mlps: Sequence, method: str):
@@ -209,6 +241,20 @@ class StackSAModuleMSG(nn.Module):
                 nn.init.constant_(m.weight, 1.0)
                 nn.init.constant_(m.bias, 0.0)
 
+    def group(
+        self,
+        query_xyz: torch.Tensor,
+        query_batch: torch.Tensor,
+        src_xyz: torch.Tensor,
+        src_batch: torch.Tensor,
+    ) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        """Per radius, the ball query (idx (P, nsample) int32, empty (P,) bool) of
+        ``group_neighbours``: what ``forward(groups=...)`` reuses for new source features."""
+        return [
+            group_neighbours(query_xyz, query_batch, src_xyz, src_batch, radius, nsample)
+            for radius, nsample in zip(self.radii, self.nsamples)
+        ]
+
     def forward(
         self,
         query_xyz: torch.Tensor,
@@ -216,22 +262,23 @@ class StackSAModuleMSG(nn.Module):
         src_xyz: torch.Tensor,
         src_batch: torch.Tensor,
         src_features: torch.Tensor,
+        groups: Optional[Sequence[Tuple[torch.Tensor, torch.Tensor]]] = None,
     ) -> torch.Tensor:
         """query_xyz (P, 3), query_batch (P,) long, src_xyz (M, 3), src_batch (M,) long,
-        src_features (M, C) -> pooled (P, out_channels)."""
+        src_features (M, C) -> pooled (P, out_channels). `groups`: the ``group`` of these
+        points, when the caller already has it (the same points with other features)."""
         p = query_xyz.shape[0]
         if p == 0:
             return src_features.new_zeros(0, self.out_channels)
+        if groups is None:
+            groups = self.group(query_xyz, query_batch, src_xyz, src_batch)
         # Coordinates relative to the mean query: the products below subtract large W s and W q,
         # which in float32 would otherwise lose precision at 75 m.
         centre = query_xyz.detach().mean(dim=0, keepdim=True)
         src_rel = (src_xyz - centre).to(src_features.dtype)
         query_rel = (query_xyz - centre).to(src_features.dtype)
         outputs = []
-        for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
-            idx, empty = group_neighbours(
-                query_xyz, query_batch, src_xyz, src_batch, radius, nsample
-            )
+        for (idx, empty), nsample, mlp in zip(groups, self.nsamples, self.mlps):
             keep = (~empty).to(src_features.dtype)[:, None]
             # The first 1x1 conv of [rel_xyz, features] (OpenPCDet's channel order) is linear, so
             # it is evaluated once per source row and once per query, then gathered:
@@ -252,6 +299,13 @@ class StackSAModuleMSG(nn.Module):
                 rest = rest[1:]
             elif per_query is not None:
                 per_query = per_query * keep  # empty balls: zero inputs, zero conv output
+            # With BN in training mode the padded rows enter its batch statistics (OpenPCDet's
+            # training semantics), so only then the padded layout runs.
+            batch_stats = any(isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training
+                              for m in rest)  # fmt: skip
+            if self.pool_method == "max_pool" and not batch_stats:
+                outputs.append(_max_pool_hits(rest, table, per_query, idx, empty))
+                continue
             h = _gather_rows(_with_zero_row(table), idx)
             if per_query is not None:
                 # In place only without autograd (on a view it would cost a copy in backward).

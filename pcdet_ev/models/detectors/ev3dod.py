@@ -1,0 +1,236 @@
+"""Ev3DOD: the stage-1 RGB-LiDAR detector, frozen, plus the blind-time event path (Fig. 2(b)).
+
+MODEL holds the stage-1 sections (VFE ... ROI_HEAD, loaded with ``--pretrained_model`` and
+frozen: eval mode, no gradients, no optimizer state) plus ``EVENT_BACKBONE`` (an event encoder)
+and ``EVENT_ROI_HEAD`` (``V3DEFHead``). For a batch of B samples carrying T blind times each
+(``blind_times (B, T)``, ``event_voxels (B, T, bins, H, W)``):
+
+1. the active step runs **once per sample**: stage 1 gives B0, p0 (the t = 0 predictions) and
+   V0; the head's ``prepare`` pools V0 on B0's RoI grids;
+2. all T windows of the batch run as one batch through the event encoder and the head's
+   ``blind``, giving the motion and its confidence per (sample, t, box).
+
+Eval output: ``(pred_dicts, recall_dict)`` with ``pred_dicts[b][k]`` the
+``{pred_boxes (K, 7), pred_scores (K,), pred_labels (K,)}`` of sample b at ``blind_times[b,
+k]``: t = 0 is stage 1's own output, t > 0 the moved boxes B_t with p_t = p0 * p_{0->t}.
+Training: RoIs are stage 1's detections matched to the t = 0 GT plus jittered GT boxes
+(``V3DEFHead.sample_training_rois``), targets followed to t by object id.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Iterator, List, Mapping, Tuple
+
+import torch
+from torch import nn
+
+from ...config import ConfigError
+from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
+from ..module_config import check_module_cfg
+from ..roi_heads.v3d_ef_head import decode_motion
+from .centerpoint import CenterPoint
+from .detector3d_template import MODEL_KEYS, _build_kwargs
+
+__all__ = ["Ev3DOD"]
+
+
+@DETECTOR.register
+class Ev3DOD(CenterPoint):
+    """Frozen stage 1 (computed once per sample) -> event encoder + V3D-EF head per blind time."""
+
+    BLIND_TIME_METHOD = "ev3dod"
+    CONFIG_KEYS = {
+        **MODEL_KEYS,
+        "EVENT_BACKBONE": "mapping: the event encoder (EVENT_BACKBONE registry: EventResNetFPN, "
+        "EventSmallConv)",
+        "EVENT_ROI_HEAD": "mapping: the blind-time head (ROI_HEAD registry: V3DEFHead)",
+    }
+
+    def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
+        super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
+        if self.roi_head is None:
+            raise ConfigError("MODEL.ROI_HEAD: Ev3DOD's stage 1 needs a RoI head (B0, p0, V0)")
+        info = self.model_info_dict
+        if "num_event_bins" not in info:
+            raise ConfigError(
+                "DATA_CONFIG: Ev3DOD needs a dataset with event voxel grids (EVENTS.NUM_BINS)"
+            )
+        self.event_backbone = None
+        if self.model_cfg.get("EVENT_BACKBONE") is not None:
+            self.event_backbone = self._build_section(
+                "EVENT_BACKBONE", EVENT_BACKBONE, {"input_channels": info["num_event_bins"]}
+            )
+        channels = int(getattr(self.event_backbone, "num_event_features", 0) or 0)
+        self.event_roi_head = self._build_section(
+            "EVENT_ROI_HEAD",
+            ROI_HEAD,
+            {"backbone_channels": info.get("backbone_channels", {}), "event_channels": channels},
+        )
+        if self.event_roi_head.use_events and self.event_backbone is None:
+            raise ConfigError(
+                f"MODEL.EVENT_BACKBONE: FUSION {self.event_roi_head.fusion!r} uses events, so "
+                "an event encoder is needed"
+            )
+        for module in self.module_list:
+            for p in module.parameters():
+                p.requires_grad_(False)
+        self.active_calls = 0  # samples that went through the active step (tests count it)
+        self.train(self.training)
+
+    def _build_section(self, section: str, registry: Any, candidates: Dict[str, Any]) -> nn.Module:
+        cfg = self.model_cfg.get(section)
+        where = f"MODEL.{section}"
+        if not isinstance(cfg, Mapping) or "NAME" not in cfg:
+            raise ConfigError(f"{where}: expected a section with NAME (known: "
+                              f"{', '.join(registry.names())})")  # fmt: skip
+        try:
+            cls = registry.get(cfg["NAME"])
+        except KeyError as exc:
+            raise ConfigError(f"{where}.NAME: {exc}") from None
+        check_module_cfg(cls, cfg, where)
+        return cls(model_cfg=cfg, **_build_kwargs(cls, candidates, where))
+
+    def train(self, mode: bool = True) -> Ev3DOD:
+        """Stage 1 stays in eval mode (frozen BN statistics, no dropout) whatever the mode."""
+        super().train(mode)
+        for module in self.module_list:
+            module.eval()
+        return self
+
+    def stage1_named_modules(self) -> Iterator[Tuple[str, nn.Module]]:
+        for attr in ("vfe", "backbone_3d", "map_to_bev_module", "backbone_2d", "image_backbone",
+                     "dense_head", "roi_head"):  # fmt: skip
+            module = getattr(self, attr, None)
+            if module is not None:
+                yield attr, module
+
+    def active_state_dict(self) -> Dict[str, torch.Tensor]:
+        """The frozen stage-1 weights, keyed as in a stage-1 detector's state dict."""
+        return {
+            f"{attr}.{key}": val
+            for attr, module in self.stage1_named_modules()
+            for key, val in module.state_dict().items()
+        }
+
+    # ------------------------------------------------------------------------------ active
+    @torch.no_grad()
+    def active_predictions(self, batch_dict: Dict[str, Any]) -> List[dict]:
+        """The active step: stage 1 on the batch (once per sample) -> its t = 0 pred_dicts; the
+        batch keeps V0 (multi_scale_3d_features) and the voxel centroids."""
+        for module in self.module_list:
+            batch_dict = module(batch_dict)
+        pred_dicts, recall = self.post_processing(batch_dict)
+        batch_dict["active_recall"] = recall
+        self.active_calls += int(batch_dict["batch_size"])
+        return pred_dicts
+
+    # ------------------------------------------------------------------------------ forward
+    def forward(self, batch_dict: Dict[str, Any]) -> Tuple[Any, ...]:
+        if not self.training:
+            state = self.active_step(batch_dict)
+            times = batch_dict["blind_times"]
+            # t = 0 is stage 1's own answer: only the t > 0 slots run the event path.
+            slots = torch.nonzero((times > 0).any(dim=0), as_tuple=True)[0]
+            voxels = batch_dict["event_voxels"][:, slots] if "event_voxels" in batch_dict else None
+            blind = self.blind_step(state, voxels, slots.numel())
+            outputs = []
+            for b, pred0 in enumerate(state["preds0"]):
+                per_slot = iter(blind[b])
+                outputs.append([pred0 if float(t) == 0.0 else next(per_slot) for t in times[b]])
+            return outputs, batch_dict.pop("active_recall", {})
+        preds0 = self.active_predictions(batch_dict)
+        head = self.event_roi_head
+        times = batch_dict["blind_times"]
+        sampled = head.sample_training_rois(
+            [p["pred_boxes"] for p in preds0],
+            [p["pred_labels"] for p in preds0],
+            batch_dict["gt_boxes"],
+            batch_dict["gt_obj_ids"],
+        )
+        rois, labels = sampled["rois"], sampled["roi_labels"]
+        ctx = head.prepare(batch_dict, rois)
+        context = {"ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}
+        voxels = batch_dict["event_voxels"] if head.use_events else None
+        codes, logits = self._codes(context, voxels, times.shape[1])
+        targets = head.assign_targets(rois, labels, sampled["roi_obj_ids"], codes,
+                                      batch_dict["gt_boxes_seq"])  # fmt: skip
+        head.forward_ret_dict = {"codes": codes, "logits": logits, "rois": rois, **targets}
+        loss, tb_dict = head.get_loss()
+        return {"loss": loss}, tb_dict, {}
+
+    @torch.no_grad()
+    def active_step(self, batch_dict: Dict[str, Any]) -> Dict[str, Any]:
+        """Eval: everything that does not depend on t, once per active frame: stage 1 (B0, p0,
+        V0) and the head's ``prepare`` on B0. Returns the state ``blind_step`` reuses."""
+        preds0 = self.active_predictions(batch_dict)
+        rois, scores0, labels = _pad_predictions(preds0)
+        ctx = self.event_roi_head.prepare(batch_dict, rois) if rois.shape[1] else None
+        return {"preds0": preds0, "rois": rois, "scores0": scores0, "labels": labels,
+                "ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}  # fmt: skip
+
+    @torch.no_grad()
+    def blind_step(
+        self, state: Mapping[str, Any], event_voxels: Any, num_times: int
+    ) -> List[List[dict]]:
+        """Eval: the boxes of each sample at `num_times` blind times from their event voxel
+        grids event_voxels (B, S, bins, H, W) (None without an event path) -> per sample a list
+        of S pred_dicts {pred_boxes B_t, pred_scores p_t = p0 * p_{0->t}, pred_labels}."""
+        rois, labels = state["rois"], state["labels"]
+        codes = logits = None
+        if state["ctx"] is not None and num_times > 0:
+            codes, logits = self._codes(state, event_voxels, num_times)
+        head = self.event_roi_head
+        outputs = []
+        for b, pred0 in enumerate(state["preds0"]):
+            n = int((labels[b] > 0).sum())
+            if codes is None or n == 0:
+                outputs.append([pred0] * num_times)
+                continue
+            outputs.append(
+                [
+                    {
+                        "pred_boxes": decode_motion(codes[b, i, :n], rois[b, :n]),
+                        "pred_scores": head.fuse_scores(state["scores0"][b, :n], logits[b, i, :n]),
+                        "pred_labels": labels[b, :n],
+                    }
+                    for i in range(num_times)
+                ]
+            )
+        return outputs
+
+    def _codes(
+        self, state: Mapping[str, Any], event_voxels: Any, num_times: int
+    ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Motion codes (B, S, R, 4) and confidence logits (B, S, R) of the S = num_times
+        windows: all of them run as one batch through the event encoder and the head."""
+        head = self.event_roi_head
+        features, stride = None, 4.0
+        if head.use_events:
+            b, s = event_voxels.shape[0], event_voxels.shape[1]
+            feats = self.event_backbone(event_voxels.flatten(0, 1))
+            features = feats.view(b, s, *feats.shape[1:])
+            stride = float(self.event_backbone.feature_stride)
+        codes, logits = head.blind(state["ctx"], features, stride, state["calib_K"],
+                                   state["T_cam_lidar"], state["image_shape"])  # fmt: skip
+        if features is None:  # no event path: one motion for every t
+            codes = codes.expand(-1, num_times, -1, -1)
+            logits = logits.expand(-1, num_times, -1)
+        return codes, logits
+
+
+_CAMERA_KEYS = ("calib_K", "T_cam_lidar", "image_shape")
+
+
+def _pad_predictions(preds: List[dict]) -> Tuple[torch.Tensor, ...]:
+    """pred_dicts -> rois (B, K, 7), scores (B, K), labels (B, K) (0 = padding), K the max."""
+    k = max([len(p["pred_boxes"]) for p in preds] + [0])
+    ref = preds[0]["pred_boxes"]
+    rois = ref.new_zeros(len(preds), k, 7)
+    scores = ref.new_zeros(len(preds), k)
+    labels = torch.zeros(len(preds), k, dtype=torch.long, device=ref.device)
+    for b, p in enumerate(preds):
+        n = len(p["pred_boxes"])
+        rois[b, :n] = p["pred_boxes"][:, :7]
+        scores[b, :n] = p["pred_scores"]
+        labels[b, :n] = p["pred_labels"].long()
+    return rois, scores, labels

@@ -1,0 +1,589 @@
+"""V3DEFHead: Ev-3DOD's blind-time head (the paper's Sec. 3.3-3.5; DESIGN §4).
+
+For the active-time boxes B0 of a sample and any number T of blind times t, from the event
+features of [0, t) and the frozen active-time voxel features V0:
+
+1. **Virtual 3D event features.** The voxel-point centroids of the non-empty voxels of each
+   pooled level (x_conv3, x_conv4; ``batch_dict['voxel_centroids']``, as the stage-1 RoI head
+   computed them) are projected with ``calib_K`` and ``T_cam_lidar`` of the (augmented) sample
+   and the event features are sampled there bilinearly.
+2. **RoI grid pooling, separately.** 6x6x6 grid points per box; the virtual event features and
+   V0 are each pooled by their own multi-radius ball-query blocks (``StackSAModuleMSG``) and
+   concatenated **after** pooling (FUSION ``after``). The ball query and the V0 pooling do not
+   depend on t, so ``prepare`` runs them once per sample and ``blind`` reuses them for every t.
+3. **Implicit motion field** -> shared FC -> (a) motion (dx, dy, dz, dalpha) in B0's frame,
+   coded as the ResidualCoder (dx, dy over the box diagonal, dz over its height), B_t = g(B0, M)
+   with the size kept (``box_utils.boxes_from_box_frame``); (b) motion confidence, trained with
+   the paper's IoU ramp between B_t and the GT at t (theta_L, theta_H), BCE; p_t = p0 * p_{0->t}.
+
+Ablation switches: FUSION ``after`` (ours) | ``before`` (V0 and event features concatenated per
+centroid, pooled together) | ``lidar_only`` | ``event_only``; NONEMPTY_MASK False samples the
+event features at the RoI grid points themselves instead of at the non-empty voxels' centroids;
+MOTION_CONFIDENCE False keeps p0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ...config import ConfigError
+from ...ops.iou3d_nms import boxes_iou3d
+from ...registry import ROI_HEAD
+from ...utils import box_utils, loss_utils
+from ...utils.common_utils import limit_period
+from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
+from .roi_head_template import make_fc_layers
+
+__all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion"]
+
+FUSION_MODES = ("after", "before", "lidar_only", "event_only")
+SCORE_FUSIONS = ("product", "sqrt")
+
+DEFAULTS: Dict[str, Any] = {
+    "FUSION": "after",
+    "NONEMPTY_MASK": True,
+    "MOTION_CONFIDENCE": True,
+    "SCORE_FUSION": "product",
+    "SHARED_FC": [128, 128],
+    "REG_FC": [128, 128],
+    "CLS_FC": [128, 128],
+    "DP_RATIO": 0.3,
+}
+GRID_DEFAULTS: Dict[str, Any] = {
+    "FEATURES_SOURCE": ["x_conv3", "x_conv4"],
+    "GRID_SIZE": 6,
+    "POOL_LAYERS": {
+        "x_conv3": {"MLPS": [[16, 16], [16, 16]], "POOL_RADIUS": [0.8, 1.2], "NSAMPLE": [8, 8]},
+        "x_conv4": {"MLPS": [[32, 32], [32, 32]], "POOL_RADIUS": [1.2, 2.4], "NSAMPLE": [8, 8]},
+    },
+    "EVENT_MLPS": [32],
+}
+TARGET_DEFAULTS: Dict[str, Any] = {
+    "ROI_PER_IMAGE": 96,
+    "USE_DETECTIONS": True,
+    "MATCH_IOU": 0.3,
+    "GT_JITTER": {"COPIES": 1, "CENTER_STD": 0.1, "SIZE_STD": 0.05, "HEADING_STD": 0.05},
+    "CONF_IOU_LOW": 0.25,
+    "CONF_IOU_HIGH": 0.75,
+}
+LOSS_DEFAULTS: Dict[str, Any] = {
+    "REG_WEIGHT": 1.0,
+    "CORNER_WEIGHT": 1.0,
+    "SCORE_WEIGHT": 1.0,
+    "CODE_WEIGHTS": [1.0, 1.0, 1.0, 1.0],
+}
+
+
+def _section(cfg: Mapping[str, Any], key: str, defaults: Mapping[str, Any]) -> Dict[str, Any]:
+    raw = cfg.get(key, None) or {}
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"MODEL.EVENT_ROI_HEAD.{key}: expected a mapping, got {raw!r}")
+    unknown = sorted(set(raw) - set(defaults))
+    if unknown:
+        raise ConfigError(
+            f"MODEL.EVENT_ROI_HEAD.{key}: unknown key {unknown[0]!r} "
+            f"(allowed: {', '.join(sorted(defaults))})"
+        )
+    return {**defaults, **raw}
+
+
+# ---------------------------------------------------------------------------------- coding
+def encode_motion(gt_boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
+    """Motion code (N, 4) of targets gt_boxes (N, 7) from rois (N, 7): the target centre in the
+    RoI's frame over (diagonal, diagonal, height), and the heading change folded into
+    [-pi/2, pi/2) (a detector's heading flip is kept, not turned)."""
+    local = box_utils.boxes_to_box_frame(gt_boxes[:, :7], rois[:, :7])
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2).clamp(min=1e-3)
+    height = rois[:, 5].clamp(min=1e-3)
+    dalpha = limit_period(local[:, 6], offset=0.5, period=np.pi)
+    return torch.stack((local[:, 0] / diag, local[:, 1] / diag, local[:, 2] / height, dalpha), -1)
+
+
+def decode_motion(codes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
+    """Boxes B_t = g(B0, M) (N, 7) from motion codes (N, 4) and rois B0 (N, 7), size kept."""
+    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
+    local = torch.cat(
+        (
+            (codes[:, 0] * diag)[:, None],
+            (codes[:, 1] * diag)[:, None],
+            (codes[:, 2] * rois[:, 5])[:, None],
+            rois[:, 3:6],
+            codes[:, 3:4],
+        ),
+        dim=-1,
+    )
+    return box_utils.boxes_from_box_frame(local, rois[:, :7])
+
+
+def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """The paper's IoU ramp (Eq. 6): 0 below theta_L, 1 at or above theta_H, linear between."""
+    return ((iou - low) / (high - low)).clamp(0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------- head
+@ROI_HEAD.register
+class V3DEFHead(nn.Module):
+    """Virtual 3D event fusion -> motion (dx, dy, dz, dalpha) and motion confidence per box."""
+
+    CONFIG_KEYS = {
+        "FUSION": "after (ours: pool V0 and events separately, concat after) | before | "
+        "lidar_only | event_only",
+        "NONEMPTY_MASK": "bool, default True: sample events at the non-empty voxels' centroids "
+        "(False: at the RoI grid points)",
+        "MOTION_CONFIDENCE": "bool, default True: p_t = p0 * p_{0->t} (False: p_t = p0)",
+        "SCORE_FUSION": "product (the paper: p0 * p) | sqrt (the official: sqrt(p0 * p))",
+        "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
+        "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
+        "(NONEMPTY_MASK False: per grid point)",
+        "SHARED_FC": "list of int, default [128, 128]",
+        "REG_FC": "list of int, default [128, 128]: motion branch before Linear(., 4)",
+        "CLS_FC": "list of int, default [128, 128]: confidence branch before Linear(., 1)",
+        "DP_RATIO": "float, default 0.3",
+        "TARGET_CONFIG": "ROI_PER_IMAGE 96, USE_DETECTIONS True (stage-1 boxes as training "
+        "RoIs), MATCH_IOU 0.3 (3D IoU to a t = 0 GT of the same class), GT_JITTER {COPIES 1, "
+        "CENTER_STD 0.1, SIZE_STD 0.05 (fractions of the size), HEADING_STD 0.05 rad}, "
+        "CONF_IOU_LOW 0.25 (theta_L), CONF_IOU_HIGH 0.75 (theta_H)",
+        "LOSS_CONFIG": "REG_WEIGHT 1.0 (lambda_1, smooth-L1), CORNER_WEIGHT 1.0, SCORE_WEIGHT 1.0 "
+        "(lambda_2, BCE), CODE_WEIGHTS [1, 1, 1, 1]",
+    }
+
+    def __init__(
+        self,
+        *,
+        model_cfg: Mapping[str, Any],
+        backbone_channels: Mapping[str, int],
+        event_channels: int,
+    ) -> None:
+        super().__init__()
+        self.model_cfg = model_cfg
+        cfg = {**DEFAULTS, **{k: v for k, v in model_cfg.items() if k in DEFAULTS}}
+        self.fusion = str(cfg["FUSION"])
+        if self.fusion not in FUSION_MODES:
+            raise ConfigError(
+                f"MODEL.EVENT_ROI_HEAD.FUSION: expected one of {FUSION_MODES}, got {self.fusion!r}"
+            )
+        self.score_fusion = str(cfg["SCORE_FUSION"])
+        if self.score_fusion not in SCORE_FUSIONS:
+            raise ConfigError(
+                f"MODEL.EVENT_ROI_HEAD.SCORE_FUSION: expected one of {SCORE_FUSIONS}, got "
+                f"{self.score_fusion!r}"
+            )
+        self.nonempty_mask = bool(cfg["NONEMPTY_MASK"])
+        self.motion_confidence = bool(cfg["MOTION_CONFIDENCE"])
+        self.use_lidar = self.fusion in ("after", "before", "lidar_only")
+        self.use_events = self.fusion in ("after", "before", "event_only")
+        if self.fusion == "before" and not self.nonempty_mask:
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
+                "are fused at the voxel centroids)"
+            )
+        self.pool_cfg = _section(model_cfg, "ROI_GRID_POOL", GRID_DEFAULTS)
+        self.target_cfg = _section(model_cfg, "TARGET_CONFIG", TARGET_DEFAULTS)
+        self.jitter_cfg = {**TARGET_DEFAULTS["GT_JITTER"], **(self.target_cfg["GT_JITTER"] or {})}
+        self.loss_cfg = _section(model_cfg, "LOSS_CONFIG", LOSS_DEFAULTS)
+        if not 0 <= self.target_cfg["CONF_IOU_LOW"] < self.target_cfg["CONF_IOU_HIGH"] <= 1:
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
+                f"<= 1, got {self.target_cfg['CONF_IOU_LOW']}, {self.target_cfg['CONF_IOU_HIGH']}"
+            )
+        self.grid_size = int(self.pool_cfg["GRID_SIZE"])
+        self.sources = list(self.pool_cfg["FEATURES_SOURCE"])
+        self.event_channels = int(event_channels)
+        layers_cfg = self.pool_cfg["POOL_LAYERS"]
+
+        def sa_block(src: str, in_channels: int) -> StackSAModuleMSG:
+            if src not in layers_cfg:
+                raise ConfigError(
+                    f"MODEL.EVENT_ROI_HEAD.ROI_GRID_POOL.POOL_LAYERS: no entry for {src!r}"
+                )
+            if src not in backbone_channels:
+                raise ConfigError(
+                    f"MODEL.EVENT_ROI_HEAD.ROI_GRID_POOL.FEATURES_SOURCE: {src!r} is not a level "
+                    f"of the 3D backbone (has {sorted(backbone_channels)})"
+                )
+            layer = layers_cfg[src]
+            return StackSAModuleMSG(
+                in_channels=in_channels,
+                radii=layer["POOL_RADIUS"],
+                nsamples=layer["NSAMPLE"],
+                mlps=layer["MLPS"],
+            )
+
+        g3 = self.grid_size**3
+        self.lidar_pool = nn.ModuleList()
+        self.event_pool = nn.ModuleList()
+        lidar_width = event_width = 0
+        for src in self.sources:
+            c_lidar = int(backbone_channels.get(src, 0))
+            if self.fusion == "before":
+                self.event_pool.append(sa_block(src, c_lidar + self.event_channels))
+                event_width += self.event_pool[-1].out_channels
+                continue
+            if self.use_lidar:
+                self.lidar_pool.append(sa_block(src, c_lidar))
+                lidar_width += self.lidar_pool[-1].out_channels
+            if self.use_events and self.nonempty_mask:
+                self.event_pool.append(sa_block(src, self.event_channels))
+                event_width += self.event_pool[-1].out_channels
+        self.event_point_mlp: Optional[nn.Sequential] = None
+        if self.use_events and not self.nonempty_mask:
+            widths = [int(w) for w in self.pool_cfg["EVENT_MLPS"]]
+            layers: List[nn.Module] = []
+            pre = self.event_channels
+            for w in widths:
+                layers += [nn.Linear(pre, w, bias=False), nn.BatchNorm1d(w), nn.ReLU()]
+                pre = w
+            self.event_point_mlp = nn.Sequential(*layers)
+            event_width = pre
+        self.lidar_width, self.event_width = lidar_width, event_width
+        # The first shared FC layer is split into its V0 and event columns: W [l; e] = W_l l +
+        # W_e e, so the V0 term is computed once per box and added for every t.
+        shared = [int(w) for w in cfg["SHARED_FC"]]
+        if not shared:
+            raise ConfigError("MODEL.EVENT_ROI_HEAD.SHARED_FC: expected at least one width")
+        self.lidar_fc0 = nn.Linear(g3 * lidar_width, shared[0], bias=False) if lidar_width else None
+        self.event_fc0 = nn.Linear(g3 * event_width, shared[0], bias=False) if event_width else None
+        dp = float(cfg["DP_RATIO"])
+        rest, width = make_fc_layers(shared[0], shared[1:], dp)
+        self.shared_fc_rest = nn.Sequential(
+            nn.BatchNorm1d(shared[0]), nn.ReLU(), *([nn.Dropout(dp)] if shared[1:] and dp else []),
+            *rest,
+        )  # fmt: skip
+        self.reg_fc, reg_width = make_fc_layers(width, [int(w) for w in cfg["REG_FC"]], dp)
+        self.reg_pred = nn.Linear(reg_width, 4)
+        self.cls_fc, cls_width = make_fc_layers(width, [int(w) for w in cfg["CLS_FC"]], dp)
+        self.cls_pred = nn.Linear(cls_width, 1)
+        self.init_weights()
+        self.forward_ret_dict: Dict[str, torch.Tensor] = {}
+
+    def init_weights(self) -> None:
+        """Xavier FC layers; the motion output N(0, 0.001) (start at 'no motion')."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_normal_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        nn.init.normal_(self.reg_pred.weight, 0.0, 0.001)
+        nn.init.normal_(self.cls_pred.weight, 0.0, 0.01)
+
+    # -------------------------------------------------------------------------- active time
+    def prepare(
+        self,
+        batch_dict: Mapping[str, Any],
+        rois: torch.Tensor,
+    ) -> Dict[str, Any]:
+        """What does not depend on t, once per sample: rois (B, R, 7) -> a context with the
+        RoI grid points, the ball queries and the pooled V0 features (with autograd where the
+        V0 blocks train)."""
+        batch_size, num_rois = rois.shape[0], rois.shape[1]
+        g3 = self.grid_size**3
+        grid_xyz, _ = get_global_grid_points_of_roi(rois.reshape(-1, 7).detach(), self.grid_size)
+        flat_xyz = grid_xyz.reshape(-1, 3).contiguous()
+        grid_batch = torch.arange(batch_size, device=rois.device).repeat_interleave(num_rois * g3)
+        ctx: Dict[str, Any] = {
+            "batch_size": batch_size,
+            "num_rois": num_rois,
+            "grid_xyz": grid_xyz.view(batch_size, num_rois * g3, 3),
+            "query_xyz": flat_xyz,
+            "query_batch": grid_batch,
+            "levels": [],
+        }
+        centroids = batch_dict.get("voxel_centroids", {})
+        blocks = (
+            self.event_pool if self.fusion == "before" else (self.lidar_pool or self.event_pool)
+        )
+        lidar_parts = []
+        for k, src in enumerate(self.sources):
+            if not (self.nonempty_mask or self.use_lidar):
+                break
+            if src not in centroids:
+                raise ValueError(
+                    f"V3D-EF head: batch_dict['voxel_centroids'] has no {src!r} (the stage-1 RoI "
+                    "head computes the centroids of its FEATURES_SOURCE levels)"
+                )
+            entry = centroids[src]
+            features = batch_dict["multi_scale_3d_features"][src].features[entry["site_index"]]
+            groups = blocks[k].group(flat_xyz, grid_batch, entry["xyz"], entry["batch_idx"])
+            ctx["levels"].append(
+                {"xyz": entry["xyz"], "batch": entry["batch_idx"], "v0": features, "groups": groups}
+            )
+            if self.use_lidar and self.fusion != "before":
+                pooled = self.lidar_pool[k](
+                    flat_xyz, grid_batch, entry["xyz"], entry["batch_idx"], features, groups
+                )
+                lidar_parts.append(pooled)
+        ctx["lidar_fc"] = None
+        if lidar_parts:
+            lidar = torch.cat(lidar_parts, dim=-1).view(batch_size * num_rois, -1)
+            ctx["lidar_fc"] = self.lidar_fc0(lidar)  # (B * R, SHARED_FC[0])
+        return ctx
+
+    # -------------------------------------------------------------------------- blind time
+    def blind(
+        self,
+        ctx: Mapping[str, Any],
+        event_features: Optional[torch.Tensor],
+        event_stride: float,
+        calib_K: torch.Tensor,
+        T_cam_lidar: torch.Tensor,
+        image_shape: torch.Tensor,
+    ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """event_features (B, T, C, Hf, Wf) of the windows [0, t) (None without an event path;
+        T then 1) -> motion codes (B, T, R, 4) and confidence logits (B, T, R)."""
+        batch_size, num_rois = ctx["batch_size"], ctx["num_rois"]
+        num_t = 1 if event_features is None else event_features.shape[1]
+        hidden = 0
+        if ctx["lidar_fc"] is not None:
+            hidden = ctx["lidar_fc"].view(batch_size, 1, num_rois, -1)
+        if self.use_events:
+            assert event_features is not None
+            event = self._pooled_events(ctx, event_features, event_stride, calib_K, T_cam_lidar,
+                                        image_shape)  # fmt: skip
+            hidden = hidden + self.event_fc0(event).view(batch_size, num_t, num_rois, -1)
+        hidden = hidden.expand(batch_size, num_t, num_rois, hidden.shape[-1])
+        shared = self.shared_fc_rest(hidden.reshape(batch_size * num_t * num_rois, -1))
+        codes = self.reg_pred(self.reg_fc(shared)).view(batch_size, num_t, num_rois, 4)
+        logits = self.cls_pred(self.cls_fc(shared)).view(batch_size, num_t, num_rois)
+        return codes, logits
+
+    def _pooled_events(
+        self,
+        ctx: Mapping[str, Any],
+        event_features: torch.Tensor,
+        stride: float,
+        calib_K: torch.Tensor,
+        T_cam_lidar: torch.Tensor,
+        image_shape: torch.Tensor,
+    ) -> torch.Tensor:
+        """Pooled virtual event features (B * T * R, G^3 * event_width), rows (b, t, r)."""
+        batch_size, num_t = event_features.shape[0], event_features.shape[1]
+        num_rois, g3 = ctx["num_rois"], self.grid_size**3
+        if not self.nonempty_mask:
+            grid = ctx["grid_xyz"]  # (B, R * G^3, 3)
+            batch = torch.arange(batch_size, device=grid.device).repeat_interleave(grid.shape[1])
+            sampled = sample_at_points(grid.reshape(-1, 3), batch, event_features, stride, calib_K,
+                                       T_cam_lidar, image_shape)  # fmt: skip
+            # sampled (T, B * R * G^3, C) -> rows (b, t, r)
+            per_point = self.event_point_mlp(sampled.reshape(-1, sampled.shape[-1]))
+            per_point = per_point.view(num_t, batch_size, num_rois, g3, -1).transpose(0, 1)
+            return per_point.reshape(batch_size * num_t * num_rois, -1)
+        pooled = []
+        query = ctx["query_xyz"].repeat(num_t, 1)
+        for level, block in zip(ctx["levels"], self.event_pool):
+            virtual = sample_at_points(level["xyz"], level["batch"], event_features, stride,
+                                       calib_K, T_cam_lidar, image_shape)  # fmt: skip
+            num_src = virtual.shape[1]
+            if self.fusion == "before":
+                v0 = level["v0"].to(virtual.dtype)
+                virtual = torch.cat((v0.expand(num_t, -1, -1), virtual), dim=-1)
+            groups = [_repeat_group(idx, empty, num_t, num_src) for idx, empty in level["groups"]]
+            # T copies of the sample batch: copy t's queries only reach copy t's sources.
+            out = block(
+                query,
+                ctx["query_batch"].repeat(num_t),
+                level["xyz"].repeat(num_t, 1),
+                level["batch"].repeat(num_t),
+                virtual.reshape(num_t * num_src, -1),
+                groups,
+            )
+            pooled.append(out.view(num_t, batch_size, num_rois, g3, -1))
+        event = torch.cat(pooled, dim=-1).transpose(0, 1)  # (B, T, R, G^3, C)
+        return event.reshape(batch_size * num_t * num_rois, -1)
+
+    # -------------------------------------------------------------------------- outputs
+    def fuse_scores(self, roi_scores: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """p_t from p0 (..., R) and the confidence logits (..., R)."""
+        if not self.motion_confidence:
+            return roi_scores
+        p = torch.sigmoid(logits) * roi_scores
+        return torch.sqrt(p) if self.score_fusion == "sqrt" else p
+
+    # -------------------------------------------------------------------------- training
+    def sample_training_rois(
+        self,
+        det_boxes: Sequence[torch.Tensor],
+        det_labels: Sequence[torch.Tensor],
+        gt_boxes: torch.Tensor,
+        gt_obj_ids: torch.Tensor,
+        generator: Optional[torch.Generator] = None,
+    ) -> Dict[str, torch.Tensor]:
+        """Training RoIs per sample: GT_JITTER copies of the t = 0 GT, then the stage-1
+        detections (USE_DETECTIONS) by score, cut / padded to ROI_PER_IMAGE. det_boxes: B of
+        (K_b, 7); gt_boxes (B, G, 8) [box 7, class]; gt_obj_ids (B, G). Returns rois (B, R, 7),
+        roi_labels (B, R) (0 = padding), roi_obj_ids (B, R) (0 = background: matches no GT)."""
+        cap = int(self.target_cfg["ROI_PER_IMAGE"])
+        jit = self.jitter_cfg
+        batch_size = gt_boxes.shape[0]
+        device = gt_boxes.device
+        rois = gt_boxes.new_zeros(batch_size, cap, 7)
+        labels = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
+        obj_ids = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
+        for b in range(batch_size):
+            valid = gt_boxes[b, :, 7] > 0
+            gt, gt_cls, gt_ids = gt_boxes[b, valid, :7], gt_boxes[b, valid, 7].long(), gt_obj_ids[
+                b, valid
+            ]  # fmt: skip
+            parts, part_labels = [], []
+            for _ in range(int(jit["COPIES"])):
+                if len(gt) == 0:
+                    break
+                noise = torch.randn(len(gt), 7, generator=generator).to(gt)
+                box = gt.clone()
+                box[:, 0:3] += noise[:, 0:3] * float(jit["CENTER_STD"]) * gt[:, 3:6]
+                box[:, 3:6] *= (1 + noise[:, 3:6] * float(jit["SIZE_STD"])).clamp(min=0.5)
+                box[:, 6] += noise[:, 6] * float(jit["HEADING_STD"])
+                parts.append(box)
+                part_labels.append(gt_cls)
+            # The jittered GT first, so the detections (score-ordered) fill the remaining slots.
+            if self.target_cfg["USE_DETECTIONS"] and len(det_boxes[b]):
+                parts.append(det_boxes[b][:, :7].to(gt))
+                part_labels.append(det_labels[b].long().to(device))
+            if not parts:
+                continue
+            boxes, box_labels = torch.cat(parts)[:cap], torch.cat(part_labels)[:cap]
+            n = len(boxes)
+            rois[b, :n], labels[b, :n] = boxes, box_labels
+            if len(gt):
+                iou = boxes_iou3d(boxes, gt)
+                iou = torch.where(box_labels[:, None] == gt_cls[None, :], iou, -1.0)
+                best, arg = iou.max(dim=1)
+                hit = best >= float(self.target_cfg["MATCH_IOU"])
+                obj_ids[b, :n] = torch.where(hit, gt_ids[arg], 0)
+        return {"rois": rois, "roi_labels": labels, "roi_obj_ids": obj_ids}
+
+    def assign_targets(
+        self,
+        rois: torch.Tensor,
+        roi_labels: torch.Tensor,
+        roi_obj_ids: torch.Tensor,
+        codes: torch.Tensor,
+        gt_boxes_seq: Sequence[torch.Tensor],
+    ) -> Dict[str, torch.Tensor]:
+        """Targets at each blind time: rois (B, R, 7), roi_obj_ids (B, R), codes (B, T, R, 4)
+        predicted, gt_boxes_seq T of (B, G_t, 9) [box 7, obj_id, class]. Returns gt_of_rois
+        (B, T, R, 7), reg_valid (B, T, R) (the RoI's object exists at t), conf_target (B, T, R)
+        (the IoU ramp of the moved box against its object's GT at t; for background RoIs
+        against any GT at t), valid (B, T, R) (not padding)."""
+        batch_size, num_t, num_rois = codes.shape[0], codes.shape[1], codes.shape[2]
+        gt_of_rois = rois.new_zeros(batch_size, num_t, num_rois, 7)
+        reg_valid = torch.zeros(batch_size, num_t, num_rois, dtype=torch.bool, device=rois.device)
+        conf = rois.new_zeros(batch_size, num_t, num_rois)
+        low, high = float(self.target_cfg["CONF_IOU_LOW"]), float(self.target_cfg["CONF_IOU_HIGH"])
+        with torch.no_grad():
+            for b in range(batch_size):
+                n = int((roi_labels[b] > 0).sum())
+                if n == 0:
+                    continue
+                for k in range(num_t):
+                    gt = gt_boxes_seq[k][b]
+                    gt = gt[gt[:, 8] > 0] if gt.shape[-1] > 8 else gt[:0]
+                    ids = roi_obj_ids[b, :n]
+                    moved = decode_motion(codes[b, k, :n].detach(), rois[b, :n])
+                    if len(gt) == 0:
+                        continue
+                    # ids are 1-based per sample; a RoI's object present at t is an id match.
+                    match = (ids[:, None] > 0) & (ids[:, None] == gt[None, :, 7].long())
+                    has = match.any(dim=1)
+                    j = match.float().argmax(dim=1)
+                    gt_of_rois[b, k, :n] = gt[j, :7]
+                    reg_valid[b, k, :n] = has
+                    iou = boxes_iou3d(moved, gt[:, :7])
+                    own = iou.gather(1, j[:, None])[:, 0]
+                    iou_t = torch.where(has, own, iou.max(dim=1).values)
+                    conf[b, k, :n] = confidence_target(iou_t, low, high)
+        valid = (roi_labels > 0)[:, None, :].expand(batch_size, num_t, num_rois)
+        return {"gt_of_rois": gt_of_rois, "reg_valid": reg_valid, "conf_target": conf,
+                "valid": valid}  # fmt: skip
+
+    def get_loss(
+        self, tb_dict: Optional[Dict[str, float]] = None
+    ) -> Tuple[torch.Tensor, Dict[str, float]]:
+        """lambda_1 (smooth-L1 on the motion codes + corner loss) + lambda_2 BCE(confidence)."""
+        tb_dict = {} if tb_dict is None else tb_dict
+        ret = self.forward_ret_dict
+        codes, logits = ret["codes"], ret["logits"]
+        rois = ret["rois"][:, None].expand(-1, codes.shape[1], -1, -1)
+        fg = ret["reg_valid"]
+        weights = codes.new_tensor([float(w) for w in self.loss_cfg["CODE_WEIGHTS"]])
+        num_fg = fg.sum().clamp(min=1).float()
+        zero = codes.sum() * 0.0
+        reg = corner = zero
+        if fg.any():
+            target = encode_motion(ret["gt_of_rois"][fg], rois[fg])
+            diff = codes[fg] - target
+            reg = (loss_utils.WeightedSmoothL1Loss.smooth_l1_loss(diff, 1.0 / 9.0) * weights).sum()
+            reg = reg / num_fg
+            moved = decode_motion(codes[fg], rois[fg])
+            corner = loss_utils.get_corner_loss_lidar(moved, ret["gt_of_rois"][fg]).sum() / num_fg
+        valid = ret["valid"]
+        score = zero
+        if self.motion_confidence and valid.any():
+            score = F.binary_cross_entropy_with_logits(logits[valid], ret["conf_target"][valid])
+        lw = self.loss_cfg
+        loss = (
+            float(lw["REG_WEIGHT"]) * reg
+            + float(lw["CORNER_WEIGHT"]) * corner
+            + float(lw["SCORE_WEIGHT"]) * score
+        )
+        tb_dict.update(
+            ev_loss_reg=float(reg.detach()), ev_loss_corner=float(corner.detach()),
+            ev_loss_score=float(score.detach()),
+            ev_loss=float(loss.detach()), ev_num_fg=float(fg.sum()),
+        )  # fmt: skip
+        return loss, tb_dict
+
+
+def _repeat_group(
+    idx: torch.Tensor, empty: torch.Tensor, copies: int, num_src: int
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """A ball query of P queries over M sources, for `copies` stacked copies of both: copy c's
+    rows index copy c's sources; the empty marker M becomes copies * M."""
+    offsets = torch.arange(copies, device=idx.device, dtype=idx.dtype) * num_src
+    rep = idx[None] + offsets[:, None, None]
+    rep = torch.where(idx[None] == num_src, torch.full_like(rep, copies * num_src), rep)
+    return rep.reshape(-1, idx.shape[1]), empty.repeat(copies)
+
+
+def sample_at_points(
+    xyz: torch.Tensor,
+    batch: torch.Tensor,
+    features: torch.Tensor,
+    stride: float,
+    calib_K: torch.Tensor,
+    T_cam_lidar: torch.Tensor,
+    image_shape: torch.Tensor,
+    min_depth: float = 1e-3,
+) -> torch.Tensor:
+    """Bilinear samples (T, M, C) of features (B, T, C, Hf, Wf) at the projections of LiDAR
+    points xyz (M, 3) of samples batch (M,) long with calib_K (B, 3, 3), T_cam_lidar (B, 4, 4),
+    image_shape (B, 2) (H, W); points behind the camera or off the image get zeros (pixel
+    centres at +0.5, as ``roi_grid_pool.sample_image_features``)."""
+    num_b, num_t, channels = features.shape[0], features.shape[1], features.shape[2]
+    out = features.new_zeros(num_t, xyz.shape[0], channels)
+    dtype = features.dtype
+    for b in range(num_b):
+        rows = torch.nonzero(batch == b, as_tuple=True)[0]
+        if rows.numel() == 0:
+            continue
+        pts = xyz[rows].to(dtype)
+        T = T_cam_lidar[b].to(dtype)
+        cam = pts @ T[:3, :3].T + T[:3, 3]
+        depth = cam[:, 2]
+        uvw = cam @ calib_K[b].to(dtype).T
+        safe = torch.where(depth > min_depth, depth, torch.ones_like(depth))
+        u, v = uvw[:, 0] / safe, uvw[:, 1] / safe
+        h, w = float(image_shape[b, 0]), float(image_shape[b, 1])
+        valid = (depth > min_depth) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        hf, wf = features.shape[3], features.shape[4]
+        grid = torch.stack((2.0 * u / (stride * wf) - 1.0, 2.0 * v / (stride * hf) - 1.0), -1)
+        grid = torch.where(valid[:, None], grid, torch.zeros_like(grid))
+        grid = grid.detach().view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
+        sampled = F.grid_sample(features[b], grid, mode="bilinear", align_corners=False)
+        out[:, rows] = sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
+    return out

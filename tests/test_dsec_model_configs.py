@@ -1,0 +1,53 @@
+"""The DSEC-3DOD model configs (cfgs/dsec_models/) on a fixture in the official DSEC-3DOD
+layout: build, one training iteration, one eval forward (the synthetic configs run train.py /
+test.py end to end and share every module and key)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_dsec3dod_dataset import SH, SW, write_fixture
+
+from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
+from pcdet_ev.datasets import DatasetTemplate
+from pcdet_ev.datasets.dsec3dod import DSEC3DODDataset
+from pcdet_ev.models import build_network, load_data_to_gpu
+
+DSEC_CONFIGS = sorted((ROOT_DIR / "cfgs" / "dsec_models").glob("*.yaml"))
+
+
+@pytest.fixture(scope="module")
+def dsec_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dsec_models")
+    write_fixture(root)
+    return root
+
+
+@pytest.mark.parametrize(
+    "path", [p for p in DSEC_CONFIGS if p.stem != "stage1_dataset"], ids=lambda p: p.stem
+)
+def test_dsec_model_configs_build_train_and_predict(path, dsec_root):
+    torch.set_num_threads(1)
+    cfg = cfg_from_yaml_file(path)
+    cfg.DATA_CONFIG.DATA_PATH = str(dsec_root)
+    cfg.DATA_CONFIG.EVENTS.SENSOR_SIZE = [SH, SW]
+    # The fixture's 48 x 64 images at the official 0.5 scale leave 1 x 1 cells at the image
+    # encoder's stride 32, where training-mode BN has one value; the real 240 x 320 do not.
+    cfg.DATA_CONFIG.IMAGE_SCALE = 1.0
+    cfg.DATA_CONFIG.EVENT_SCALE = 1.0
+    train_set = DSEC3DODDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    torch.manual_seed(0)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
+    ret, _, _ = model(batch)
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"])
+    model.eval()
+    test_set = DSEC3DODDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
+    with torch.no_grad():
+        preds, _ = model(batch)
+    first = preds[0][0] if isinstance(preds[0], list) else preds[0]
+    assert first["pred_boxes"].shape[1] == 7
+    if isinstance(preds[0], list):
+        assert len(preds[0]) == batch["blind_times"].shape[1] == 10
