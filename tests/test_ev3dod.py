@@ -209,6 +209,21 @@ def test_nonempty_mask_off_and_no_confidence(tiny_synth_root):
     assert torch.equal(preds[0][5]["pred_scores"], preds[0][0]["pred_scores"])
 
 
+def test_score_fusion_none_keeps_p0_and_product_lowers_it(tiny_synth_root):
+    torch.manual_seed(0)
+    cfg = _tiny_cfg("ev3dod_small.yaml", tiny_synth_root)
+    ds, batch = _batch(cfg, training=False, batch_size=1)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).eval()
+    with torch.no_grad():
+        product, _ = model(dict(batch))
+        model.event_roi_head.score_fusion = "none"
+        none, _ = model(dict(batch))
+    p0 = product[0][0]["pred_scores"]
+    assert torch.equal(none[0][5]["pred_scores"], p0)
+    assert torch.equal(none[0][5]["pred_boxes"], product[0][5]["pred_boxes"])
+    assert torch.all(product[0][5]["pred_scores"] < p0)  # p0 * sigmoid(.) < p0
+
+
 # ---------------------------------------------------------------------------------- tools
 @pytest.mark.parametrize("cfg", EV3DOD_CONFIGS, ids=lambda p: p.stem)
 def test_train_then_test_each_ev3dod_config(cfg, tiny_synth_root, tmp_path):
@@ -269,3 +284,35 @@ def test_ablate_tool_writes_the_table(tiny_synth_root, tmp_path):
         "\n"
     ) == 2
     assert not any((tmp_path / "abl" / "data").glob("*/oracle"))
+
+
+def test_rigid_follow_moves_a_roi_with_its_object():
+    from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
+
+    start = torch.tensor([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
+    end = torch.tensor([[12.0, 1.0, 1.2, 4.0, 2.0, 1.5, math.pi / 2]])  # +2, +1, a quarter turn
+    roi = torch.tensor([[11.0, 0.0, 1.1, 4.2, 2.1, 1.6, math.pi]])  # 1 m ahead, heading flipped
+    out = rigid_follow(roi, start, end)
+    # the 1 m offset along x turns to +y; the heading change is -pi/2 folded (flip-agnostic)
+    dtheta = -math.pi / 2
+    off = torch.tensor([math.cos(dtheta), math.sin(dtheta)])
+    assert torch.allclose(out[0, :2], end[0, :2] + off, atol=1e-5)
+    assert torch.allclose(out[0, 2], torch.tensor(1.3)) and torch.equal(out[0, 3:6], roi[0, 3:6])
+    assert math.isclose(float(out[0, 6]), math.pi + dtheta, abs_tol=1e-5)
+    # no motion: the RoI is its own target (zero motion code whatever its error)
+    assert torch.allclose(rigid_follow(roi, start, start), roi)
+    assert torch.allclose(encode_motion(rigid_follow(roi, start, start), roi), torch.zeros(1, 4),
+                          atol=1e-6)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["ev3dod", "ev3dod_small"])
+def test_shipped_ev3dod_carries_the_frozen_stage1_weights(name):
+    path = ROOT_DIR / "checkpoints" / "ev_synth_models" / f"{name}.pth"
+    if not path.is_file():
+        pytest.skip(f"{path} not shipped")
+    state = torch.load(path, map_location="cpu", weights_only=False)["model_state"]
+    ref = torch.load(STAGE1_CKPT, map_location="cpu", weights_only=False)["model_state"]
+    shared = [k for k in ref if k != "global_step"]
+    assert shared and all(k in state for k in shared)
+    assert all(torch.equal(state[k].float(), ref[k].float()) for k in shared)
+    assert any(k.startswith("event_roi_head.") for k in state)

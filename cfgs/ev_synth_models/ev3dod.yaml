@@ -26,7 +26,10 @@ MODEL:
     FUSION: after                # ablations: before | lidar_only | event_only
     NONEMPTY_MASK: True
     MOTION_CONFIDENCE: True
-    SCORE_FUSION: product        # p_t = p0 * p_{0->t}; sqrt: the official sqrt(p0 * p)
+    # p_t = p0: the confidence head trains (LOSS_CONFIG.SCORE_WEIGHT) but does not rescore. The
+    # paper's product p0 * p_{0->t} (SCORE_FUSION product; sqrt: the official sqrt(p0 * p))
+    # measured 3.3 mAPH L2 lower on the synthetic val (docs/MODEL_ZOO.md, Stage 2).
+    SCORE_FUSION: none
     # The official FC widths are 128; 64 keeps the shipped checkpoint (frozen stage 1 + stage 2,
     # float16) under 20 MB: the first shared layer alone is 2 x (216 x 96) x width weights.
     SHARED_FC: [64, 64]
@@ -41,6 +44,7 @@ MODEL:
         x_conv4: {MLPS: [[32, 32], [32, 32]], POOL_RADIUS: [1.2, 2.4], NSAMPLE: [8, 8]}
     TARGET_CONFIG:
       ROI_PER_IMAGE: 48
+      REG_TARGET: motion         # the RoI moved rigidly with its object (box: GT at t)
       USE_DETECTIONS: True
       MATCH_IOU: 0.3
       GT_JITTER: {COPIES: 1, CENTER_STD: 0.1, SIZE_STD: 0.05, HEADING_STD: 0.05}

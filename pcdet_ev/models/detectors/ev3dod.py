@@ -152,8 +152,15 @@ class Ev3DOD(CenterPoint):
         context = {"ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}
         voxels = batch_dict["event_voxels"] if head.use_events else None
         codes, logits = self._codes(context, voxels, times.shape[1])
-        targets = head.assign_targets(rois, labels, sampled["roi_obj_ids"], codes,
-                                      batch_dict["gt_boxes_seq"])  # fmt: skip
+        targets = head.assign_targets(
+            rois,
+            labels,
+            sampled["roi_obj_ids"],
+            codes,
+            batch_dict["gt_boxes_seq"],
+            batch_dict["gt_boxes"],
+            batch_dict["gt_obj_ids"],
+        )
         head.forward_ret_dict = {"codes": codes, "logits": logits, "rois": rois, **targets}
         loss, tb_dict = head.get_loss()
         return {"loss": loss}, tb_dict, {}

@@ -40,10 +40,10 @@ from ...utils.common_utils import limit_period
 from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
 from .roi_head_template import make_fc_layers
 
-__all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion"]
+__all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion", "rigid_follow"]
 
 FUSION_MODES = ("after", "before", "lidar_only", "event_only")
-SCORE_FUSIONS = ("product", "sqrt")
+SCORE_FUSIONS = ("product", "sqrt", "none")
 
 DEFAULTS: Dict[str, Any] = {
     "FUSION": "after",
@@ -66,6 +66,7 @@ GRID_DEFAULTS: Dict[str, Any] = {
 }
 TARGET_DEFAULTS: Dict[str, Any] = {
     "ROI_PER_IMAGE": 96,
+    "REG_TARGET": "motion",
     "USE_DETECTIONS": True,
     "MATCH_IOU": 0.3,
     "GT_JITTER": {"COPIES": 1, "CENTER_STD": 0.1, "SIZE_STD": 0.05, "HEADING_STD": 0.05},
@@ -121,6 +122,21 @@ def decode_motion(codes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
     return box_utils.boxes_from_box_frame(local, rois[:, :7])
 
 
+def rigid_follow(rois: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+    """rois (N, 7) moved with the rigid motion that takes the object boxes start (N, 7) to end
+    (N, 7): rotated about the object's centre by the heading change (folded into [-pi/2,
+    pi/2)), translated with it; sizes kept."""
+    dtheta = limit_period(end[:, 6] - start[:, 6], offset=0.5, period=np.pi)
+    cos, sin = torch.cos(dtheta), torch.sin(dtheta)
+    off = rois[:, 0:2] - start[:, 0:2]
+    rot = torch.stack((cos * off[:, 0] - sin * off[:, 1], sin * off[:, 0] + cos * off[:, 1]), -1)
+    out = rois[:, :7].clone()
+    out[:, 0:2] = end[:, 0:2] + rot
+    out[:, 2] = rois[:, 2] + end[:, 2] - start[:, 2]
+    out[:, 6] = rois[:, 6] + dtheta
+    return out
+
+
 def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tensor:
     """The paper's IoU ramp (Eq. 6): 0 below theta_L, 1 at or above theta_H, linear between."""
     return ((iou - low) / (high - low)).clamp(0.0, 1.0)
@@ -137,7 +153,8 @@ class V3DEFHead(nn.Module):
         "NONEMPTY_MASK": "bool, default True: sample events at the non-empty voxels' centroids "
         "(False: at the RoI grid points)",
         "MOTION_CONFIDENCE": "bool, default True: p_t = p0 * p_{0->t} (False: p_t = p0)",
-        "SCORE_FUSION": "product (the paper: p0 * p) | sqrt (the official: sqrt(p0 * p))",
+        "SCORE_FUSION": "product (the paper: p0 * p) | sqrt (the official: sqrt(p0 * p)) | none "
+        "(p_t = p0: the confidence head trains but does not rescore)",
         "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
         "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
         "(NONEMPTY_MASK False: per grid point)",
@@ -145,8 +162,10 @@ class V3DEFHead(nn.Module):
         "REG_FC": "list of int, default [128, 128]: motion branch before Linear(., 4)",
         "CLS_FC": "list of int, default [128, 128]: confidence branch before Linear(., 1)",
         "DP_RATIO": "float, default 0.3",
-        "TARGET_CONFIG": "ROI_PER_IMAGE 96, USE_DETECTIONS True (stage-1 boxes as training "
-        "RoIs), MATCH_IOU 0.3 (3D IoU to a t = 0 GT of the same class), GT_JITTER {COPIES 1, "
+        "TARGET_CONFIG": "ROI_PER_IMAGE 96, REG_TARGET motion (the RoI moved rigidly with its "
+        "object) | box (the object's GT box at t: motion and refinement), USE_DETECTIONS True "
+        "(stage-1 boxes as training RoIs), MATCH_IOU 0.3 (3D IoU to a t = 0 GT of the same "
+        "class), GT_JITTER {COPIES 1, "
         "CENTER_STD 0.1, SIZE_STD 0.05 (fractions of the size), HEADING_STD 0.05 rad}, "
         "CONF_IOU_LOW 0.25 (theta_L), CONF_IOU_HIGH 0.75 (theta_H)",
         "LOSS_CONFIG": "REG_WEIGHT 1.0 (lambda_1, smooth-L1), CORNER_WEIGHT 1.0, SCORE_WEIGHT 1.0 "
@@ -187,6 +206,11 @@ class V3DEFHead(nn.Module):
         self.target_cfg = _section(model_cfg, "TARGET_CONFIG", TARGET_DEFAULTS)
         self.jitter_cfg = {**TARGET_DEFAULTS["GT_JITTER"], **(self.target_cfg["GT_JITTER"] or {})}
         self.loss_cfg = _section(model_cfg, "LOSS_CONFIG", LOSS_DEFAULTS)
+        if self.target_cfg["REG_TARGET"] not in ("motion", "box"):
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.REG_TARGET: expected motion or box, got "
+                f"{self.target_cfg['REG_TARGET']!r}"
+            )
         if not 0 <= self.target_cfg["CONF_IOU_LOW"] < self.target_cfg["CONF_IOU_HIGH"] <= 1:
             raise ConfigError(
                 "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
@@ -399,7 +423,7 @@ class V3DEFHead(nn.Module):
     # -------------------------------------------------------------------------- outputs
     def fuse_scores(self, roi_scores: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
         """p_t from p0 (..., R) and the confidence logits (..., R)."""
-        if not self.motion_confidence:
+        if not self.motion_confidence or self.score_fusion == "none":
             return roi_scores
         p = torch.sigmoid(logits) * roi_scores
         return torch.sqrt(p) if self.score_fusion == "sqrt" else p
@@ -464,26 +488,43 @@ class V3DEFHead(nn.Module):
         roi_obj_ids: torch.Tensor,
         codes: torch.Tensor,
         gt_boxes_seq: Sequence[torch.Tensor],
+        gt_boxes: Optional[torch.Tensor] = None,
+        gt_obj_ids: Optional[torch.Tensor] = None,
     ) -> Dict[str, torch.Tensor]:
         """Targets at each blind time: rois (B, R, 7), roi_obj_ids (B, R), codes (B, T, R, 4)
-        predicted, gt_boxes_seq T of (B, G_t, 9) [box 7, obj_id, class]. Returns gt_of_rois
-        (B, T, R, 7), reg_valid (B, T, R) (the RoI's object exists at t), conf_target (B, T, R)
-        (the IoU ramp of the moved box against its object's GT at t; for background RoIs
-        against any GT at t), valid (B, T, R) (not padding)."""
+        predicted, gt_boxes_seq T of (B, G_t, 9) [box 7, obj_id, class]; gt_boxes (B, G, 8) and
+        gt_obj_ids (B, G) at t = 0 (REG_TARGET motion). Returns gt_of_rois (B, T, R, 7) (the
+        regression target box), reg_valid (B, T, R) (the RoI's object exists at t), conf_target
+        (B, T, R) (the IoU ramp of the moved box against its object's GT at t; for background
+        RoIs against any GT at t), valid (B, T, R) (not padding).
+
+        REG_TARGET ``motion``: the RoI moved rigidly with its object from 0 to t (the object's
+        rotation about its centre and its translation), so the motion at t -> 0 is zero whatever
+        the RoI's own error; ``box``: the object's GT box at t (motion plus refinement)."""
         batch_size, num_t, num_rois = codes.shape[0], codes.shape[1], codes.shape[2]
         gt_of_rois = rois.new_zeros(batch_size, num_t, num_rois, 7)
         reg_valid = torch.zeros(batch_size, num_t, num_rois, dtype=torch.bool, device=rois.device)
         conf = rois.new_zeros(batch_size, num_t, num_rois)
         low, high = float(self.target_cfg["CONF_IOU_LOW"]), float(self.target_cfg["CONF_IOU_HIGH"])
+        rigid = self.target_cfg["REG_TARGET"] == "motion"
+        if rigid and (gt_boxes is None or gt_obj_ids is None):
+            raise ValueError(
+                "V3D-EF head: REG_TARGET motion needs gt_boxes and gt_obj_ids at t = 0"
+            )
         with torch.no_grad():
             for b in range(batch_size):
                 n = int((roi_labels[b] > 0).sum())
                 if n == 0:
                     continue
+                ids = roi_obj_ids[b, :n]
+                start = None
+                if rigid:
+                    # each RoI's object at t = 0 (ids are unique per sample)
+                    match0 = (ids[:, None] > 0) & (ids[:, None] == gt_obj_ids[b][None, :])
+                    start = gt_boxes[b, match0.float().argmax(dim=1), :7]
                 for k in range(num_t):
                     gt = gt_boxes_seq[k][b]
                     gt = gt[gt[:, 8] > 0] if gt.shape[-1] > 8 else gt[:0]
-                    ids = roi_obj_ids[b, :n]
                     moved = decode_motion(codes[b, k, :n].detach(), rois[b, :n])
                     if len(gt) == 0:
                         continue
@@ -491,7 +532,10 @@ class V3DEFHead(nn.Module):
                     match = (ids[:, None] > 0) & (ids[:, None] == gt[None, :, 7].long())
                     has = match.any(dim=1)
                     j = match.float().argmax(dim=1)
-                    gt_of_rois[b, k, :n] = gt[j, :7]
+                    target = gt[j, :7]
+                    if rigid:
+                        target = rigid_follow(rois[b, :n], start, target)
+                    gt_of_rois[b, k, :n] = target
                     reg_valid[b, k, :n] = has
                     iou = boxes_iou3d(moved, gt[:, :7])
                     own = iou.gather(1, j[:, None])[:, 0]
