@@ -214,7 +214,9 @@ def test_score_fusion_none_keeps_p0_and_product_lowers_it(tiny_synth_root):
     cfg = _tiny_cfg("ev3dod_small.yaml", tiny_synth_root)
     ds, batch = _batch(cfg, training=False, batch_size=1)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).eval()
+    assert model.event_roi_head.score_fusion == "none"  # the shipped default
     with torch.no_grad():
+        model.event_roi_head.score_fusion = "product"
         product, _ = model(dict(batch))
         model.event_roi_head.score_fusion = "none"
         none, _ = model(dict(batch))
