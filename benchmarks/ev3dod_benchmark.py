@@ -18,8 +18,8 @@ import platform
 import resource
 import statistics
 import sys
-import time
-from typing import Callable, List
+from pathlib import Path
+from typing import List
 
 import numpy as np
 import torch
@@ -29,20 +29,8 @@ from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 
-
-def timed(fn: Callable[[], None], warmup: int, iters: int) -> List[float]:
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(iters):
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        out.append(time.perf_counter() - start)
-    return out
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from detector_benchmark import timed  # noqa: E402  (the same warm-up + synchronised timer)
 
 
 def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: torch.device):

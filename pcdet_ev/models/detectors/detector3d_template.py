@@ -223,9 +223,18 @@ class Detector3DTemplate(nn.Module):
     def _build_module(
         self, attr: str, section: str, registry: Registry, info: Dict[str, Any]
     ) -> Optional[nn.Module]:
-        cfg = self.model_cfg.get(section, None)
-        if cfg is None:
+        if self.model_cfg.get(section, None) is None:
             return None
+        module = self.build_section(section, registry, self._candidates(attr, info))
+        self._publish(attr, module, info)
+        return module
+
+    def build_section(
+        self, section: str, registry: Registry, candidates: Mapping[str, Any]
+    ) -> nn.Module:
+        """The module `MODEL.<section>` names in `registry`, its keys checked, built with the
+        `candidates` keyword arguments its constructor takes."""
+        cfg = self.model_cfg.get(section, None)
         where = f"MODEL.{section}"
         if not isinstance(cfg, Mapping) or "NAME" not in cfg:
             raise ConfigError(
@@ -236,10 +245,7 @@ class Detector3DTemplate(nn.Module):
         except KeyError as exc:
             raise ConfigError(f"{where}.NAME: {exc}") from None
         check_module_cfg(cls, cfg, where)
-        kwargs = _build_kwargs(cls, self._candidates(attr, info), where)
-        module = cls(model_cfg=cfg, **kwargs)
-        self._publish(attr, module, info)
-        return module
+        return cls(model_cfg=cfg, **_build_kwargs(cls, candidates, where))
 
     @staticmethod
     def _publish(attr: str, module: nn.Module, info: Dict[str, Any]) -> None:

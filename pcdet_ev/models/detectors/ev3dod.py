@@ -26,10 +26,9 @@ from torch import nn
 
 from ...config import ConfigError
 from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
-from ..module_config import check_module_cfg
 from ..roi_heads.v3d_ef_head import decode_motion
 from .centerpoint import CenterPoint
-from .detector3d_template import MODEL_KEYS, _build_kwargs
+from .detector3d_template import MODEL_KEYS
 
 __all__ = ["Ev3DOD"]
 
@@ -57,11 +56,11 @@ class Ev3DOD(CenterPoint):
             )
         self.event_backbone = None
         if self.model_cfg.get("EVENT_BACKBONE") is not None:
-            self.event_backbone = self._build_section(
+            self.event_backbone = self.build_section(
                 "EVENT_BACKBONE", EVENT_BACKBONE, {"input_channels": info["num_event_bins"]}
             )
         channels = int(getattr(self.event_backbone, "num_event_features", 0) or 0)
-        self.event_roi_head = self._build_section(
+        self.event_roi_head = self.build_section(
             "EVENT_ROI_HEAD",
             ROI_HEAD,
             {"backbone_channels": info.get("backbone_channels", {}), "event_channels": channels},
@@ -76,19 +75,6 @@ class Ev3DOD(CenterPoint):
                 p.requires_grad_(False)
         self.active_calls = 0  # samples that went through the active step (tests count it)
         self.train(self.training)
-
-    def _build_section(self, section: str, registry: Any, candidates: Dict[str, Any]) -> nn.Module:
-        cfg = self.model_cfg.get(section)
-        where = f"MODEL.{section}"
-        if not isinstance(cfg, Mapping) or "NAME" not in cfg:
-            raise ConfigError(f"{where}: expected a section with NAME (known: "
-                              f"{', '.join(registry.names())})")  # fmt: skip
-        try:
-            cls = registry.get(cfg["NAME"])
-        except KeyError as exc:
-            raise ConfigError(f"{where}.NAME: {exc}") from None
-        check_module_cfg(cls, cfg, where)
-        return cls(model_cfg=cfg, **_build_kwargs(cls, candidates, where))
 
     def train(self, mode: bool = True) -> Ev3DOD:
         """Stage 1 stays in eval mode (frozen BN statistics, no dropout) whatever the mode."""
