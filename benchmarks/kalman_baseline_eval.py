@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import pickle
 import time
 import warnings
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 from pcdet_ev.datasets.synthetic.writer import read_split
 from pcdet_ev.evaluation.baselines import BASELINES, gt_detections
 from pcdet_ev.evaluation.blind_time import DEFAULT_CLASSES, evaluate_blind_time, frame_id_of
+from pcdet_ev.utils.safe_pickle import load_pickle
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("online_hold", "online_const_velocity", "online_kalman", "offline_box_interp")
@@ -38,8 +38,7 @@ def load_split_infos(root: Path, split: str) -> List[Dict[str, Any]]:
         path = root / seq / f"{seq}_interpolate_fov_bbox_lidar_check.pkl"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: missing 100 FPS infos of sequence '{seq}'")
-        with path.open("rb") as f:
-            infos.extend(pickle.load(f))
+        infos.extend(load_pickle(path))  # arrays, containers and scalars only
     return infos
 
 

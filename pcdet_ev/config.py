@@ -330,6 +330,28 @@ def _mismatch(key: str, current: Any, raw: Any, note: str = "") -> ConfigError:
     )
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _number_list(items: Sequence[Tuple[Any, Optional[str]]], current: Sequence, key: str) -> list:
+    """A numeric list's new elements (ints and floats in any order): all float when the current
+    list or the new one holds a float (an int list widens), else ints."""
+    values = []
+    for i, (v, r) in enumerate(items):
+        if not _is_number(v):
+            shown = r if r is not None else repr(v)
+            kind = "float" if any(isinstance(c, float) for c in current) else "int or float"
+            raise ConfigError(
+                f"--set {key}[{i}]: expected {kind} (current value of {key}: {list(current)!r}),"
+                f" got '{shown}'"
+            )
+        values.append(v)
+    if any(isinstance(v, float) for v in list(current) + values):
+        return [float(v) for v in values]
+    return values
+
+
 def _find_key(d: Mapping, name: str) -> Any:
     """The key of `d` spelled `name` on the command line (keys are matched as text)."""
     if name in d:
@@ -403,6 +425,8 @@ def _convert(value: Any, raw: Optional[str], current: Any, key: str) -> Any:
             raise _mismatch(key, current, shown)
         if len(current) == 0:
             return [v for v, _ in items]
+        if all(_is_number(c) for c in current):  # unlike OpenPCDet: see cfg_from_list
+            return _number_list(items, current, key)
         # OpenPCDet casts every element to the type of the existing element 0.
         return [_convert(v, r, current[0], f"{key}[{i}]") for i, (v, r) in enumerate(items)]
     if type(value) is type(current):
@@ -456,6 +480,12 @@ def cfg_from_list(cfg_list: Sequence[Any], config: MutableMapping) -> None:
     the current type: int -> float is allowed, a dict takes "k:v,k2:v2" (merged), a list takes
     "a,b" or a literal list (elements cast to the type of element 0), bool takes True/False
     only, a None value takes anything. Nothing is changed unless every pair is valid.
+
+    Unlike OpenPCDet, a list of numbers takes ints and floats in any order, whatever element 0
+    is: `POINT_CLOUD_RANGE 0,-75.2,-2,75.2,75.2,4` fits `[0, -75.2, ...]` (OpenPCDet casts
+    every element to int(element 0) and fails on -75.2). The new list is all float when the
+    current or the new one holds a float (an int list widens), else all int; an error names
+    the element and shows the whole current list.
     """
     if len(cfg_list) % 2 != 0:
         items = " ".join(map(str, cfg_list))
@@ -553,13 +583,23 @@ def _describe_registered(name: str) -> str:
     found = [(kind, reg.get(name)) for kind, reg in REGISTRIES.items() if name in reg]
     if not found:
         known = sorted({n for reg in REGISTRIES.values() for n in reg.names()})
-        print(f"error: no registered module {name!r} (known: {', '.join(known)})", file=sys.stderr)
-        sys.exit(2)
+        raise ConfigError(f"no registered module {name!r} (known: {', '.join(known)})")
     return "\n".join(f"[{kind}] {describe_module(cls)}" for kind, cls in found)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config."""
+    """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config;
+    an error prints one `error: ...` line and exits with code 2 (--debug: with the traceback)."""
+    from .utils.cli import run_cli
+
+    code = run_cli(_main, argv)
+    if code:
+        sys.exit(code)
+
+
+def _main(argv: Sequence[str]) -> None:
+    from .utils.cli import add_debug_argument
+
     parser = argparse.ArgumentParser(
         prog="python -m pcdet_ev.config",
         description="Print a config with every _BASE_CONFIG_ and --set override applied.",
@@ -568,6 +608,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument(
         "--describe", metavar="NAME", help="print the config keys a registered module reads"
     )
+    add_debug_argument(parser)
     add_set_argument(parser)
     args = parser.parse_args(argv)
     if args.describe:
@@ -575,15 +616,10 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         return
     if args.cfg_file is None:
         parser.error("give a config file (or --describe NAME)")
-    try:
-        config = cfg_from_yaml_file(args.cfg_file)
-        if args.set_cfgs:
-            cfg_from_list(args.set_cfgs, config)
-        text = config_to_yaml(config)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    sys.stdout.write(text)
+    config = cfg_from_yaml_file(args.cfg_file)
+    if args.set_cfgs:
+        cfg_from_list(args.set_cfgs, config)
+    sys.stdout.write(config_to_yaml(config))
 
 
 if __name__ == "__main__":

@@ -115,7 +115,8 @@ def test_writes_two_valid_pngs_per_sample(run):
     _, out, written = run
     # 3 frames, the last dropped (DROP_LAST_FRAME): 2 samples, fewer than --samples 3.
     assert len(written) == 4
-    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in written)
+    pngs = [p.name for p in out.iterdir() if p.name != ".pcdet_ev-visualize_data"]  # the marker
+    assert sorted(pngs) == sorted(p.name for p in written)
     h, w = SHAPE
     for path in written:
         with Image.open(path) as img:
@@ -218,7 +219,7 @@ def test_event_overlay_colours_and_shape_errors():
 def test_bad_blind_time_exits_with_message(run, tmp_path):
     data, _, _ = run
     argv = ["--cfg", str(CFG), "--data-path", str(data), "--out", str(tmp_path)]
-    with pytest.raises(SystemExit, match="not a label time"):
+    with pytest.raises(ValueError, match="not a label time"):
         _tool().main(argv + ["--blind-time", "0.55"])
-    with pytest.raises(SystemExit, match="blind-time"):
+    with pytest.raises(ValueError, match="blind-time"):
         _tool().main(argv + ["--blind-time", "1.5"])

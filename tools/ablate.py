@@ -14,7 +14,9 @@ at the non-empty voxels), ``mce_off`` (no motion confidence: p_t = p0). "No fusi
 1 on the same subset (the first ``--train_sequences`` of the train split, the first
 ``--val_sequences`` of val: a view of the dataset under ``<out_dir>/data`` made of links, so the
 dataset itself is never written), runs as its own ``tools/train.py`` / ``tools/test.py``
-processes (``--jobs`` at a time) and writes into ``<out_dir>/<variant>/``.
+processes (``--jobs`` at a time) and writes into ``<out_dir>/<variant>/``. A bad argument, or a
+user error reported by one of those processes, prints one `error: ...` line and exits with code
+2 (--debug or PCDET_EV_DEBUG=1: with the traceback).
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pcdet_ev.config import cfg_from_yaml_file  # noqa: E402
+from pcdet_ev.datasets.validation import read_split_file  # noqa: E402
 from pcdet_ev.evaluation.reports import format_results_table  # noqa: E402
+from pcdet_ev.utils.cli import add_debug_argument, run_cli  # noqa: E402
 
 HEAD = "MODEL.EVENT_ROI_HEAD"
 VARIANTS: Dict[str, Dict[str, str]] = {
@@ -60,6 +64,7 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
     parser.add_argument("--out_dir", default=str(ROOT / "output" / "ablations"))
     parser.add_argument("--out", default=str(ROOT / "docs" / "ABLATIONS.md"))
     parser.add_argument("--data", default=None, help="DATA_CONFIG.DATA_PATH override")
+    add_debug_argument(parser)
     parser.add_argument(
         "--set", dest="set_cfgs", nargs=argparse.REMAINDER, default=[],
         help="KEY VALUE ... overrides for every variant (last on the command line)",
@@ -74,9 +79,7 @@ def make_data_view(data: Path, view: Path, n_train: int, n_val: int) -> Path:
     (view / "ImageSets").mkdir(exist_ok=True)
     for split, count in (("train", n_train), ("val", n_val)):
         split_file = data / "ImageSets" / f"{split}_sample.txt"
-        if not split_file.is_file():
-            raise FileNotFoundError(f"{split_file}: split file not found")
-        names = [ln.strip() for ln in split_file.read_text().splitlines() if ln.strip()]
+        names = read_split_file(split_file, data)
         if len(names) < count:
             raise ValueError(f"{split_file}: {len(names)} sequences, {count} asked")
         (view / "ImageSets" / f"{split}_sample.txt").write_text("\n".join(names[:count]) + "\n")
@@ -96,6 +99,15 @@ def run_tool(tool: str, args: List[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, check=False)
 
 
+def _failed(name: str, tool: str, res: subprocess.CompletedProcess) -> Exception:
+    """A user error of the sub-tool (exit 2, `error: ...` last) as a ValueError, else the tail
+    of its stderr as a RuntimeError."""
+    lines = res.stderr.strip().splitlines()
+    if res.returncode == 2 and lines and lines[-1].startswith("error: "):
+        return ValueError(f"{name}: {tool}: {lines[-1][len('error: ') :]}")
+    return RuntimeError(f"{name}: {tool} failed:\n{res.stderr[-2000:]}")
+
+
 def run_variant(name: str, args: argparse.Namespace, view: Path, log) -> Dict[str, object]:
     out = Path(args.out_dir) / name
     common = ["--cfg_file", args.cfg_file, "--output_dir", str(out), "--threads",
@@ -110,11 +122,11 @@ def run_variant(name: str, args: argparse.Namespace, view: Path, log) -> Dict[st
         res = run_tool("train.py", common + ["--epochs", str(args.epochs), "--skip_eval",
                        "--pretrained_model", args.pretrained_model] + sets)  # fmt: skip
         if res.returncode != 0:
-            raise RuntimeError(f"{name}: train.py failed:\n{res.stderr[-2000:]}")
+            raise _failed(name, "train.py", res)
     train_s = time.time() - start
     res = run_tool("test.py", common + ["--ckpt", str(ckpt), "--oracle_cache", "none"] + sets)
     if res.returncode != 0:
-        raise RuntimeError(f"{name}: test.py failed:\n{res.stderr[-2000:]}")
+        raise _failed(name, "test.py", res)
     metrics = out / "eval" / f"epoch_{args.epochs}" / "val" / "metrics.json"
     doc = json.loads(metrics.read_text())
     log(f"{name}: trained in {train_s / 60:.1f} min, evaluated in "
@@ -169,4 +181,4 @@ def main(argv: Optional[List[str]] = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

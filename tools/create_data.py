@@ -1,6 +1,8 @@
 """Dataset preparation: ``python tools/create_data.py ev_synth --out DIR [generator options]``.
 
-``ev_synth`` forwards its options to ``python -m pcdet_ev.datasets.synthetic`` (same code).
+``ev_synth`` forwards its options to ``python -m pcdet_ev.datasets.synthetic`` (same code; a
+non-empty --out is refused unless --overwrite). A bad argument prints one `error: ...` line and
+exits with code 2 (--debug or PCDET_EV_DEBUG=1: with the traceback).
 """
 
 from __future__ import annotations
@@ -8,12 +10,14 @@ from __future__ import annotations
 import sys
 from typing import List, Optional
 
+from pcdet_ev.utils.cli import run_cli
+
 
 def main(argv: Optional[List[str]] = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: create_data.py ev_synth --out DIR [--sequences N] [--frames F] [--seed S] "
-              "[--workers W] [--val N] [--oracle] [--voxels]")  # fmt: skip
+              "[--workers W] [--val N] [--oracle] [--voxels] [--overwrite] [--debug]")  # fmt: skip
         return
     kind, rest = argv[0], argv[1:]
     if kind == "ev_synth":
@@ -21,8 +25,8 @@ def main(argv: Optional[List[str]] = None) -> None:
 
         synth_main(rest, prog="create_data.py ev_synth")
         return
-    raise SystemExit(f"create_data.py: unknown dataset {kind!r} (known: ev_synth)")
+    raise ValueError(f"create_data.py: unknown dataset {kind!r} (known: ev_synth)")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

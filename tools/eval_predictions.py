@@ -8,50 +8,48 @@
 pickles hold a list of prediction dicts (docs/EVALUATION.md), or a dict {"predictions": [...],
 "method": NAME}. --baselines scores the baselines built from the t = 0 entries of the first
 --pred file. Prints the table, writes metrics.json, table.md and AP-vs-time PNGs into --out.
-A missing file or a bad format prints one `error: ...` line and exits with code 2.
+A missing file or a bad format prints one `error: ...` line and exits with code 2 (--debug or
+PCDET_EV_DEBUG=1: with the traceback). Refused: an empty prediction list, GT infos whose number
+of label times is not --label-steps (10) or disagrees with their `time_stamp_at_t`, and an
+existing non-empty --out that is not an earlier eval_predictions output (--overwrite: write
+into it anyway).
 """
 
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from pcdet_ev.datasets.validation import check_label_times
 from pcdet_ev.evaluation.baselines import BASELINES, detections_at_time
 from pcdet_ev.evaluation.blind_time import (
     DEFAULT_CLASSES,
     evaluate_blind_time,
+    frame_id_of,
     num_label_steps,
     time_to_index,
 )
 from pcdet_ev.evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
-
-_PICKLE_ERRORS = (
-    pickle.UnpicklingError,
-    EOFError,
-    AttributeError,
-    ImportError,
-    IndexError,
-    KeyError,
-    TypeError,
-    ValueError,
-    MemoryError,
+from pcdet_ev.utils.cli import (
+    add_debug_argument,
+    add_overwrite_argument,
+    check_output_dir,
+    mark_output_dir,
+    run_cli,
 )
+from pcdet_ev.utils.safe_pickle import safe_load
+
+MARKER = "eval_predictions"  # the marker file of its --out folders (pcdet_ev.utils.cli)
 
 
 def _load_pickle(path: Path, flag: str) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"{flag}: file not found: {path}")
-    try:
-        with path.open("rb") as f:
-            return pickle.load(f)
-    except _PICKLE_ERRORS as err:
-        raise ValueError(
-            f"{flag} {path}: not a readable pickle ({type(err).__name__}: {err})"
-        ) from err
+    # Only arrays, containers and scalars; anything else (or a corrupt file) is a ValueError.
+    return safe_load(path, f"{flag} {path}")
 
 
 def _gt_files(paths: Sequence[str]) -> List[Path]:
@@ -70,8 +68,11 @@ def _gt_files(paths: Sequence[str]) -> List[Path]:
     return files
 
 
-def load_gt_infos(paths: Sequence[str]) -> List[dict]:
-    """100 FPS info dicts from pickles of info lists (or folders holding them), in order."""
+def load_gt_infos(
+    paths: Sequence[str], label_steps: Optional[int] = 10, period_us: float = 100000.0
+) -> List[dict]:
+    """100 FPS info dicts from pickles of info lists (or folders holding them), in order; each
+    info has `label_steps` label times (None: any), matching its time_stamp_at_t if present."""
     infos: List[dict] = []
     for path in _gt_files(paths):
         data = _load_pickle(path, "--gt")
@@ -84,6 +85,9 @@ def load_gt_infos(paths: Sequence[str]) -> List[dict]:
             num_label_steps(data)
         except ValueError as err:
             raise ValueError(f"--gt {path}: {err}") from err
+        for k, info in enumerate(data):
+            where = f"--gt {path}: gt_infos[{k}] (frame '{frame_id_of(info)}')"
+            check_label_times(info, where, label_steps, period_us)
         infos.extend(data)
     if not infos:
         raise ValueError("--gt: the files hold no frames")
@@ -99,12 +103,19 @@ def load_predictions(path: str) -> Dict[str, Any]:
                 f"--pred {path}: a dict must hold a 'predictions' list "
                 f"(has {sorted(map(str, data))})"
             )
-        return {"predictions": data["predictions"], "method": data.get("method")}
-    if isinstance(data, (list, tuple)):
-        return {"predictions": list(data), "method": None}
-    raise ValueError(
-        f"--pred {path}: expected a list of prediction dicts, got {type(data).__name__}"
-    )
+        predictions, method = data["predictions"], data.get("method")
+    elif isinstance(data, (list, tuple)):
+        predictions, method = list(data), None
+    else:
+        raise ValueError(
+            f"--pred {path}: expected a list of prediction dicts, got {type(data).__name__}"
+        )
+    if isinstance(predictions, (list, tuple)) and len(predictions) == 0:
+        raise ValueError(
+            f"--pred {path}: the prediction list is empty (a method with no detections still "
+            "has one entry per (frame, t), with empty arrays)"
+        )
+    return {"predictions": predictions, "method": method}
 
 
 def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
@@ -126,8 +137,15 @@ def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument(
         "--times", nargs="+", type=float, default=None, help="label times (default 0.0 ... 0.9)"
     )
-    parser.add_argument("--period-ms", type=float, default=100.0, help="active period (plots)")
+    parser.add_argument(
+        "--period-ms", type=float, default=100.0, help="active period (plots, time_stamp_at_t)"
+    )
+    parser.add_argument(
+        "--label-steps", type=int, default=10, help="label times per info (10: 100 FPS; 0: any)"
+    )
     parser.add_argument("--no-plots", action="store_true")
+    add_overwrite_argument(parser)
+    add_debug_argument(parser)
     return parser.parse_args(argv)
 
 
@@ -141,7 +159,8 @@ def _evaluate(gt_infos, predictions, classes, times, label) -> Dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    gt_infos = load_gt_infos(args.gt)
+    out = check_output_dir(args.out, args.overwrite, marker=MARKER)
+    gt_infos = load_gt_infos(args.gt, args.label_steps or None, args.period_ms * 1000.0)
     num_steps = num_label_steps(gt_infos)
     if args.times is None:
         times = [i / num_steps for i in range(num_steps)]
@@ -175,8 +194,7 @@ def run(args: argparse.Namespace) -> int:
             results[name] = _evaluate(gt_infos, preds, args.classes, times, name)
     table = format_results_table(results, args.classes)
     print(table)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    mark_output_dir(out, MARKER)
     (out / "table.md").write_text(table + "\n")
     meta = {
         "gt_files": [str(p) for p in _gt_files(args.gt)],
@@ -196,13 +214,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = _parse_args(argv)
-    try:
-        return run(args)
-    except (OSError, ValueError) as err:
-        message = " ".join(str(err).split())
-        print(f"error: {message}", file=sys.stderr)
-        return 2
+    """Runs the tool; returns the exit code (2 after one `error: ...` line on stderr)."""
+    return run_cli(lambda args: run(_parse_args(args)), argv)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ The result is still OpenPCDet's checkpoint dict (epoch, it, model_state, version
 optimizer_state None), so `tools/test.py --ckpt` and `--pretrained_model` read it; it cannot
 resume training (no optimizer state). `--half` stores the float weights as float16 (half the
 size; loading casts them back to the model's float32), for models above the 20 MB the
-repository ships; evaluate the shipped file itself for the figures you publish.
+repository ships; evaluate the shipped file itself for the figures you publish. A missing or
+unreadable checkpoint prints one `error: ...` line and exits with code 2 (--debug or
+PCDET_EV_DEBUG=1: with the traceback).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 
 from pcdet_ev.training.checkpoint import read_checkpoint, save_checkpoint
 from pcdet_ev.training.tool_utils import run_tool
+from pcdet_ev.utils.cli import add_debug_argument
 
 
 def main(argv: list) -> None:
@@ -25,6 +28,7 @@ def main(argv: list) -> None:
     parser.add_argument("src")
     parser.add_argument("dst")
     parser.add_argument("--half", action="store_true", help="store float weights as float16")
+    add_debug_argument(parser)
     args = parser.parse_args(argv)
     state = read_checkpoint(args.src)
     state["optimizer_state"] = None

@@ -107,7 +107,7 @@ def main(argv: Optional[list] = None) -> None:
     for ckpt in ckpts:
         state = read_checkpoint(ckpt)
         epoch = epoch_of_checkpoint(ckpt, state.get("epoch"))
-        model.load_params_from_file(str(ckpt), logger=logger, to_cpu=True)
+        model.load_params_for_eval(str(ckpt), logger=logger, to_cpu=True)
         model.to(device)
         result_dir = eval_root / f"epoch_{epoch}" / split / tag
         scores = eval_one_epoch(

@@ -14,6 +14,11 @@ For each of the first `--samples` samples of the split it writes
 Samples come from `get_raw_sample` (no augmentation, no range masking). The tool sets
 BLIND_TIMES to [0, blind time] and EVENTS.NORMALIZE to False on its copy of the config, so the
 bin sum of a pixel is the sum of its event polarities.
+
+A bad argument, config or dataset (missing or empty split, an info pkl with no frames, NaN or
+negative-size boxes, ...) prints one `error: ...` line and exits with code 2 (--debug or
+PCDET_EV_DEBUG=1: with the traceback). An existing non-empty --out that is not an earlier
+visualize_data output is refused unless --overwrite (PNGs of the same name are replaced).
 """
 
 from __future__ import annotations
@@ -25,6 +30,15 @@ from pathlib import Path
 from typing import List, Optional, Sequence
 
 from pcdet_ev.config import add_set_argument
+from pcdet_ev.utils.cli import (
+    add_debug_argument,
+    add_overwrite_argument,
+    check_output_dir,
+    mark_output_dir,
+    run_cli,
+)
+
+MARKER = "visualize_data"  # the marker file of its --out folders (pcdet_ev.utils.cli)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,31 +50,32 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder for the PNGs")
     p.add_argument("--blind-time", type=float, default=0.5, help="label time t (default 0.5)")
     p.add_argument("--scale", type=int, default=2, help="image upscaling factor (default 2)")
+    add_overwrite_argument(p)
+    add_debug_argument(p)
     add_set_argument(p)
     return p
 
 
 def main(argv: Optional[Sequence[str]] = None) -> List[Path]:
-    """Runs the tool; returns the written PNG paths (two per sample)."""
+    """Runs the tool; returns the written PNG paths (two per sample). A user error raises
+    ValueError / OSError (the command line prints it as one `error: ...` line)."""
     args = _parser().parse_args(argv)
     if args.samples < 1:
-        raise SystemExit(f"--samples: expected >= 1, got {args.samples}")
+        raise ValueError(f"--samples: expected >= 1, got {args.samples}")
     if args.scale < 1:
-        raise SystemExit(f"--scale: expected >= 1, got {args.scale}")
+        raise ValueError(f"--scale: expected >= 1, got {args.scale}")
     if not 0.0 <= args.blind_time < 1.0:
-        raise SystemExit(f"--blind-time: expected a label time in [0, 1), got {args.blind_time}")
+        raise ValueError(f"--blind-time: expected a label time in [0, 1), got {args.blind_time}")
+    out_dir = check_output_dir(args.out, args.overwrite, marker=MARKER)
 
     from pcdet_ev import datasets  # noqa: F401  (registers the dataset classes)
-    from pcdet_ev.config import ConfigError, cfg_from_list, cfg_from_yaml_file
+    from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
     from pcdet_ev.registry import DATASET
     from pcdet_ev.visualization import plot_bev, plot_image_overlay
 
-    try:
-        cfg = cfg_from_yaml_file(args.cfg)
-        if args.set_cfgs:
-            cfg_from_list(args.set_cfgs, cfg)
-    except ConfigError as err:
-        raise SystemExit(f"error: {err}") from None
+    cfg = cfg_from_yaml_file(args.cfg)
+    if args.set_cfgs:
+        cfg_from_list(args.set_cfgs, cfg)
     data_cfg = cfg.get("DATA_CONFIG", cfg)  # a model config nests the dataset config
     times = sorted({0.0, float(args.blind_time)})
     data_cfg["DATA_SPLIT"] = {"train": args.split, "test": args.split}
@@ -68,19 +83,13 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Path]:
     data_cfg.setdefault("EVENTS", {})["NORMALIZE"] = False
     class_names = list(cfg.get("CLASS_NAMES") or data_cfg.get("CLASS_NAMES") or [])
     root = Path(args.data_path) if args.data_path else None
-    try:
-        dataset = DATASET.build(data_cfg, class_names=class_names, training=False, root_path=root)
-    except (FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"error: {err}") from None
+    dataset = DATASET.build(data_cfg, class_names=class_names, training=False, root_path=root)
 
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     written: List[Path] = []
     for index in range(min(args.samples, len(dataset))):
-        try:
-            sample = dataset.get_raw_sample(index, dataset.sample_rng(index))
-        except (FileNotFoundError, ValueError) as err:  # e.g. a blind time that is no label time
-            raise SystemExit(f"error: {err}") from None
+        # e.g. a blind time that is no label time raises here, before anything is written
+        sample = dataset.get_raw_sample(index, dataset.sample_rng(index))
+        mark_output_dir(out_dir, MARKER)
         k = len(sample["blind_times"]) - 1  # the blind time is the last of [0, t]
         t = float(sample["blind_times"][k])
         boxes_seq = [sample["gt_boxes"], sample["gt_boxes_seq"][k]]
@@ -111,4 +120,4 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Path]:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(run_cli(main))

@@ -12,6 +12,7 @@ DATA_SPLIT: {train: train, test: val}
 SPLIT_FILE: detection_{split}_sample_new.txt   # under DATA_PATH, as the official loader
 INFO_SUFFIX: _interpolate_lidar_check.pkl      # 100 FPS infos ({seq}/{seq}<suffix>)
 BLIND_TIMES: {train: all, test: all}   # t = 0, 0.1, ..., 0.9; or an int k (random k), or a list
+LABEL_STEPS: 10                        # label times per 100 FPS info (len(annos)); checked
 DROP_LAST_FRAME: True                  # as the official Stage-2 loader (infos[:-1])
 SEED: 0                                # per-sample streams: (SEED, epoch, index)
 

@@ -9,6 +9,7 @@ CLASS_NAMES: [Vehicle, Pedestrian, Cyclist]
 
 DATA_SPLIT: {train: train, test: val}
 BLIND_TIMES: {train: all, test: all}   # t = 0, 0.1, ..., 0.9; or an int k (random k), or a list
+LABEL_STEPS: 10                        # label times per 100 FPS info (len(annos)); checked
 DROP_LAST_FRAME: True                  # as the official Stage-2 loader (infos[:-1])
 SEED: 0                                # per-sample streams: (SEED, epoch, index)
 

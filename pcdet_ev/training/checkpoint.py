@@ -18,6 +18,7 @@ from typing import Any, Dict, List, Optional, Union
 
 import torch
 
+from ..utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..version import __version__
 
 __all__ = [
@@ -84,7 +85,10 @@ def read_checkpoint(filename: PathLike) -> Dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        # weights only: a checkpoint holding code is refused (ValueError naming the file)
+        state = load_checkpoint_file(path, map_location="cpu")
+    except RefusedInputError:
+        raise
     except (RuntimeError, EOFError, OSError, ValueError, AttributeError, ImportError) as err:
         raise ValueError(
             f"{path}: not a readable checkpoint ({type(err).__name__}: {err})"

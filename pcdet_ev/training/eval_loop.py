@@ -34,6 +34,7 @@ from ..evaluation.baselines import (
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
 from ..models.builder import load_data_to_gpu
+from ..utils.safe_pickle import load_pickle
 from .distributed import gather_objects, get_dist_info
 
 __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
@@ -247,8 +248,7 @@ def cached_oracle_predictions(
         path = Path(cache_dir) / f"{active_fingerprint(model, dataset)}.pkl"
         if path.is_file():
             logger.info("oracle_sensor: predictions of this stage-1 detector read from %s", path)
-            with open(path, "rb") as f:
-                return pickle.load(f)
+            return load_pickle(path)  # arrays, containers and scalars only (safe_pickle)
     logger.info(
         "the dataset has oracle/ sensor data: running oracle_sensor (%d frames x %d blind times)",
         len(dataset.infos),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import logging
 import os
 import re
 import sys
@@ -13,11 +12,11 @@ from typing import Any, Optional, Tuple
 
 from ..config import (
     ROOT_DIR,
-    ConfigError,
     cfg_from_list,
     cfg_from_yaml_file,
     import_custom_modules,
 )
+from ..utils.cli import add_debug_argument, run_cli
 
 __all__ = [
     "add_common_arguments",
@@ -70,6 +69,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch intra-op threads per process (default: torch's choice)",
     )
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bars")
+    add_debug_argument(parser)
 
 
 def load_tool_config(args: argparse.Namespace) -> Any:
@@ -125,10 +125,6 @@ def epoch_of_checkpoint(path: Path, state_epoch: Optional[int]) -> str:
 
 
 def run_tool(main_fn: Any, argv: Optional[list] = None) -> None:
-    """Runs a tool's main; a config, file or value problem prints one `error:` line, exit 2."""
-    try:
-        main_fn(argv)
-    except (ConfigError, FileNotFoundError, ValueError) as exc:
-        logging.getLogger("pcdet_ev").debug("tool failed", exc_info=True)
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    """Runs a tool's main and exits with its code (pcdet_ev.utils.cli.run_cli): a config, file
+    or value problem prints one `error:` line, exit 2; `--debug` adds the traceback."""
+    sys.exit(run_cli(main_fn, argv))

@@ -40,20 +40,24 @@ random subset of k label times per sample, sorted) or a list of times; EVENTS.SO
 EVENTS.PERIOD_US (100000) and EVENTS.TIME_REFERENCE `time_stamp` (event t are absolute us, the
 window starts at the info's time_stamp), `interval` (event t start at 0 for each interval) or
 `auto` (per file, whichever of the two its times fall in); DROP_LAST_FRAME (True, as the
-official Stage-2 loader); TRAIN_WITH_SPEED (False, as OpenPCDet).
+official Stage-2 loader); TRAIN_WITH_SPEED (False, as OpenPCDet); LABEL_STEPS (10: the
+number of label times, len(annos), every 100 FPS info must have).
 
 Bad input: a missing split file / pkl / frame file raises FileNotFoundError naming it; a
 truncated or malformed file (pkl, npy, npz, png), events outside the sensor, decreasing event
 timestamps, or events that miss the frame's interval (a wrong TIME_REFERENCE) raise ValueError
 naming the file. An empty LiDAR frame ((0, F) array) is valid: it warns (naming the file) and
-the sample has no points and no voxels.
+the sample has no points and no voxels. The split file and every info pkl are checked when the
+dataset is built (pcdet_ev.datasets.validation): a split file that is not UTF-8, lists no
+sequence or one twice, an info pkl holding no frames, a split of 0 samples, an info whose
+`annos` count is not LABEL_STEPS or disagrees with its `time_stamp_at_t`, and GT boxes that are
+not finite or have a size <= 0 raise ValueError naming the file, the sample and the field.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import pickle
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -63,6 +67,7 @@ import numpy as np
 from ...evaluation.blind_time import frame_id_of, time_to_index
 from ...registry import DATASET
 from ...utils.calibration import Calibration
+from ...utils.safe_pickle import load_pickle
 from ..dataset import DatasetTemplate
 from ..events import (
     NPY_LOAD_ERRORS,
@@ -74,6 +79,13 @@ from ..events import (
 )
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest, scaled_shape
 from ..processor import mode_value
+from ..validation import (
+    check_anno,
+    check_info_list,
+    check_label_times,
+    check_num_samples,
+    read_split_file,
+)
 
 __all__ = ["EvWaymoDataset", "read_png"]
 
@@ -91,6 +103,14 @@ def read_png(path: Path) -> np.ndarray:
         raise FileNotFoundError(f"{path}: image not found")
     try:
         with Image.open(path) as img:
+            if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+                # 16-bit grey: Pillow's convert("RGB") would clip it to 8 bits (0..255 -> white)
+                grey = np.asarray(img, dtype=np.float32) / np.float32(65535.0)
+                if grey.size and (grey.min() < 0 or grey.max() > 1):
+                    raise ValueError(f"mode {img.mode}: values outside 16 bits")
+                return np.ascontiguousarray(np.broadcast_to(grey, (3,) + grey.shape))
+            if img.mode not in ("1", "L", "LA", "P", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"):
+                raise ValueError(f"image mode {img.mode!r} is not an 8/16-bit RGB or grey image")
             arr = np.asarray(img.convert("RGB"))
     except (OSError, ValueError, SyntaxError) as err:
         raise ValueError(f"{path}: cannot read the image (truncated or corrupt?): {err}") from None
@@ -126,6 +146,8 @@ class EvWaymoDataset(DatasetTemplate):
         training: bool = True,
         root_path: Optional[Path] = None,
         logger: Optional[logging.Logger] = None,
+        *,
+        include_infos: bool = True,
     ) -> None:
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
         self.split = mode_value(
@@ -162,12 +184,20 @@ class EvWaymoDataset(DatasetTemplate):
         self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
         self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
         self.train_with_speed = bool(dataset_cfg.get("TRAIN_WITH_SPEED", False))
+        steps = dataset_cfg.get("LABEL_STEPS", 10)
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"LABEL_STEPS: expected an int >= 1 (10 for 100 FPS), got {steps!r}")
+        self.label_steps = steps
         self.image_scale = positive_scale(
             dataset_cfg.get("IMAGE_SCALE", self.DEFAULT_IMAGE_SCALE), "IMAGE_SCALE"
         )
         self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
         self.infos: List[Dict[str, Any]] = []
-        self.include_data(self.split)
+        self.sequences: List[str] = []
+        # include_infos False builds the processing only (no files read): the streaming
+        # detector feeds samples it was pushed through the same pipeline.
+        if include_infos:
+            self.include_data(self.split)
 
     # ------------------------------------------------------------------------------ infos
     def split_file(self, split: str) -> Path:
@@ -181,10 +211,7 @@ class EvWaymoDataset(DatasetTemplate):
     def include_data(self, split: str) -> None:
         """Reads the split file and every listed sequence's 100 FPS info pkl."""
         split_file = self.split_file(split)
-        if not split_file.is_file():
-            raise FileNotFoundError(f"{split_file}: split file not found")
-        names = [ln.strip() for ln in split_file.read_text().splitlines() if ln.strip()]
-        self.sequences = [n[: -len(".tfrecord")] if n.endswith(".tfrecord") else n for n in names]
+        self.sequences = read_split_file(split_file, self.root_path)
         for seq in self.sequences:
             infos = self._load_infos(seq)
             if self.drop_last_frame:
@@ -194,6 +221,9 @@ class EvWaymoDataset(DatasetTemplate):
                 info["_seq_dir"] = str(self.root_path / seq)
                 info["_info_path"] = str(self.info_path(seq))
                 self.infos.append(info)
+        dropped = "; DROP_LAST_FRAME drops each last frame" if self.drop_last_frame else ""
+        note = f" ({len(self.sequences)} sequences{dropped})"
+        check_num_samples(len(self.infos), split_file, self.root_path, note)
         self.logger.info(
             "%s %s: %d samples, %d sequences",
             type(self).__name__,
@@ -206,28 +236,19 @@ class EvWaymoDataset(DatasetTemplate):
         path = self.info_path(seq)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: info pkl of sequence {seq!r} not found (no labels)")
-        try:
-            with open(path, "rb") as f:
-                infos = pickle.load(f)
-        except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, ImportError) as err:
-            raise ValueError(
-                f"{path}: cannot read the info pkl (truncated or corrupt?): {err}"
-            ) from None
-        if not isinstance(infos, list) or not all(isinstance(i, Mapping) for i in infos):
-            raise ValueError(f"{path}: expected a list of info dicts, got {type(infos).__name__}")
+        # Only arrays, containers and scalars: ValueError naming the file for anything else.
+        infos = load_pickle(path)
+        check_info_list(infos, path)
+        width = 9 if self.train_with_speed else 7
+        hint = " [.., vx, vy] (TRAIN_WITH_SPEED)" if self.train_with_speed else ""
         for k, info in enumerate(infos):
             for key in ("sample_idx", "time_stamp", "image", "annos"):
                 if key not in info:
                     raise ValueError(f"{path}: info [{k}] has no field {key!r}")
-            annos = info["annos"]
-            if not isinstance(annos, Sequence) or isinstance(annos, Mapping) or not annos:
-                raise ValueError(
-                    f"{path}: info [{k}] 'annos' must be a list of anno dicts (100 FPS infos)"
-                )
-            for a in annos:
-                for key in ("name", "gt_boxes_lidar", "obj_ids"):
-                    if key not in a:
-                        raise ValueError(f"{path}: info [{k}] anno has no field {key!r}")
+            where = f"{path}: info [{k}] (sample_idx {info['sample_idx']})"
+            check_label_times(info, where, self.label_steps, self.period_us)
+            for j, anno in enumerate(info["annos"]):
+                check_anno(anno, f"{where} annos[{j}]", width, hint)
         return infos
 
     def __len__(self) -> int:
@@ -434,7 +455,13 @@ class EvWaymoDataset(DatasetTemplate):
             )
         except (KeyError, ValueError) as err:
             raise ValueError(f"{where}: bad camera calibration: {err}") from None
-        if self.image_scale != 1.0:  # the official Ev-Waymo loader halves the 1920 x 1280 image
+        return self.scale_image(image, calib)
+
+    def scale_image(self, image: np.ndarray, calib: Calibration) -> tuple:
+        """image (3, H, W) float32 at file resolution and its Calibration -> both at IMAGE_SCALE
+        (the official Ev-Waymo loader halves the 1920 x 1280 image)."""
+        if self.image_scale != 1.0:
+            h, w = image.shape[1:]
             image = resize_bilinear(image, *scaled_shape(h, w, self.image_scale))
             calib = calib.scaled(self.image_scale)
         return image, calib
@@ -512,23 +539,30 @@ class EvWaymoDataset(DatasetTemplate):
         data["T_cam_lidar"] = data["calib"].T_cam_lidar.astype(np.float32)
         return data
 
+    @staticmethod
+    def to_model_sample(data: Dict[str, Any]) -> Dict[str, Any]:
+        """A prepared sample -> the model's: object ids out of the box columns, the (augmented)
+        calibration as arrays `calib_K (3, 3)`, `T_cam_lidar (4, 4)` so a batch carries tensors."""
+        with_velocity = data.pop("gt_boxes_with_velocity", False)
+        if "gt_boxes" in data:
+            # gt_boxes keeps OpenPCDet's (G, 8) layout for the dense head; the ids travel
+            # beside it (and inside every gt_boxes_seq[t]).
+            boxes = data["gt_boxes"]
+            id_col = 9 if with_velocity else 7
+            data["gt_obj_ids"] = boxes[:, id_col].astype(np.int64)
+            data["gt_boxes"] = np.ascontiguousarray(np.delete(boxes, id_col, axis=1))
+        calib = data.get("calib")
+        if calib is not None:
+            data["calib_K"] = calib.K.astype(np.float32)
+            data["T_cam_lidar"] = calib.T_cam_lidar.astype(np.float32)
+        return data
+
     def __getitem__(self, index: int) -> Dict[str, Any]:
         for attempt in range(self.max_resample):
             rng = self.sample_rng(index, attempt)
             data = self.prepare_data(self.get_raw_sample(index, rng))
             if data is not None:
-                # gt_boxes keeps OpenPCDet's (G, 8) layout for the dense head; the ids travel
-                # beside it (and inside every gt_boxes_seq[t]).
-                boxes = data["gt_boxes"]
-                id_col = 9 if data.pop("gt_boxes_with_velocity", False) else 7
-                data["gt_obj_ids"] = boxes[:, id_col].astype(np.int64)
-                data["gt_boxes"] = np.ascontiguousarray(np.delete(boxes, id_col, axis=1))
-                # The (augmented) calibration as arrays, so a batch carries it as tensors.
-                calib = data.get("calib")
-                if calib is not None:
-                    data["calib_K"] = calib.K.astype(np.float32)
-                    data["T_cam_lidar"] = calib.T_cam_lidar.astype(np.float32)
-                return data
+                return self.to_model_sample(data)
             index = self.resample_index(rng)
         raise RuntimeError(
             f"{type(self).__name__}: no sample with GT boxes after {self.max_resample} draws"

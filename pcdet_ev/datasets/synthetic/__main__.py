@@ -1,17 +1,21 @@
 """CLI: ``python -m pcdet_ev.datasets.synthetic --out DIR --sequences N --frames F --seed S``.
 
 Writes a synthetic dataset in the official Ev-Waymo layout (see ``writer`` and
-docs/DATASETS.md), parallel over sequences (spawned processes), deterministic per seed.
+docs/DATASETS.md), parallel over sequences (spawned processes), deterministic per seed. A
+non-empty --out is refused unless --overwrite; a bad argument prints one `error: ...` line and
+exits with code 2 (--debug: with the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import replace
 from typing import List, Optional
 
+from ...utils.cli import add_debug_argument, run_cli
 from .generate import GeneratorConfig
 from .writer import write_dataset
 
@@ -32,6 +36,9 @@ def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
     p.add_argument("--max-substeps", type=int, default=GeneratorConfig.max_substeps,
                    help="cap on the renders per 100 ms interval fed to ESIM")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a non-empty --out (once the new dataset is complete)")  # fmt: skip
+    add_debug_argument(p)
     return p
 
 
@@ -43,7 +50,7 @@ def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
     start = time.perf_counter()
     stats = write_dataset(
         args.out, args.sequences, args.frames, args.seed, args.workers, args.val, args.oracle,
-        args.voxels, config, progress=not args.quiet,
+        args.voxels, config, progress=not args.quiet, overwrite=args.overwrite,
     )  # fmt: skip
     seconds = time.perf_counter() - start
     n_events = sum(s["events"] for s in stats.values())
@@ -53,4 +60,4 @@ def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

@@ -35,6 +35,8 @@ import copy
 import multiprocessing
 import os
 import pickle
+import secrets
+import shutil
 from dataclasses import replace
 from typing import Iterable, List, Optional, Sequence, Tuple
 
@@ -170,10 +172,16 @@ def write_dataset(
     voxels: bool = False,
     config: Optional[GeneratorConfig] = None,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Generates `sequences` sequences (the last `val` ones, default a quarter, form the val
     split) into `out`; parallel over sequences with `workers` spawned processes. Returns
-    {seq: stats}. Deterministic per (seed, config): worker count and order do not matter."""
+    {seq: stats}. Deterministic per (seed, config): worker count and order do not matter.
+
+    An existing non-empty `out` is refused (FileExistsError, nothing changed) unless
+    `overwrite`. The dataset is written into a hidden sibling folder `.<name>.partial-*` that
+    replaces `out` only once complete (the old content is then removed), so a failed run
+    leaves `out` as it was and a killed one leaves at most that sibling, never a half dataset."""
     if sequences < 1:
         raise ValueError(f"sequences: expected >= 1, got {sequences}")
     n_val = sequences // 4 if val is None else int(val)
@@ -182,6 +190,74 @@ def write_dataset(
     if workers < 1:
         raise ValueError(f"workers: expected >= 1, got {workers}")
     config = replace(config or GeneratorConfig(), frames=int(frames), oracle=bool(oracle))
+    final = os.path.realpath(out)
+    _check_out(out, final, overwrite)
+    staging = _staging_dir(final)
+    try:
+        results = _write_all(staging, sequences, n_val, seed, workers, voxels, config, progress)
+        _move_into_place(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return results
+
+
+def _check_out(out: str, final: str, overwrite: bool) -> None:
+    if os.path.exists(final) and not os.path.isdir(final):
+        raise FileExistsError(f"--out {out}: exists and is not a folder")
+    if os.path.isdir(final) and os.listdir(final) and not overwrite:
+        raise FileExistsError(
+            f"--out {out}: folder exists and is not empty; pass --overwrite (overwrite=True) to "
+            "replace it (the old content is removed once the new dataset is complete)"
+        )
+
+
+def _staging_dir(final: str) -> str:
+    """A new empty hidden sibling of `final` (same file system, so a rename moves it)."""
+    parent, name = os.path.split(final)
+    os.makedirs(parent, exist_ok=True)
+    path = os.path.join(parent, f".{name}.partial-{os.getpid()}-{secrets.token_hex(4)}")
+    os.mkdir(path)  # not mkdtemp: the dataset keeps the umask's permissions
+    return path
+
+
+def _move_into_place(staging: str, final: str) -> None:
+    """Replaces `final` (absent, empty or the old dataset) by the complete `staging` folder."""
+    if not os.path.lexists(final):
+        os.rename(staging, final)
+        return
+    old = staging + ".old"
+    try:
+        os.rename(final, old)
+    except OSError:  # e.g. a mount point: empty it and move the new content in
+        for entry in os.listdir(final):
+            path = os.path.join(final, entry)
+            if os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path)
+            else:
+                os.remove(path)
+        for entry in os.listdir(staging):
+            os.rename(os.path.join(staging, entry), os.path.join(final, entry))
+        os.rmdir(staging)
+        return
+    try:
+        os.rename(staging, final)
+    except OSError:
+        os.rename(old, final)  # put the old dataset back
+        raise
+    shutil.rmtree(old)
+
+
+def _write_all(
+    out: str,
+    sequences: int,
+    n_val: int,
+    seed: int,
+    workers: int,
+    voxels: bool,
+    config: GeneratorConfig,
+    progress: bool,
+) -> dict:
     names = sequence_names(seed, sequences)
     os.makedirs(os.path.join(out, "ImageSets"), exist_ok=True)
     splits = {"train": names[: sequences - n_val], "val": names[sequences - n_val :]}

@@ -40,6 +40,7 @@ from ...registry import (
     Registry,
     accepted_kwargs,
 )
+from ...utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..module_config import check_module_cfg
 
 __all__ = ["Detector3DTemplate", "MODEL_KEYS", "POST_PROCESSING_KEYS", "model_info_from_dataset"]
@@ -430,7 +431,10 @@ class Detector3DTemplate(nn.Module):
             raise FileNotFoundError(f"{filename}: checkpoint not found")
         location = torch.device("cpu") if to_cpu or not torch.cuda.is_available() else None
         try:
-            checkpoint = torch.load(filename, map_location=location, weights_only=False)
+            # weights only: a checkpoint holding code is refused (ValueError naming the file)
+            checkpoint = load_checkpoint_file(filename, map_location=location)
+        except RefusedInputError:
+            raise
         except (RuntimeError, EOFError, OSError, ValueError) as err:
             raise ValueError(
                 f"{filename}: cannot read the checkpoint (truncated?): {err}"
@@ -460,6 +464,22 @@ class Detector3DTemplate(nn.Module):
                 more = f" (+{len(report[kind]) - 10} more)" if len(report[kind]) > 10 else ""
                 logger.info("%d %s keys: %s%s", len(report[kind]), kind, shown, more)
         logger.info("==> Done (loaded %d/%d)", len(report["loaded"]), len(self.state_dict()))
+        return report
+
+    def load_params_for_eval(
+        self, filename: str, logger: Optional[logging.Logger] = None, to_cpu: bool = True
+    ) -> Dict[str, List[str]]:
+        """load_params_from_file for evaluation and inference: a checkpoint that misses or
+        mismatches any weight of the model is refused (ValueError naming the file), since the
+        model would otherwise run with untrained weights and give silently wrong answers."""
+        report = self.load_params_from_file(filename, logger=logger, to_cpu=to_cpu)
+        bad = report["missing"] + report["mismatched"]
+        if bad:
+            raise ValueError(
+                f"{filename}: does not match the model ({len(report['missing'])} missing, "
+                f"{len(report['mismatched'])} mismatched weights, e.g. {bad[:3]}): a checkpoint "
+                "of another architecture or config?"
+            )
         return report
 
     def load_params_with_optimizer(
