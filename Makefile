@@ -1,5 +1,6 @@
 # Two entry points for a fresh machine (see README.md):
-#   make demo   set everything up and run the main job (the ops benchmark, until the detector lands)
+#   make demo   set everything up and run the demo (tools/demo.py: Ev-3DOD on a fresh synthetic
+#               sequence, streamed at 100 Hz; table and pictures in output/demo)
 #   make test   set everything up and run the test suite
 # Each creates .venv, installs torch==2.13.0 FIRST (a bare `torch` pulls a multi-GB CUDA build),
 # then the package with its test, viz and dsec extras.
@@ -21,7 +22,7 @@ $(STAMP): setup.py pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) benchmarks/ops_benchmark.py
+	$(PY) tools/demo.py
 
 # pytest exits 5 when it collects no test: that is not a failure of the suite.
 test: $(STAMP)
