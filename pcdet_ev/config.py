@@ -14,7 +14,9 @@ loaded first, then the including mapping's other keys are merged on top: mapping
 key, every other value (lists included) replaces the base value whole. The resolved config has
 no `_BASE_CONFIG_` keys left in it.
 
-Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config.
+Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config (its
+DATA_CONFIG keys checked against the DATASET class, pcdet_ev.datasets.dataset_config), and
+`python -m pcdet_ev.config --describe NAME` to print the keys a registered module or dataset reads.
 """
 
 from __future__ import annotations
@@ -577,6 +579,7 @@ def add_set_argument(parser: argparse.ArgumentParser) -> None:
 
 def _describe_registered(name: str) -> str:
     """The declared keys of every registered module called `name` (any registry)."""
+    from .datasets.dataset_config import describe_dataset
     from .models.module_config import describe_module
     from .registry import REGISTRIES
 
@@ -584,7 +587,10 @@ def _describe_registered(name: str) -> str:
     if not found:
         known = sorted({n for reg in REGISTRIES.values() for n in reg.names()})
         raise ConfigError(f"no registered module {name!r} (known: {', '.join(known)})")
-    return "\n".join(f"[{kind}] {describe_module(cls)}" for kind, cls in found)
+    return "\n".join(
+        f"[{kind}] {(describe_dataset if kind == 'DATASET' else describe_module)(cls)}"
+        for kind, cls in found
+    )
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
@@ -616,9 +622,13 @@ def _main(argv: Sequence[str]) -> None:
         return
     if args.cfg_file is None:
         parser.error("give a config file (or --describe NAME)")
+    from .datasets.dataset_config import check_config_keys
+
     config = cfg_from_yaml_file(args.cfg_file)
     if args.set_cfgs:
         cfg_from_list(args.set_cfgs, config)
+    # The dataset keys, when DATASET names a pcdet_ev class (MODEL is checked when built).
+    check_config_keys(config, where=str(args.cfg_file))
     sys.stdout.write(config_to_yaml(config))
 
 

@@ -21,7 +21,7 @@ from pcdet_ev.models.backbones_3d import VoxelBackBone8x, VoxelResBackBone8x
 from pcdet_ev.models.backbones_3d.spconv_backbone import sparse_shape_from_grid
 from pcdet_ev.models.backbones_3d.vfe import MeanVFE
 from pcdet_ev.ops.sparse import SparseConvTensor
-from pcdet_ev.registry import BACKBONE_3D, MAP_TO_BEV, VFE
+from pcdet_ev.registry import BACKBONE_3D, MAP_TO_BEV, REGISTRIES, VFE
 
 PC_RANGE = [0.0, -10.0, -2.0, 17.6, 10.0, 4.0]
 VOXEL_SIZE = [0.1, 0.1, 0.15]
@@ -156,8 +156,68 @@ CASES = {
     "HeightCompression": ({"NUM_BEV_FEATURES": 16}, _bev_inputs),
     "PointPillarScatter": ({"NUM_BEV_FEATURES": 16}, _pillar_scatter_inputs),
 }
-GENERIC = {"VFE": _vfe_inputs, "BACKBONE_3D": _backbone_inputs, "MAP_TO_BEV": _bev_inputs}
-REGISTRY_OF = {"VFE": VFE, "BACKBONE_3D": BACKBONE_3D, "MAP_TO_BEV": MAP_TO_BEV}
+
+
+def _bev_2d_inputs(rng):
+    leaf = torch.randn(2, 8, 20, 24, requires_grad=True)
+    return {"spatial_features": leaf, "batch_size": 2}, GRID, [leaf]
+
+
+def _image_inputs(rng):
+    leaf = torch.rand(2, 3, 33, 47, requires_grad=True)
+    return {"images": leaf, "batch_size": 2}, GRID, [leaf]
+
+
+def _event_inputs(rng):
+    leaf = torch.randn(3, 5, 33, 47, requires_grad=True)  # (windows, bins, H, W)
+    return {"event_voxels": leaf}, GRID, [leaf]
+
+
+CASES.update(
+    {
+        "BaseBEVBackbone": (
+            {
+                "LAYER_NUMS": [1, 1],
+                "LAYER_STRIDES": [1, 2],
+                "NUM_FILTERS": [8, 8],
+                "UPSAMPLE_STRIDES": [1, 2],
+                "NUM_UPSAMPLE_FILTERS": [8, 8],
+            },
+            _bev_2d_inputs,
+        ),
+        "ResNetFPN": (
+            {
+                "STEM_CHANNELS": 4,
+                "LAYER_NUMS": [1, 1, 1],
+                "NUM_FILTERS": [4, 8, 8],
+                "FPN_CHANNELS": 8,
+                "OUT_CHANNELS": 6,
+            },
+            _image_inputs,
+        ),
+        "EventSmallConv": ({"NUM_FILTERS": [4, 8, 8], "OUT_CHANNELS": 8}, _event_inputs),
+    }
+)
+# Registry kind -> generic input maker. Every kind in pcdet_ev.registry.REGISTRIES needs an entry
+# here or in NO_RECIPE_YET: a new kind fails test_every_registry_kind_has_an_input_recipe.
+GENERIC = {
+    "VFE": _vfe_inputs,
+    "BACKBONE_3D": _backbone_inputs,
+    "MAP_TO_BEV": _bev_inputs,
+    "BACKBONE_2D": _bev_2d_inputs,
+    "IMAGE_BACKBONE": _image_inputs,
+    "EVENT_BACKBONE": _event_inputs,
+}
+# Kinds whose inputs are a whole collated batch (targets, RoIs, calibration, a dataset on disk):
+# built and trained on real batches elsewhere, listed here as known gaps (strict xfail), so they
+# stay visible until a recipe lands here.
+NO_RECIPE_YET = {
+    "DENSE_HEAD": "test_center_head.py",
+    "ROI_HEAD": "test_roi_head.py, test_ev3dod.py",
+    "DETECTOR": "test_detector_template.py, test_ev3dod.py",
+    "DATASET": "test_ev_waymo_dataset.py, test_dsec3dod_dataset.py",
+}
+REGISTRY_OF = dict(REGISTRIES)
 
 
 def _builder_kwargs(kind: str, grid) -> Dict:
@@ -178,10 +238,33 @@ def _builder_kwargs(kind: str, grid) -> Dict:
             voxel_size=np.asarray(VOXEL_SIZE),
             point_cloud_range=np.asarray(PC_RANGE),
         )
+    if kind == "BACKBONE_2D":
+        return dict(input_channels=8)
+    if kind == "IMAGE_BACKBONE":
+        return dict(input_channels=3)
+    if kind == "EVENT_BACKBONE":
+        return dict(input_channels=5)
     return dict(grid_size=grid)
 
 
+def _forward(kind: str, module, batch: Dict) -> Dict:
+    """The module's call contract (pcdet_ev.registry): a batch_dict in and out, except the
+    event backbones, which map a tensor to a tensor."""
+    if kind == "EVENT_BACKBONE":
+        return {**batch, "event_features": module(batch["event_voxels"])}
+    return module(batch)
+
+
 REGISTERED = [(kind, name) for kind, reg in REGISTRY_OF.items() for name in reg.names()]
+
+
+def test_every_registry_kind_has_an_input_recipe():
+    missing = sorted(set(REGISTRIES) - set(GENERIC) - set(NO_RECIPE_YET))
+    assert not missing, (
+        f"registry kinds without an input recipe in {__file__}: {missing}; add one to GENERIC "
+        "(and _builder_kwargs) so every registered module is built, run and backpropagated"
+    )
+    assert not set(GENERIC) & set(NO_RECIPE_YET)
 
 
 def test_the_shipped_modules_are_registered():
@@ -193,6 +276,8 @@ def test_the_shipped_modules_are_registered():
 
 @pytest.mark.parametrize("kind,name", REGISTERED, ids=[f"{k}-{n}" for k, n in REGISTERED])
 def test_every_registered_module_builds_from_config_and_backprops(kind, name):
+    if kind in NO_RECIPE_YET:
+        pytest.xfail(f"no standalone input recipe for {kind} yet (see {NO_RECIPE_YET[kind]})")
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     extra_cfg, make_inputs = CASES.get(name, ({}, GENERIC[kind]))
@@ -201,7 +286,7 @@ def test_every_registered_module_builds_from_config_and_backprops(kind, name):
     module = REGISTRY_OF[kind].build(cfg, key_path=f"MODEL.{kind}", **_builder_kwargs(kind, grid))
     module.train()
     before = set(batch)
-    out = module(batch)
+    out = _forward(kind, module, batch)
     added = set(out) - before
     assert added, f"{name} added no batch_dict keys"
     tensors = [t for key in sorted(added) for t in _collect_float_tensors(out[key])]
@@ -228,6 +313,15 @@ def test_every_registered_module_builds_from_config_and_backprops(kind, name):
             assert feats.shape[1] == module.backbone_channels[level]
     if kind == "MAP_TO_BEV":
         assert out["spatial_features"].shape[1] == module.num_bev_features
+    if kind == "BACKBONE_2D":
+        assert out["spatial_features_2d"].shape[1] == module.num_bev_features
+    if kind == "IMAGE_BACKBONE":
+        assert out["image_features"].shape[1] == module.num_image_features
+    if kind == "EVENT_BACKBONE":
+        feats, (height, width) = out["event_features"], batch["event_voxels"].shape[-2:]
+        assert module.feature_stride == 4
+        assert feats.shape == (len(batch["event_voxels"]), module.num_event_features,
+                               -(-height // 4), -(-width // 4))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- MeanVFE

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from pcdet_ev.ops.points_in_boxes import remove_points_in_boxes3d
 from pcdet_ev.utils import box_utils, common_utils
 
 
@@ -72,7 +73,8 @@ def test_enlarge_and_remove_points():
     np.testing.assert_allclose(large[0], [0, 0, 0, 3, 4, 5, 0.3])
     np.testing.assert_allclose(boxes[0], [0, 0, 0, 2, 2, 2, 0.3])  # input untouched
     pts = np.array([[0, 0, 0, 1.0], [5, 5, 5, 2.0]])
-    np.testing.assert_array_equal(box_utils.remove_points_in_boxes3d(pts, boxes), pts[1:])
+    np.testing.assert_array_equal(remove_points_in_boxes3d(pts, boxes), pts[1:])
+    assert box_utils.remove_points_in_boxes3d is remove_points_in_boxes3d  # OpenPCDet's name
 
 
 @pytest.mark.parametrize("use_torch", [False, True])

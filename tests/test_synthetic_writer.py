@@ -298,8 +298,8 @@ def test_bad_arguments():
 
 
 def test_the_ev_waymo_loader_reads_the_output(dataset):
-    loader = pytest.importorskip("pcdet_ev.datasets.ev_waymo.ev_waymo_dataset")
     from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.datasets.ev_waymo import ev_waymo_dataset as loader
 
     root, _ = dataset
     cfg = cfg_from_yaml_file(os.path.join(REPO, "cfgs/dataset_configs/ev_synth_dataset.yaml"))

@@ -16,8 +16,9 @@ from pcdet_ev.utils.cli import run_cli
 def main(argv: Optional[List[str]] = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: create_data.py ev_synth --out DIR [--sequences N] [--frames F] [--seed S] "
-              "[--workers W] [--val N] [--oracle] [--voxels] [--overwrite] [--debug]")  # fmt: skip
+        print("usage: create_data.py ev_synth --out DIR [--cfg CFG] [--sequences N] [--frames F] "
+              "[--seed S] [--workers W] [--val N] [--oracle] [--voxels] [--overwrite] [--debug] "
+              "(ev_synth --help: every option)")  # fmt: skip
         return
     kind, rest = argv[0], argv[1:]
     if kind == "ev_synth":

@@ -32,6 +32,7 @@ import torch
 
 from ..utils.common_utils import limit_period
 from .augmentor import DataAugmentor
+from .dataset_config import OPENPCDET_DATASET_KEYS, Section, StepList, check_dataset_cfg
 from .processor import DataProcessor, PointFeatureEncoder
 
 __all__ = ["DatasetTemplate", "REPO_ROOT"]
@@ -40,7 +41,40 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class DatasetTemplate(torch.utils.data.Dataset):
-    """Base dataset: builds the encoder, augmentor (training only) and processor from the cfg."""
+    """Base dataset: builds the encoder, augmentor (training only) and processor from the cfg.
+
+    CONFIG_KEYS declares the DATA_CONFIG keys it reads (pcdet_ev.datasets.dataset_config); a
+    subclass extends it with its own, and the constructor rejects any other key.
+    """
+
+    CONFIG_KEYS = {
+        "DATASET": "str: the registered dataset class (DATASET registry)",
+        "DATA_PATH": "str, required unless root_path is given: the dataset root; relative to "
+        "the repository root",
+        "CLASS_NAMES": "list of str: carried by the dataset configs for the model config's "
+        "top-level CLASS_NAMES (the dataset takes class_names from its caller)",
+        "POINT_CLOUD_RANGE": "[x0, y0, z0, x1, y1, z1] float, required (m)",
+        "POINT_FEATURE_ENCODING": Section(
+            "mapping, required: the point columns", PointFeatureEncoder.CONFIG_KEYS
+        ),
+        "DATA_AUGMENTOR": Section(
+            "mapping or null, default none: training augmentations, in order",
+            {
+                "DISABLE_AUG_LIST": "list of str, default []: step NAMEs skipped",
+                "AUG_CONFIG_LIST": StepList(
+                    "list of {NAME: step, ...}, default []",
+                    DataAugmentor.STEP_KEYS,
+                    disabled_key="DISABLE_AUG_LIST",
+                ),
+            },
+        ),
+        "DATA_PROCESSOR": StepList(
+            "list of {NAME: step, ...}, default []: processing steps, in order",
+            DataProcessor.STEP_KEYS,
+        ),
+        "SEED": "int, default 0: per-sample random streams (SEED, epoch, index)",
+        **OPENPCDET_DATASET_KEYS,
+    }
 
     def __init__(
         self,
@@ -51,6 +85,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
         logger: Optional[logging.Logger] = None,
     ) -> None:
         super().__init__()
+        check_dataset_cfg(type(self), dataset_cfg)
         self.dataset_cfg = dataset_cfg
         self.training = bool(training)
         self.class_names = list(class_names)

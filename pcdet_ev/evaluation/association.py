@@ -17,14 +17,14 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..utils.array_utils import as_numpy
+from ..utils.common_utils import limit_period
 
 MaxDistance = Union[float, Mapping[str, float]]
 
 
 def wrap_angle(angle: Any) -> np.ndarray:
-    """Angles (any shape) wrapped to [-pi, pi); float64."""
-    angle = np.asarray(angle, dtype=np.float64)
-    return angle - 2.0 * np.pi * np.floor((angle + np.pi) / (2.0 * np.pi))
+    """Angles (any shape) wrapped to [-pi, pi); float64 (``limit_period`` with period 2 pi)."""
+    return limit_period(np.asarray(angle, dtype=np.float64), 0.5, 2.0 * np.pi)
 
 
 def wrap_half_turn(angle: Any) -> np.ndarray:
@@ -33,8 +33,7 @@ def wrap_half_turn(angle: Any) -> np.ndarray:
     A detector may flip a heading by pi between frames; a real yaw change of more than 90 degrees
     within one active period (100 ms) is not plausible, so the flip is read as no turn.
     """
-    angle = np.asarray(angle, dtype=np.float64)
-    return angle - np.pi * np.floor((angle + 0.5 * np.pi) / np.pi)
+    return limit_period(np.asarray(angle, dtype=np.float64), 0.5, np.pi)
 
 
 def check_pose(pose: Any, name: str) -> np.ndarray:

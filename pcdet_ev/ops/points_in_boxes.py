@@ -198,6 +198,13 @@ def num_points_in_boxes(points: ArrayLike, boxes: ArrayLike) -> ArrayLike:
     return like(num_points_in_boxes_kernel(pts, bxs), points)
 
 
+def remove_points_in_boxes3d(points: ArrayLike, boxes3d: ArrayLike) -> ArrayLike:
+    """points (N, 3 + C) without those inside any of boxes3d (M, 7 + C) (OpenPCDet's
+    ``box_utils.remove_points_in_boxes3d``; lives here so utils/ does not import ops/)."""
+    inside = points_in_boxes(points, boxes3d) >= 0
+    return points[~inside]
+
+
 # OpenPCDet names (roiaware_pool3d_utils), so ported code keeps working.
 points_in_boxes_cpu = points_in_boxes_mask
 

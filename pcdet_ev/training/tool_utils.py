@@ -73,12 +73,16 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_tool_config(args: argparse.Namespace) -> Any:
-    """The resolved config (+ `--set`), with CUSTOM_IMPORTS imported; TAG and EXP_GROUP_PATH
-    set as OpenPCDet's train.py does."""
+    """The resolved config (+ `--set`), with CUSTOM_IMPORTS imported and the DATA_CONFIG keys
+    checked (ConfigError naming the file); TAG and EXP_GROUP_PATH set as OpenPCDet's train.py
+    does."""
+    from ..datasets.dataset_config import check_config_keys
+
     cfg = cfg_from_yaml_file(args.cfg_file)
     if args.set_cfgs:
         cfg_from_list(args.set_cfgs, cfg)
     import_custom_modules(cfg)
+    check_config_keys(cfg, where=str(args.cfg_file))  # the file named; building checks too
     path = Path(args.cfg_file)
     parts = path.with_suffix("").parts
     if "cfgs" in parts:  # the path below the last cfgs/ folder, as OpenPCDet's output layout

@@ -15,7 +15,6 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..ops.points_in_boxes import points_in_boxes
 from .common_utils import ArrayLike, check_numpy_to_torch, limit_period, rotate_points_along_z
 
 # Corner order of OpenPCDet: 0-3 bottom face starting at (+dx, +dy), 4-7 the top face above them.
@@ -83,12 +82,6 @@ def enlarge_box3d(boxes3d: ArrayLike, extra_width: Sequence[float] = (0.0, 0.0, 
     return large.numpy() if is_numpy else large
 
 
-def remove_points_in_boxes3d(points: ArrayLike, boxes3d: ArrayLike) -> ArrayLike:
-    """points (N, 3 + C) without those inside any of boxes3d (M, 7 + C)."""
-    inside = points_in_boxes(points, boxes3d) >= 0
-    return points[~inside]
-
-
 def points_to_box_frame(points: ArrayLike, boxes: ArrayLike) -> ArrayLike:
     """Points (M, N, 3 + C) expressed in the local frame of boxes (M, 7 + C): R(-heading)(p - c)."""
     points_t, is_numpy = check_numpy_to_torch(points)
@@ -143,3 +136,13 @@ def boxes_from_box_frame(local_boxes: ArrayLike, ref_boxes: ArrayLike) -> ArrayL
     out[:, 0:3] = points_from_box_frame(local_t[:, None, 0:3], ref_t)[:, 0, :]
     out[:, 6] = limit_period(local_t[:, 6] + ref_t[:, 6], offset=0.5, period=2 * np.pi)
     return out.numpy() if is_numpy else out
+
+
+def __getattr__(name: str):
+    """OpenPCDet's ``box_utils.remove_points_in_boxes3d`` now lives in ops.points_in_boxes (utils
+    sits below ops); the old name resolves on first use, so importing box_utils loads no ops."""
+    if name == "remove_points_in_boxes3d":
+        from ..ops.points_in_boxes import remove_points_in_boxes3d
+
+        return remove_points_in_boxes3d
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

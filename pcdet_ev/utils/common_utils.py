@@ -11,7 +11,7 @@ from typing import Any, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-ArrayLike = Union[np.ndarray, torch.Tensor]
+from .array_utils import ArrayLike  # the one definition; re-exported (OpenPCDet-style callers)
 
 
 def check_numpy_to_torch(x: Any) -> Tuple[Any, bool]:
@@ -22,7 +22,16 @@ def check_numpy_to_torch(x: Any) -> Tuple[Any, bool]:
 
 
 def limit_period(val: ArrayLike, offset: float = 0.5, period: float = np.pi) -> ArrayLike:
-    """Wraps angles into [-offset * period, (1 - offset) * period); numpy or torch, any shape."""
+    """Wraps angles into [-offset * period, (1 - offset) * period); numpy or torch, any shape.
+
+    The one angle-wrap function of the package (``evaluation.association.wrap_angle`` and
+    ``wrap_half_turn`` call it). Floating numpy arrays are wrapped in numpy, bit-identical to the
+    torch route and without its round trip (so scalars, read-only and negative-stride arrays
+    work too). ``ops.waymo_eval.matching.normalize_angle`` stays separate: it is the numba copy
+    of the official C++ ``NormalizeAngle`` (fmod arithmetic), which the metric must match.
+    """
+    if isinstance(val, np.ndarray) and np.issubdtype(val.dtype, np.floating):
+        return val - np.floor(val / period + offset) * period
     val_t, is_numpy = check_numpy_to_torch(val)
     ans = val_t - torch.floor(val_t / period + offset) * period
     return ans.numpy() if is_numpy else ans

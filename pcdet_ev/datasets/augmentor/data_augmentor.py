@@ -68,6 +68,24 @@ def apply_world_transform(
 class DataAugmentor:
     """Runs the DATA_AUGMENTOR.AUG_CONFIG_LIST steps (skipping DISABLE_AUG_LIST) in order."""
 
+    # The keys of DATA_AUGMENTOR and of each step besides NAME (pcdet_ev.datasets.dataset_config
+    # checks them; entries named in DISABLE_AUG_LIST are skipped unchecked).
+    STEP_KEYS = {
+        "random_world_flip": {
+            "ALONG_AXIS_LIST": "list of 'x' / 'y', default [x]: mirror axes (each p = 0.5)",
+        },
+        "random_world_rotation": {
+            "WORLD_ROT_ANGLE": "[lo, hi] or a number a (= [-a, a]) rad, default [-pi/4, pi/4]",
+        },
+        "random_world_scaling": {
+            "WORLD_SCALE_RANGE": "[lo, hi] float, default [0.95, 1.05]",
+        },
+        "random_world_translation": {
+            "NOISE_TRANSLATE_STD": "number or [sx, sy, sz] m: N(0, std) shift (OpenPCDet)",
+            "STD": "number m: the official Ev-3DOD name of NOISE_TRANSLATE_STD",
+        },
+    }
+
     def __init__(self, augmentor_configs: Mapping, class_names: Sequence[str]) -> None:
         self.class_names = list(class_names)
         disabled = set(augmentor_configs.get("DISABLE_AUG_LIST", []) or [])

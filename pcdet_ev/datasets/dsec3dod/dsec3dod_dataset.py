@@ -51,6 +51,7 @@ import numpy as np
 
 from ...registry import DATASET
 from ...utils.calibration import Calibration
+from ..dataset_config import Section, check_dataset_cfg
 from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset, _load_npy, read_png
 from ..events import Events, cumulative_windows, read_dsec3dod_events
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest
@@ -86,6 +87,30 @@ class DSEC3DODDataset(EvWaymoDataset):
     EVENT_SOURCES = ("raw", "voxel", "h5")
     DEFAULT_IMAGE_SCALE = 0.5  # the official DSEC-3DOD configs
 
+    EVENTS_KEYS = {
+        **EvWaymoDataset.EVENTS_KEYS,
+        "SOURCE": "str, default raw: raw (raw_events/*.npy), voxel (voxel/{M}_{j}.npz, "
+        "official) or h5 (the raw DSEC events.h5)",
+        "SENSOR_SIZE": "[H, W] int, default [480, 640]: the event camera",
+        "FILE_INDEX_OFFSET": "int, default 2: M = int(event_0_path basename[:6]) + offset",
+        "H5_PATH": "str, default '{seq}/events/left/events.h5': SOURCE h5 file under DATA_PATH",
+        "RECTIFY_MAP_PATH": "str or null, default null: SOURCE h5 rectify map under DATA_PATH",
+        "H5_TIME_OFFSET_US": "int, default 0: added to the info time_stamp (DSEC clock)",
+    }
+    CONFIG_KEYS = {
+        # GENERATOR stays allowed (not read): cfgs/dsec_models/stage1_rcnn.yaml is based on
+        # the ev_synth one, whose DATA_CONFIG carries it.
+        **EvWaymoDataset.CONFIG_KEYS,
+        "EVENTS": Section("mapping, default all defaults: event input", EVENTS_KEYS),
+        "IMAGE_SCALE": "float > 0, default 0.5: image resize factor (K scaled)",
+        "SPLIT_FILE": "str, default detection_{split}_sample_new.txt: the split list",
+        "INFO_SUFFIX": "str, default _interpolate_lidar_check.pkl: 100 FPS infos "
+        "({seq}/{seq}<suffix>)",
+        "PCD_SOURCE": "str, default both: disparity, lidar or both point sources",
+        "MAX_DIST": "float > 0 or null, default null: xy-norm cut of the points (m)",
+        "EVENT_SCALE": "float > 0, default 0.5: event grid resize factor (nearest)",
+    }
+
     def __init__(
         self,
         dataset_cfg: Mapping,
@@ -94,6 +119,7 @@ class DSEC3DODDataset(EvWaymoDataset):
         root_path: Optional[Path] = None,
         logger: Optional[logging.Logger] = None,
     ) -> None:
+        check_dataset_cfg(type(self), dataset_cfg)  # before the keys are read below
         # Read before super().__init__, which already loads the infos through the hooks.
         self.split_pattern = str(dataset_cfg.get("SPLIT_FILE", "detection_{split}_sample_new.txt"))
         self.info_suffix = str(dataset_cfg.get("INFO_SUFFIX", "_interpolate_lidar_check.pkl"))

@@ -64,11 +64,12 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ...evaluation.blind_time import frame_id_of, time_to_index
 from ...registry import DATASET
 from ...utils.calibration import Calibration
+from ...utils.frames import frame_id_of, time_to_index
 from ...utils.safe_pickle import load_pickle
 from ..dataset import DatasetTemplate
+from ..dataset_config import GENERATOR_KEYS, Section, mode_section
 from ..events import (
     NPY_LOAD_ERRORS,
     Events,
@@ -138,6 +139,37 @@ class EvWaymoDataset(DatasetTemplate):
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
     DEFAULT_IMAGE_SCALE = 1.0  # the official Ev-Waymo configs use 0.5 on the 1920 x 1280 camera
+
+    # EVENTS keys (DSEC3DODDataset adds its own).
+    EVENTS_KEYS = {
+        "NUM_BINS": "int, default 5: time bins of the event voxel grid",
+        "NORMALIZE": "bool, default True: normalise each grid (mean / std of non-zero cells)",
+        "SOURCE": "str, default raw: raw (raw_events/*.npz, gridded on the fly) or voxel "
+        "(voxel/*.npz)",
+        "OUTPUT": "list of voxels / events, default [voxels]: what samples carry ([] for none)",
+        "PERIOD_US": "float, default 100000: active period (us)",
+        "TIME_REFERENCE": "str, default time_stamp: time_stamp (absolute event t), interval (t "
+        "from 0 per file) or auto",
+    }
+    CONFIG_KEYS = {
+        **DatasetTemplate.CONFIG_KEYS,
+        "DATA_SPLIT": mode_section("str or {train, test}, default {train: train, test: val}"),
+        "EVENTS": Section("mapping, default all defaults: event input", EVENTS_KEYS),
+        "BLIND_TIMES": mode_section(
+            "all, an int k (k random), a list of t in [0, 1) or {train, test}, default all"
+        ),
+        "DROP_LAST_FRAME": "bool, default True: drop each sequence's last info (official)",
+        "MAX_RESAMPLE": "int, default 100: draws for a training sample with a box at t = 0",
+        "INFO_PATHS": "bool, default True: file paths from the infos (else from frame ids)",
+        "TRAIN_WITH_SPEED": "bool, default False: boxes carry (vx, vy) in columns 7:9",
+        "LABEL_STEPS": "int >= 1, default 10: label times per 100 FPS info (checked)",
+        "IMAGE_SCALE": "float > 0, default 1.0: image resize factor (K scaled)",
+        "GENERATOR": Section(
+            "mapping: how the synthetic generator makes this dataset (python -m "
+            "pcdet_ev.datasets.synthetic --cfg CFG); not read by the dataset",
+            GENERATOR_KEYS,
+        ),
+    }
 
     def __init__(
         self,

@@ -27,6 +27,7 @@ import numpy as np
 
 from ...ops.voxelize import VoxelGenerator, compute_grid_size
 from ...utils.box_utils import mask_boxes_outside_range_numpy
+from ..dataset_config import mode_section
 
 __all__ = ["DataProcessor", "mode_value"]
 
@@ -51,6 +52,34 @@ def mask_points_by_range(points: np.ndarray, limit_range: Sequence[float]) -> np
 
 class DataProcessor:
     """Runs the DATA_PROCESSOR steps; exposes `grid_size` (3,) int64 xyz and `voxel_size`."""
+
+    # The keys each step reads besides NAME (checked by pcdet_ev.datasets.dataset_config).
+    STEP_KEYS = {
+        "mask_points_and_boxes_outside_range": {
+            "REMOVE_OUTSIDE_BOXES": "bool, default True: drop boxes whose centre is outside "
+            "the range (training only)",
+            "min_num_corners": "int, default 1: corners inside the range to keep a box "
+            "(USE_CENTER_TO_FILTER False)",
+            "USE_CENTER_TO_FILTER": "bool, default True: keep a box by its centre",
+            "FILTER_Z": "bool, default False: OpenPCDet key; only False (x, y masking) is "
+            "implemented",
+        },
+        "shuffle_points": {
+            "SHUFFLE_ENABLED": mode_section(
+                "bool or {train, test}, default False: shuffle the point order"
+            ),
+        },
+        "transform_points_to_voxels": {
+            "VOXEL_SIZE": "[3] float, required: voxel size (m)",
+            "MAX_POINTS_PER_VOXEL": "int, required: points kept per voxel",
+            "MAX_NUMBER_OF_VOXELS": mode_section(
+                "int or {train, test}, required: voxels kept per sample"
+            ),
+        },
+        "pad_image": {
+            "TARGET_SHAPE": "[W, H] int, required: zero-pad images / event grids to this size",
+        },
+    }
 
     def __init__(
         self,
@@ -78,6 +107,11 @@ class DataProcessor:
         self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
     ) -> Any:
         if data_dict is None:
+            if config.get("FILTER_Z", False):
+                raise ValueError(
+                    "DATA_PROCESSOR mask_points_and_boxes_outside_range.FILTER_Z: only False "
+                    "(x, y masking, OpenPCDet's default) is implemented"
+                )
             return partial(self.mask_points_and_boxes_outside_range, config=config)
         pcr = self.point_cloud_range
         points = data_dict["points"]

@@ -16,6 +16,13 @@ __all__ = ["PointFeatureEncoder"]
 class PointFeatureEncoder:
     """`absolute_coordinates_encoding`: keeps the used features in `used_feature_list` order."""
 
+    # POINT_FEATURE_ENCODING keys (checked by pcdet_ev.datasets.dataset_config).
+    CONFIG_KEYS = {
+        "encoding_type": "str, default absolute_coordinates_encoding (the only one)",
+        "src_feature_list": "list of str, required: the raw point columns, x, y, z first",
+        "used_feature_list": "list of str, required: the columns kept, x, y, z first",
+    }
+
     def __init__(self, config: Mapping, point_cloud_range: Any = None) -> None:
         self.src_feature_list = list(config["src_feature_list"])
         self.used_feature_list = list(config["used_feature_list"])

@@ -1,9 +1,13 @@
-"""CLI: ``python -m pcdet_ev.datasets.synthetic --out DIR --sequences N --frames F --seed S``.
+"""CLI: ``python -m pcdet_ev.datasets.synthetic --out DIR [--cfg CFG] [--sequences N] ...``.
 
 Writes a synthetic dataset in the official Ev-Waymo layout (see ``writer`` and
-docs/DATASETS.md), parallel over sequences (spawned processes), deterministic per seed. A
-non-empty --out is refused unless --overwrite; a bad argument prints one `error: ...` line and
-exits with code 2 (--debug: with the traceback).
+docs/DATASETS.md), parallel over sequences (spawned processes), deterministic per seed. With
+``--cfg CFG`` (e.g. cfgs/dataset_configs/ev_synth_dataset.yaml, or a model config based on it)
+the settings come from the config's GENERATOR section (top level or DATA_CONFIG; keys in
+pcdet_ev.datasets.dataset_config.GENERATOR_KEYS, checked strictly); every flag given overrides
+its key, and a setting neither states has the default shown by ``--help``. A non-empty --out is
+refused unless --overwrite; a bad argument prints one `error: ...` line and exits with code 2
+(--debug: with the traceback).
 """
 
 from __future__ import annotations
@@ -12,48 +16,192 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import replace
-from typing import List, Optional
+from typing import Any, Dict, List, Optional
 
+from ...config import ConfigError, cfg_from_yaml_file
 from ...utils.cli import add_debug_argument, run_cli
+from ..dataset_config import GENERATOR_KEYS, check_config_keys, check_section
 from .generate import GeneratorConfig
 from .writer import write_dataset
 
+# Built-in settings (used when neither a flag nor GENERATOR states one): the default dataset.
+DEFAULTS = {
+    "sequences": 64,
+    "val": None,  # a quarter of the sequences
+    "frames": 20,
+    "seed": 0,
+    "height": 240,
+    "width": 320,
+    "hfov_deg": GeneratorConfig.hfov_deg,
+    "max_substeps": GeneratorConfig.max_substeps,
+    "oracle": False,
+    "voxels": False,
+}
+
 
 def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
-    """The generator's argument parser (shared with tools/create_data.py ev_synth)."""
+    """The generator's argument parser (shared with tools/create_data.py ev_synth). Setting
+    flags default to None (not given): `resolve_settings` fills them from --cfg or DEFAULTS."""
+    d = DEFAULTS
     p = argparse.ArgumentParser(prog=prog, description="Synthetic Ev-Waymo generator")
     p.add_argument("--out", required=True, help="output folder (the dataset root)")
-    p.add_argument("--sequences", type=int, default=64, help="number of sequences")
-    p.add_argument("--frames", type=int, default=20, help="active frames (10 Hz) per sequence")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--cfg",
+        default=None,
+        help="config whose GENERATOR section gives the settings (flags override)",
+    )
+    p.add_argument(
+        "--sequences",
+        type=int,
+        default=None,
+        help=f"number of sequences, train + val (default {d['sequences']})",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help=f"active frames (10 Hz) per sequence (default {d['frames']})",
+    )
+    p.add_argument("--seed", type=int, default=None, help=f"(default {d['seed']})")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")
     p.add_argument("--val", type=int, default=None, help="val sequences (default: a quarter)")
-    p.add_argument("--oracle", action="store_true", help="also write sensors at blind times")
-    p.add_argument("--voxels", action="store_true", help="also write voxel/{N+1:04d}_{j}.npz")
-    p.add_argument("--height", type=int, default=240, help="image height (px)")
-    p.add_argument("--width", type=int, default=320, help="image width (px)")
-    p.add_argument("--max-substeps", type=int, default=GeneratorConfig.max_substeps,
-                   help="cap on the renders per 100 ms interval fed to ESIM")  # fmt: skip
+    p.add_argument(
+        "--oracle",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also write sensors at blind times (default: no)",
+    )
+    p.add_argument(
+        "--voxels",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also write voxel/{N+1:04d}_{j}.npz (default: no)",
+    )
+    p.add_argument(
+        "--height", type=int, default=None, help=f"image height (px, default {d['height']})"
+    )
+    p.add_argument(
+        "--width", type=int, default=None, help=f"image width (px, default {d['width']})"
+    )
+    p.add_argument(
+        "--hfov-deg",
+        type=float,
+        default=None,
+        help=f"camera horizontal field of view (default {d['hfov_deg']})",
+    )
+    p.add_argument(
+        "--max-substeps",
+        type=int,
+        default=None,
+        help=f"cap on the renders per 100 ms interval fed to ESIM (default {d['max_substeps']})",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace a non-empty --out (once the new dataset is complete)")  # fmt: skip
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a non-empty --out (once the new dataset is complete)",
+    )
     add_debug_argument(p)
     return p
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def generator_settings(cfg_file: str) -> Dict[str, Any]:
+    """The settings (DEFAULTS' names) the GENERATOR section of `cfg_file` states; ConfigError
+    (one line naming the file and key) for an unknown key, a bad value or no GENERATOR."""
+    cfg = cfg_from_yaml_file(cfg_file)
+    where = str(cfg_file)
+    check_config_keys(cfg, where=where)
+    data_cfg = cfg.get("DATA_CONFIG")
+    if isinstance(data_cfg, Mapping) and data_cfg.get("GENERATOR") is not None:
+        gen, path = data_cfg["GENERATOR"], "DATA_CONFIG.GENERATOR"
+    elif cfg.get("GENERATOR") is not None:
+        gen, path = cfg["GENERATOR"], "GENERATOR"
+    else:
+        raise ConfigError(f"{where}: no GENERATOR section (at the top level or in DATA_CONFIG)")
+    check_section(gen, GENERATOR_KEYS, path, "the generator", where)
+
+    def bad(key: str, expected: str) -> ConfigError:
+        return ConfigError(f"{where}: {path}.{key}: expected {expected}, got {gen[key]!r}")
+
+    out: Dict[str, Any] = {}
+    if "SEQUENCES" in gen:
+        seq = gen["SEQUENCES"]
+        if isinstance(seq, Mapping):
+            parts = [seq.get("train", 0), seq.get("val", 0)]
+            if not all(_is_int(v) and v >= 0 for v in parts) or sum(parts) < 1:
+                raise bad("SEQUENCES", "{train: int >= 0, val: int >= 0}, at least 1 in all")
+            out["sequences"], out["val"] = sum(parts), parts[1]
+        elif _is_int(seq) and seq >= 1:
+            out["sequences"] = seq
+        else:
+            raise bad("SEQUENCES", "an int >= 1 or {train: int, val: int}")
+    for key, name in (("FRAMES", "frames"), ("MAX_SUBSTEPS", "max_substeps")):
+        if key in gen:
+            if not _is_int(gen[key]) or gen[key] < 1:
+                raise bad(key, "an int >= 1")
+            out[name] = gen[key]
+    if "SEED" in gen:
+        if not _is_int(gen["SEED"]):
+            raise bad("SEED", "an int")
+        out["seed"] = gen["SEED"]
+    if "IMAGE_SHAPE" in gen:
+        shape = gen["IMAGE_SHAPE"]
+        if (
+            not isinstance(shape, (list, tuple))
+            or len(shape) != 2
+            or not all(_is_int(v) and v >= 8 for v in shape)
+        ):
+            raise bad("IMAGE_SHAPE", "[H, W] ints >= 8")
+        out["height"], out["width"] = int(shape[0]), int(shape[1])
+    if "HFOV_DEG" in gen:
+        if not _is_number(gen["HFOV_DEG"]):
+            raise bad("HFOV_DEG", "a number in [10, 150]")
+        out["hfov_deg"] = float(gen["HFOV_DEG"])
+    for key, name in (("ORACLE", "oracle"), ("VOXELS", "voxels")):
+        if key in gen:
+            if not isinstance(gen[key], bool):
+                raise bad(key, "true or false")
+            out[name] = gen[key]
+    return out
+
+
+def resolve_settings(args: argparse.Namespace) -> Dict[str, Any]:
+    """Flags given > the --cfg GENERATOR section > DEFAULTS. --sequences replaces SEQUENCES
+    whole (val then a quarter unless --val is given); --val alone keeps SEQUENCES' total."""
+    from_cfg = generator_settings(args.cfg) if args.cfg else {}
+    if args.sequences is not None:
+        from_cfg.pop("val", None)
+    settings = {**DEFAULTS, **from_cfg}
+    for name in DEFAULTS:
+        value = getattr(args, name)
+        if value is not None:
+            settings[name] = value
+    return settings
 
 
 def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
     """Parses argv, writes the dataset, prints a one-line JSON summary; returns the stats."""
     args = build_parser(prog).parse_args(argv)
-    config = replace(GeneratorConfig(), image_shape=(args.height, args.width),
-                     max_substeps=args.max_substeps)  # fmt: skip
+    s = resolve_settings(args)
+    config = replace(GeneratorConfig(), image_shape=(s["height"], s["width"]),
+                     hfov_deg=s["hfov_deg"], max_substeps=s["max_substeps"])  # fmt: skip
     start = time.perf_counter()
     stats = write_dataset(
-        args.out, args.sequences, args.frames, args.seed, args.workers, args.val, args.oracle,
-        args.voxels, config, progress=not args.quiet, overwrite=args.overwrite,
+        args.out, s["sequences"], s["frames"], s["seed"], args.workers, s["val"], s["oracle"],
+        s["voxels"], config, progress=not args.quiet, overwrite=args.overwrite,
     )  # fmt: skip
     seconds = time.perf_counter() - start
-    n_events = sum(s["events"] for s in stats.values())
+    n_events = sum(st["events"] for st in stats.values())
     print(json.dumps({"out": args.out, "sequences": len(stats), "seconds": round(seconds, 1),
                       "events": n_events}))  # fmt: skip
     return stats
