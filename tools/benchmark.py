@@ -66,24 +66,16 @@ def measure(job: Dict[str, Any]) -> Dict[str, Any]:
     """One (config, threads) run in this process -> its figures (module docstring)."""
     import torch
 
-    from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
     from pcdet_ev.datasets.events import Events, cumulative_windows, window_voxel_grids
     from pcdet_ev.runtime import StreamingDetector
-    from pcdet_ev.runtime.replay import read_stream_frame
+    from pcdet_ev.runtime.replay import read_stream_frame, recorded_dataset
 
     torch.set_num_threads(int(job["threads"]))
     device = torch.device(job["device"])
     det = StreamingDetector.from_config(
         job["cfg_file"], job["ckpt"], device=device, logger=logging.getLogger("quiet")
     )
-    cfg = dict(det.dataset.dataset_cfg, DATA_SPLIT={"train": "val", "test": "val"})
-    dataset = EvWaymoDataset(
-        cfg,
-        det.dataset.class_names,
-        training=False,
-        root_path=job["data"],
-        logger=logging.getLogger("quiet"),
-    )
+    dataset = recorded_dataset(det, job["data"], "val", logging.getLogger("quiet"))
     n = job["frames"] + job["warmup"]
     picks = np.linspace(0, len(dataset.infos) - 1, n).round().astype(int)
     frames = [read_stream_frame(dataset, int(i)) for i in picks]

@@ -215,16 +215,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         repo_path(args.data) if args.data else generated_sequence(out_dir, args.seed, args.frames)
     )
 
-    from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
     from pcdet_ev.evaluation.reports import format_results_table, write_metrics_json
     from pcdet_ev.runtime import StreamingDetector
+    from pcdet_ev.runtime.replay import recorded_dataset
     from pcdet_ev.training.eval_loop import oracle_predictions, score_predictions
 
     LOG.info("loading %s with %s", cfg_file.name, ckpt)
     detector = StreamingDetector.from_config(cfg_file, ckpt, logger=logging.getLogger("quiet"))
-    cfg_data = dict(detector.dataset.dataset_cfg)
-    cfg_data["DATA_SPLIT"] = {"train": args.split, "test": args.split}
-    dataset = EvWaymoDataset(cfg_data, detector.dataset.class_names, training=False, root_path=data)
+    dataset = recorded_dataset(detector, data, args.split)
     class_names = list(dataset.class_names)
     run = stream(detector, dataset, args.max_frames)
     entries = run["entries"]

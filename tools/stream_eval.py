@@ -71,10 +71,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     from tqdm import tqdm
 
-    from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
     from pcdet_ev.evaluation.blind_time import evaluate_blind_time
     from pcdet_ev.evaluation.reports import format_results_table, mean_key, write_metrics_json
     from pcdet_ev.runtime import StreamingDetector
+    from pcdet_ev.runtime.replay import recorded_dataset
     from pcdet_ev.runtime.stream_eval import simulate_sequence, streaming_entries
     from pcdet_ev.utils.cli import check_output_dir, mark_output_dir
 
@@ -95,11 +95,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             repo_path(cfg_file), repo_path(ckpt), logger=logging.getLogger("quiet")
         )
         if dataset is None:
-            cfg = dict(
-                det.dataset.dataset_cfg, DATA_SPLIT={"train": args.split, "test": args.split}
-            )
             root = repo_path(args.data) if args.data else None
-            dataset = EvWaymoDataset(cfg, det.dataset.class_names, training=False, root_path=root)
+            dataset = recorded_dataset(det, root, args.split)
             seqs = sequences_of(dataset, args.max_sequences)
             infos = [dataset.infos[i] for s in seqs for i in s]
         name = Path(cfg_file).stem

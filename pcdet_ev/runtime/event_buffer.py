@@ -106,11 +106,10 @@ class _SortedStore:
         self.n = end
         return m, overflow
 
-    def take_from(self, t0: int) -> Dict[str, np.ndarray]:
-        """Removes and returns the events with t >= t0 (sorted columns)."""
-        i = int(np.searchsorted(self.column("t"), t0, side="left"))
-        out = {k: self.cols[k][i : self.n].copy() for k, _ in _FIELDS}
-        self.n = i
+    def take_all(self) -> Dict[str, np.ndarray]:
+        """Removes and returns every held event (sorted columns)."""
+        out = {k: self.cols[k][: self.n].copy() for k, _ in _FIELDS}
+        self.clear()
         return out
 
 
@@ -174,8 +173,7 @@ class EventBuffer:
         [t_start, t_end) in (earlier ones are counted as before_frame_dropped)."""
         self.current.clear()
         self.t_start, self.t_end = int(t_start), int(t_end)
-        waiting = self.pending.take_from(np.iinfo(np.int64).min)
-        self.pending.clear()
+        waiting = self.pending.take_all()
         keep = waiting["t"] >= self.t_start
         self.stats.before_frame_dropped += int(np.count_nonzero(~keep))
         if not keep.all():

@@ -4,6 +4,7 @@ pushed through a `StreamingDetector` with events in chunks and queries at a fixe
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Sequence
@@ -17,7 +18,14 @@ from pcdet_ev.utils.calibration import Calibration
 
 from .streaming_detector import StreamingDetector
 
-__all__ = ["StreamFrame", "read_stream_frame", "event_chunks", "replay_interval", "answer_entry"]
+__all__ = [
+    "StreamFrame",
+    "recorded_dataset",
+    "read_stream_frame",
+    "event_chunks",
+    "replay_interval",
+    "answer_entry",
+]
 
 
 @dataclass
@@ -31,6 +39,20 @@ class StreamFrame:
     t0_us: int
     events: tuple
     info: Mapping[str, Any]
+
+
+def recorded_dataset(
+    detector: StreamingDetector,
+    root: Any = None,
+    split: str = "val",
+    logger: Any = None,
+) -> EvWaymoDataset:
+    """The detector's DATA_CONFIG over recorded data at `root` (default its DATA_PATH), split
+    `split`, to replay frames from."""
+    cfg = dict(detector.dataset.dataset_cfg, DATA_SPLIT={"train": split, "test": split})
+    return EvWaymoDataset(
+        cfg, detector.dataset.class_names, training=False, root_path=root, logger=logger
+    )
 
 
 def read_stream_frame(dataset: EvWaymoDataset, index: int) -> StreamFrame:
@@ -75,8 +97,6 @@ def replay_interval(
     """Pushes `frame`, then its events in `chunk_us` chunks in time order, querying at each
     offset (us after t0, ascending) once the events before it are pushed. Returns the answers
     (offset 0: the frame's own), each with `latency_ms` (the query's wall time)."""
-    import time
-
     start = time.perf_counter()
     answers = []
     first = detector.push_frame(frame.points, frame.image, frame.t0_us, frame.calib)
