@@ -23,7 +23,7 @@ Contract (kept stable: the RoI heads and the tests call it):
 Speed: a uniform grid of cell size ``radius`` (coarser only when the extent would overflow the
 37-bit cell keys) is built once per call over the centroids: cell ids in a direct key -> cell
 array when the grid has at most 2**23 cells (else the open-addressing hash table of
-``ops.voxelize.hash_table``), and the centroids of each cell stored contiguously in increasing
+``ops.hash_table``), and the centroids of each cell stored contiguously in increasing
 index order. A query visits the (at most 3 x 3 x 3) cells overlapping its ball, skips cells whose
 box is farther than ``radius``, keeps the ``nsample`` smallest hit indices, and stops scanning a
 cell once its remaining indices cannot enter the kept set. Measured on one (shared) core: 58k
@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit
 
 from ..utils.array_utils import ArrayLike, is_tensor, like
-from .voxelize.hash_table import KEY_BITS, lookup, lookup_or_insert, new_table
+from .hash_table import KEY_BITS, lookup, lookup_or_insert, new_table
 
 __all__ = ["ball_query_centroids"]
 

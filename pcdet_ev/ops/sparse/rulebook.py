@@ -5,7 +5,7 @@ the weight's ``(kD, kH, kW)`` axes), the int64 pairs ``(in_idx, out_idx)`` such 
 ``in_idx`` contributes ``W_k @ x[in_idx]`` to output row ``out_idx``. Pairs are grouped by offset
 (``counts[k]`` of them for offset k, in increasing k).
 
-Active sites are found with the open-addressing hash table of ``ops.voxelize.hash_table``. A
+Active sites are found with the open-addressing hash table of ``ops.hash_table``. A
 site's key is ``((b * D + z) * H + y) * W + x`` (the caller checks that it fits in ``KEY_BITS``);
 the table holds blocks of 16 consecutive keys (see ``BLOCK_BITS``), so memory is O(number of
 sites), never O(grid).
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from ..voxelize.hash_table import VALUE_BITS, lookup, lookup_or_insert, new_table, prefetch_key
+from ..hash_table import VALUE_BITS, lookup, lookup_or_insert, new_table, prefetch_key
 
 # Sites are grouped in blocks of BLOCK consecutive keys (x-runs of one grid row): the hash table
 # maps a block key ``key >> BLOCK_BITS`` to a block, whose BLOCK rows live in one 64-byte line.

@@ -7,7 +7,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
-from ..voxelize.hash_table import KEY_BITS, VALUE_BITS
+from ..hash_table import KEY_BITS, VALUE_BITS
 
 
 def check_spatial_shape(spatial_shape: Any, name: str = "spatial_shape") -> List[int]:

@@ -13,7 +13,7 @@ from functools import cache
 import numpy as np
 from numba import njit
 
-from .hash_table import EMPTY, lookup_or_insert, new_table, prefetch_key, table_capacity
+from ..hash_table import EMPTY, lookup_or_insert, new_table, prefetch_key, table_capacity
 
 # How many points ahead the hash probe is prefetched (measured: 8-32 all give ~20 %).
 PREFETCH_AHEAD = 16

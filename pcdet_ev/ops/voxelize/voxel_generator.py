@@ -22,7 +22,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from ...utils.array_utils import ArrayLike, as_float_vector, as_numpy, like
-from .hash_table import KEY_BITS, table_capacity
+from ..hash_table import KEY_BITS, table_capacity
 from .kernels import (
     KEY_CHUNK,
     PREFETCH_AHEAD,
