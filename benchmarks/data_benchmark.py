@@ -48,7 +48,7 @@ def time_batches(root: str, batches: int, batch_size: int) -> List[float]:
     cfg = cfg_from_yaml_file(REPO_ROOT / "cfgs/dataset_configs/ev_synth_dataset.yaml")
     cfg.DATA_PATH = root
     logger = logging.getLogger("data_benchmark")
-    ds = EvWaymoDataset(cfg, cfg.CLASS_NAMES, training=True, logger=logger)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=cfg.CLASS_NAMES, training=True, logger=logger)
     rng = np.random.default_rng(0)
     order = rng.permutation(len(ds))
     DatasetTemplate.collate_batch([ds[int(i)] for i in order[:batch_size]])  # warm-up (JIT)

@@ -15,7 +15,8 @@ key, every other value (lists included) replaces the base value whole. The resol
 no `_BASE_CONFIG_` keys left in it.
 
 Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config (its
-DATA_CONFIG keys checked against the DATASET class, pcdet_ev.datasets.dataset_config), and
+DATA_CONFIG, MODEL and OPTIMIZATION keys checked against the classes they name,
+pcdet_ev.training.tool_utils.check_loaded_config), and
 `python -m pcdet_ev.config --describe NAME` to print the keys a registered module or dataset reads.
 """
 
@@ -622,13 +623,14 @@ def _main(argv: Sequence[str]) -> None:
         return
     if args.cfg_file is None:
         parser.error("give a config file (or --describe NAME)")
-    from .datasets.dataset_config import check_config_keys
+    from .training.tool_utils import check_loaded_config
 
     config = cfg_from_yaml_file(args.cfg_file)
     if args.set_cfgs:
         cfg_from_list(args.set_cfgs, config)
-    # The dataset keys, when DATASET names a pcdet_ev class (MODEL is checked when built).
-    check_config_keys(config, where=str(args.cfg_file))
+    import_custom_modules(config)
+    # DATA_CONFIG, MODEL and OPTIMIZATION keys, where they name pcdet_ev classes.
+    check_loaded_config(config, where=str(args.cfg_file))
     sys.stdout.write(config_to_yaml(config))
 
 

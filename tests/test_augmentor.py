@@ -3,7 +3,7 @@ points, the boxes at every t and the camera."""
 
 import numpy as np
 import pytest
-from test_ev_waymo_dataset import _front, _project_corners, assert_same_corner_pixels
+from helpers import assert_same_corner_pixels, box_front, project_corners
 
 from pcdet_ev.datasets.augmentor import DataAugmentor
 from pcdet_ev.utils.calibration import Calibration
@@ -29,7 +29,8 @@ def _calib() -> Calibration:
 
 
 def _moving_sample(rng: np.random.Generator, seed: int) -> dict:
-    """Boxes (G, 10) [box 7, vx, vy, obj_id] moving with their velocity over 10 label steps."""
+    """Boxes (G, 9) [box 7, vx, vy] moving with their velocity over 10 label steps, with their
+    object ids (G,) int64 beside them (the dataset layout)."""
     g = 6
     boxes = np.column_stack(
         [
@@ -41,7 +42,6 @@ def _moving_sample(rng: np.random.Generator, seed: int) -> dict:
             rng.uniform(1.5, 1.8, g),
             rng.uniform(-np.pi, np.pi, g),
             rng.uniform(-15, 15, (g, 2)),
-            np.arange(1, g + 1),
         ]
     )
     seq = []
@@ -53,6 +53,8 @@ def _moving_sample(rng: np.random.Generator, seed: int) -> dict:
         "points": np.column_stack([rng.uniform(5, 40, (40, 3)), rng.uniform(0, 1, 40)]),
         "gt_boxes": boxes.copy(),
         "gt_boxes_seq": [b.copy() for b in seq],
+        "gt_obj_ids": np.arange(1, g + 1),
+        "gt_obj_ids_seq": [np.arange(1, g + 1) for _ in seq],
         "gt_boxes_with_velocity": True,
         "rng": np.random.default_rng(seed),
     }
@@ -68,6 +70,7 @@ def test_translation_is_affine_and_keeps_projections():
         d = _moving_sample(rng, trial)
         before = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
         before["gt_boxes_seq"] = [b.copy() for b in d["gt_boxes_seq"]]
+        before["gt_obj_ids_seq"] = [b.copy() for b in d["gt_obj_ids_seq"]]
         d = aug.forward(d)
         A = d["aug_matrix"]
         np.testing.assert_array_equal(A[3], [0, 0, 0, 1])
@@ -82,11 +85,13 @@ def test_translation_is_affine_and_keeps_projections():
             [before["gt_boxes"]] + before["gt_boxes_seq"], [d["gt_boxes"]] + d["gt_boxes_seq"]
         ):
             assert_same_corner_pixels(
-                _project_corners(aug_calib, b1), _project_corners(calib, b0), 1e-6
+                project_corners(aug_calib, b1), project_corners(calib, b0), 1e-6
             )
-            front0 = np.column_stack([_front(b0), np.ones(len(b0))]) @ A.T
-            np.testing.assert_allclose(_front(b1), front0[:, :3], atol=1e-9)
-            np.testing.assert_array_equal(b1[:, 9], b0[:, 9])  # object ids untouched
+            front0 = np.column_stack([box_front(b0), np.ones(len(b0))]) @ A.T
+            np.testing.assert_allclose(box_front(b1), front0[:, :3], atol=1e-9)
+        # no row dropped or reordered: the ids still name the rows of their boxes
+        for t in range(10):
+            np.testing.assert_array_equal(d["gt_obj_ids_seq"][t], before["gt_obj_ids_seq"][t])
     shifts = np.array(shifts)
     # The translation really is drawn: spread near the configured std, z smaller than x / y.
     assert shifts[:, 0].std() > 0.2 and shifts[:, 2].std() < shifts[:, 0].std()
@@ -106,7 +111,7 @@ def test_velocity_follows_the_augmented_motion():
 
 
 def test_without_velocity_flag_extra_columns_are_kept():
-    """Boxes without gt_boxes_with_velocity keep columns 7: (object ids, ...) unchanged."""
+    """Boxes without gt_boxes_with_velocity keep their extra columns 7: unchanged."""
     aug = DataAugmentor(FULL_AUG, CLASSES)
     d = _moving_sample(np.random.default_rng(2), 5)
     del d["gt_boxes_with_velocity"]

@@ -15,6 +15,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from easydict import EasyDict
+from helpers import WHOLE_BATCH_KINDS
 
 from pcdet_ev.models.backbones_2d.map_to_bev import HeightCompression
 from pcdet_ev.models.backbones_3d import VoxelBackBone8x, VoxelResBackBone8x
@@ -199,7 +200,10 @@ CASES.update(
     }
 )
 # Registry kind -> generic input maker. Every kind in pcdet_ev.registry.REGISTRIES needs an entry
-# here or in NO_RECIPE_YET: a new kind fails test_every_registry_kind_has_an_input_recipe.
+# here or in helpers.WHOLE_BATCH_KINDS (kinds whose input is a whole collated batch: targets,
+# RoIs, calibration, a dataset on disk; test_batch_contract runs and trains every registered
+# module of them on real batches of both loaders): a new kind fails
+# test_every_registry_kind_has_an_input_recipe.
 GENERIC = {
     "VFE": _vfe_inputs,
     "BACKBONE_3D": _backbone_inputs,
@@ -207,15 +211,6 @@ GENERIC = {
     "BACKBONE_2D": _bev_2d_inputs,
     "IMAGE_BACKBONE": _image_inputs,
     "EVENT_BACKBONE": _event_inputs,
-}
-# Kinds whose inputs are a whole collated batch (targets, RoIs, calibration, a dataset on disk):
-# built and trained on real batches elsewhere, listed here as known gaps (strict xfail), so they
-# stay visible until a recipe lands here.
-NO_RECIPE_YET = {
-    "DENSE_HEAD": "test_center_head.py",
-    "ROI_HEAD": "test_roi_head.py, test_ev3dod.py",
-    "DETECTOR": "test_detector_template.py, test_ev3dod.py",
-    "DATASET": "test_ev_waymo_dataset.py, test_dsec3dod_dataset.py",
 }
 REGISTRY_OF = dict(REGISTRIES)
 
@@ -255,16 +250,21 @@ def _forward(kind: str, module, batch: Dict) -> Dict:
     return module(batch)
 
 
-REGISTERED = [(kind, name) for kind, reg in REGISTRY_OF.items() for name in reg.names()]
+REGISTERED = [
+    (kind, name)
+    for kind, reg in REGISTRY_OF.items()
+    if kind not in WHOLE_BATCH_KINDS
+    for name in reg.names()
+]
 
 
 def test_every_registry_kind_has_an_input_recipe():
-    missing = sorted(set(REGISTRIES) - set(GENERIC) - set(NO_RECIPE_YET))
+    missing = sorted(set(REGISTRIES) - set(GENERIC) - WHOLE_BATCH_KINDS)
     assert not missing, (
         f"registry kinds without an input recipe in {__file__}: {missing}; add one to GENERIC "
         "(and _builder_kwargs) so every registered module is built, run and backpropagated"
     )
-    assert not set(GENERIC) & set(NO_RECIPE_YET)
+    assert not set(GENERIC) & WHOLE_BATCH_KINDS
 
 
 def test_the_shipped_modules_are_registered():
@@ -276,8 +276,6 @@ def test_the_shipped_modules_are_registered():
 
 @pytest.mark.parametrize("kind,name", REGISTERED, ids=[f"{k}-{n}" for k, n in REGISTERED])
 def test_every_registered_module_builds_from_config_and_backprops(kind, name):
-    if kind in NO_RECIPE_YET:
-        pytest.xfail(f"no standalone input recipe for {kind} yet (see {NO_RECIPE_YET[kind]})")
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     extra_cfg, make_inputs = CASES.get(name, ({}, GENERIC[kind]))

@@ -82,7 +82,9 @@ def make_cfg(root: Path, **overrides):
 
 
 def build(root: Path, **overrides) -> EvWaymoDataset:
-    return EvWaymoDataset(make_cfg(root, **overrides), CLASSES, training=False)
+    return EvWaymoDataset(
+        dataset_cfg=make_cfg(root, **overrides), class_names=CLASSES, training=False
+    )
 
 
 def edit_infos(root: Path, fn) -> Path:
@@ -145,7 +147,7 @@ def test_dsec_split_file_empty(tmp_path):
     split = tmp_path / "detection_val_sample_new.txt"
     split.write_text("")
     with pytest.raises(ValueError, match=rf"{split}: split file lists no sequences"):
-        DSEC3DODDataset(cfg, ["Vehicle", "Pedestrian"], training=False)
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=["Vehicle", "Pedestrian"], training=False)
 
 
 # --------------------------------------------------------------------------- info pickles

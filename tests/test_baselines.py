@@ -1,8 +1,8 @@
 """Blind-time baselines and box association, on synthetic scenes with known kinematics.
 
-Scenes are built here from closed-form world motion (constant velocity, constant turn rate) and
-an ego that drives and turns, then expressed in each active frame's LiDAR frame as the 100 FPS
-infos do. Fed with GT boxes as detections, each baseline has a known answer.
+Scenes are built (tests/helpers.py) from closed-form world motion (constant velocity, constant
+turn rate) and an ego that drives and turns, then expressed in each active frame's LiDAR frame as
+the 100 FPS infos do. Fed with GT boxes as detections, each baseline has a known answer.
 """
 
 import itertools
@@ -10,6 +10,16 @@ import math
 
 import numpy as np
 import pytest
+from helpers import (
+    MOVING_LINEAR,
+    MOVING_TURNING,
+    ego_pose,
+    linear_motion,
+    make_scene_infos,
+    max_box_error,
+    planar_pose,
+    turning_motion,
+)
 
 from pcdet_ev.evaluation.association import (
     associate_boxes,
@@ -31,120 +41,15 @@ from pcdet_ev.evaluation.baselines import (
 from pcdet_ev.evaluation.blind_time import BLIND_TIMES, evaluate_blind_time
 from pcdet_ev.evaluation.waymo_metric import compute_waymo_metrics
 
-SIZES = {"Vehicle": (4.5, 1.9, 1.6), "Pedestrian": (0.8, 0.8, 1.75), "Cyclist": (1.8, 0.7, 1.7)}
-
-
-def _pose(x, y, z, yaw):
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], dtype=np.float64)
-
-
-def ego_pose(tau, speed=1.2, yaw_rate=0.04):
-    """The ego on a CTRV path: tau in active periods, speed in metres per period."""
-    yaw = 0.3 + yaw_rate * tau
-    x = 100.0 + speed / yaw_rate * (math.sin(yaw) - math.sin(0.3))
-    y = -50.0 + speed / yaw_rate * (math.cos(0.3) - math.cos(yaw))
-    return _pose(x, y, 2.0 + 0.01 * tau, yaw)
-
-
-def linear_motion(p0, v, heading, vz=0.0):
-    return lambda tau: (p0[0] + v[0] * tau, p0[1] + v[1] * tau, p0[2] + vz * tau, heading)
-
-
-def turning_motion(centre, radius, angle0, omega, offset=0.0, z=0.0):
-    """A point on a circle at angular rate omega; heading along the velocity plus offset."""
-
-    def state(tau):
-        a = angle0 + omega * tau
-        heading = a + math.copysign(math.pi / 2, omega) + offset
-        return (centre[0] + radius * math.cos(a), centre[1] + radius * math.sin(a), z, heading)
-
-    return state
-
-
-def make_infos(objects, num_frames, seq="seq_a", ego=ego_pose, points=100):
-    """100 FPS infos: objects = [(class, motion(tau) -> world (x, y, z, heading))]."""
-    infos = []
-    for k in range(num_frames):
-        pose = ego(k)
-        inv = np.linalg.inv(pose)
-        yaw = math.atan2(pose[1, 0], pose[0, 0])
-        annos = []
-        for i in range(10):
-            tau = k + i / 10
-            rows = []
-            for cls, motion in objects:
-                x, y, z, heading = motion(tau)
-                local = inv @ np.array([x, y, z, 1.0])
-                rows.append([*local[:3], *SIZES[cls], float(wrap_angle(heading - yaw)), 0.0, 0.0])
-            n = len(objects)
-            annos.append(
-                {
-                    "name": np.array([cls for cls, _ in objects], dtype=str),
-                    "gt_boxes_lidar": np.array(rows, dtype=np.float64).reshape(n, 9),
-                    "obj_ids": np.array([f"obj{j}" for j in range(n)]),
-                    "difficulty": np.zeros(n, dtype=np.int32),
-                    "num_points_in_gt": np.full(n, points, dtype=np.int32),
-                }
-            )
-        infos.append(
-            {
-                "sequence_name": seq,
-                "sample_idx": k,
-                "time_stamp": 1_000_000 + 100_000 * k,
-                "pose": pose,
-                "annos": annos,
-            }
-        )
-    return infos
-
-
-def _gt_by_key(infos):
-    from pcdet_ev.evaluation.blind_time import frame_id_of
-
-    return {
-        (frame_id_of(info), i): info["annos"][i]["gt_boxes_lidar"][:, :7]
-        for info in infos
-        for i in range(10)
-    }
-
 
 def assert_boxes_close(pred, gt, atol=1e-9):
     np.testing.assert_allclose(pred[:, :6], gt[:, :6], atol=atol, rtol=0)
     np.testing.assert_allclose(wrap_angle(pred[:, 6] - gt[:, 6]), 0.0, atol=atol)
 
 
-def max_box_error(preds, infos, frames=None):
-    gt = _gt_by_key(infos)
-    worst = 0.0
-    for p in preds:
-        if frames is not None and p["frame_id"] not in frames:
-            continue
-        ref = gt[(p["frame_id"], p["time_index"])]
-        err = np.abs(p["boxes_lidar"][:, :6] - ref[:, :6]).max(initial=0.0)
-        err_h = np.abs(wrap_angle(p["boxes_lidar"][:, 6] - ref[:, 6])).max(initial=0.0)
-        worst = max(worst, float(err), float(err_h))
-    return worst
-
-
 @pytest.fixture(scope="module")
 def waymo_metric():
     return compute_waymo_metrics
-
-
-MOVING_LINEAR = [
-    ("Vehicle", linear_motion((130.0, -40.0, 1.0), (1.5, 0.4), math.atan2(0.4, 1.5), vz=0.02)),
-    ("Vehicle", linear_motion((120.0, -20.0, 1.0), (-1.0, 0.0), math.pi)),
-    ("Pedestrian", linear_motion((110.0, -30.0, 0.9), (0.1, -0.12), 1.0)),  # heading != velocity
-    ("Cyclist", linear_motion((140.0, -35.0, 0.9), (0.0, -0.6), -math.pi / 2)),
-]
-MOVING_TURNING = [
-    ("Vehicle", turning_motion((130.0, -40.0), 20.0, 0.2, 0.07)),
-    ("Vehicle", turning_motion((120.0, -20.0), 12.0, 2.5, -0.11)),
-    ("Cyclist", turning_motion((105.0, -30.0), 6.0, -1.0, 0.15, offset=0.05)),
-    # the heading crosses +-pi along this path
-    ("Vehicle", turning_motion((140.0, -60.0), 15.0, 0.0, 0.09, offset=math.pi - 1.0)),
-]
 
 
 # ---------------------------------------------------------------- geometry helpers
@@ -296,7 +201,7 @@ def test_hold_is_perfect_for_static_objects_with_a_moving_ego():
         ("Vehicle", linear_motion((125.0, -40.0, 1.0), (0.0, 0.0), 0.4)),
         ("Pedestrian", linear_motion((115.0, -45.0, 0.9), (0.0, 0.0), -2.0)),
     ]
-    infos = make_infos(static, 3)
+    infos = make_scene_infos(static, 3)
     preds = online_hold(infos, gt_detections(infos))
     assert len(preds) == 30
     assert max_box_error(preds, infos) < 1e-9
@@ -310,8 +215,8 @@ def test_hold_degrades_with_motion_known_numbers(waymo_metric):
     # A vehicle (4.5 m long) driving 1 m per period along its heading: the held box's IoU is
     # (4.5 - t) / (4.5 + t) >= 0.7 up to t = 0.7 and below it from t = 0.8.
     objects = [("Vehicle", linear_motion((130.0, -40.0, 1.0), (math.cos(0.3), math.sin(0.3)), 0.3))]
-    ego_static = lambda tau: _pose(100.0, -50.0, 2.0, 0.3)  # noqa: E731
-    infos = make_infos(objects, 1, ego=ego_static)
+    ego_static = lambda tau: planar_pose(100.0, -50.0, 2.0, 0.3)  # noqa: E731
+    infos = make_scene_infos(objects, 1, ego=ego_static)
     preds = online_hold(infos, gt_detections(infos))
     res = evaluate_blind_time(infos, preds, ["Vehicle"], metric_fn=waymo_metric)
     aps = [res["per_time"][t]["OBJECT_TYPE_TYPE_VEHICLE_LEVEL_2/AP"] for t in BLIND_TIMES]
@@ -321,7 +226,7 @@ def test_hold_degrades_with_motion_known_numbers(waymo_metric):
 
 
 def test_const_velocity_is_perfect_for_constant_velocity_motion(waymo_metric):
-    infos = make_infos(MOVING_LINEAR, 4)
+    infos = make_scene_infos(MOVING_LINEAR, 4)
     preds = online_const_velocity(infos, gt_detections(infos))
     later = {f"seq_a_{k:03d}" for k in (1, 2, 3)}
     assert max_box_error(preds, infos, later) < 1e-9
@@ -339,7 +244,7 @@ def test_const_velocity_is_perfect_for_constant_velocity_motion(waymo_metric):
 
 
 def test_const_velocity_is_perfect_for_constant_turn_rate_motion():
-    infos = make_infos(MOVING_TURNING, 3)
+    infos = make_scene_infos(MOVING_TURNING, 3)
     preds = online_const_velocity(infos, gt_detections(infos))
     assert max_box_error(preds, infos, {"seq_a_001", "seq_a_002"}) < 1e-8
     # A detector flipping the heading in the previous frame does not change the extrapolation.
@@ -353,7 +258,7 @@ def test_const_velocity_is_perfect_for_constant_turn_rate_motion():
 
 
 def test_const_velocity_across_a_missing_frame_uses_the_gap():
-    infos = make_infos(MOVING_TURNING, 4)
+    infos = make_scene_infos(MOVING_TURNING, 4)
     kept = [infos[0], infos[2], infos[3]]  # frame 1 is missing
     dets = gt_detections(kept)
     preds = online_const_velocity(kept, dets, max_frame_gap=2)
@@ -367,7 +272,7 @@ def test_const_velocity_across_a_missing_frame_uses_the_gap():
 
 
 def test_offline_interp_is_perfect_for_constant_velocity_motion():
-    infos = make_infos(MOVING_LINEAR, 3)
+    infos = make_scene_infos(MOVING_LINEAR, 3)
     preds = offline_box_interp(infos, gt_detections(infos))
     assert max_box_error(preds, infos, {"seq_a_000", "seq_a_001"}) < 1e-9
     # The last frame has no next frame: held.
@@ -384,7 +289,7 @@ def test_offline_interp_of_a_turn_cuts_the_chord():
     # sagitta R (1 - cos(theta / 2)) inside the arc, while the heading (SLERP) stays exact.
     radius, omega = 10.0, 0.2  # 2 m per period
     objects = [("Vehicle", turning_motion((130.0, -40.0), radius, 0.2, omega))]
-    infos = make_infos(objects, 2)
+    infos = make_scene_infos(objects, 2)
     preds = offline_box_interp(infos, gt_detections(infos), times=[0.5])
     gt = infos[0]["annos"][5]["gt_boxes_lidar"][0]
     box = preds[0]["boxes_lidar"][0]
@@ -398,7 +303,7 @@ def test_unassociated_boxes_are_held():
         ("Vehicle", linear_motion((130.0, -40.0, 1.0), (1.0, 0.0), 0.0)),
         ("Vehicle", linear_motion((110.0, -40.0, 1.0), (6.0, 0.0), 0.0)),  # too fast to match
     ]
-    infos = make_infos(objects, 2, ego=lambda tau: _pose(100.0, -50.0, 2.0, 0.0))
+    infos = make_scene_infos(objects, 2, ego=lambda tau: planar_pose(100.0, -50.0, 2.0, 0.0))
     dets = gt_detections(infos)
     interp = offline_box_interp(infos, dets, times=[0.5])
     np.testing.assert_allclose(interp[0]["boxes_lidar"][0, 0], 30.5)
@@ -415,7 +320,7 @@ def test_unassociated_boxes_are_held():
 
 
 def test_oracle_sensor_with_true_boxes_is_perfect(waymo_metric):
-    infos = make_infos(MOVING_TURNING, 2)
+    infos = make_scene_infos(MOVING_TURNING, 2)
 
     def detect(info, t):
         anno = info["annos"][int(round(t * 10))]
@@ -431,7 +336,7 @@ def test_oracle_sensor_with_true_boxes_is_perfect(waymo_metric):
 
 
 def test_detections_at_time_round_trip():
-    infos = make_infos(MOVING_LINEAR, 2)
+    infos = make_scene_infos(MOVING_LINEAR, 2)
     dets = gt_detections(infos)
     preds = online_hold(infos, dets)
     back = detections_at_time(preds, 0)
@@ -445,7 +350,7 @@ def test_detections_at_time_round_trip():
 
 
 def test_baseline_input_errors():
-    infos = make_infos(MOVING_LINEAR, 2)
+    infos = make_scene_infos(MOVING_LINEAR, 2)
     dets = gt_detections(infos)
     bad = [dict(i) for i in infos]
     bad[0]["pose"] = np.eye(3)

@@ -1,20 +1,38 @@
-"""DSEC3DODDataset and disparity -> points, on fixtures this file writes in the official
+"""DSEC3DODDataset and disparity -> points, on fixtures (tests/helpers.py) in the official
 DSEC-3DOD layout (split file, pkls, disparity / LiDAR npy, PNG, raw_events npy, voxel npz,
 events.h5 + rectify_map.h5)."""
 
 from __future__ import annotations
 
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
+from helpers import (
+    DSEC_CAM_POS,
+    DSEC_CX,
+    DSEC_CY,
+    DSEC_FX,
+    DSEC_R_LIDAR_CAM,
+    DSEC_SEQS,
+    DSEC_SH,
+    DSEC_SW,
+    DSEC_UNIT_T,
+    assert_same_corner_pixels,
+    dsec_extrinsic,
+    dsec_fixture_cfg,
+    ev_waymo_fixture_cfg,
+    project_corners,
+    reference_ms_to_idx,
+    write_dsec_events_h5,
+    write_dsec_fixture,
+    write_dsec_rectify_map,
+    write_ev_waymo_fixture,
+)
 from PIL import Image
-from test_dsec_io import reference_ms_to_idx
 
-from pcdet_ev.config import cfg_from_yaml_file
 from pcdet_ev.datasets import DatasetTemplate, DSEC3DODDataset, EvWaymoDataset
 from pcdet_ev.datasets.dsec3dod import disparity_to_points, read_disparity_png
 from pcdet_ev.datasets.dsec3dod.dsec3dod_dataset import (
@@ -28,172 +46,14 @@ from pcdet_ev.utils.box_utils import boxes_to_corners_3d
 
 h5py = pytest.importorskip("h5py")
 
-REPO = Path(__file__).resolve().parents[1]
-SEQS = ["zurich_city_00_a", "zurich_city_01_b"]
-PERIOD = 100_000
-T_OFFSET = 50_000_000  # DSEC-like t_offset (us) of events.h5
-SH, SW = 48, 64  # small event sensor / image file (the real one is 480 x 640)
-FX, CX, CY = 40.0, 32.0, 24.0
-CAM_POS = np.array([0.5, 0.0, 1.5])
-# camera -> LiDAR rotation: camera z (forward) = LiDAR x, camera x (right) = -y, camera y = -z.
-R_LIDAR_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-NAMES = ["Vehicle", "Pedestrian", "Cyclist"]
 CLASSES = ["Vehicle", "Pedestrian"]
-# uzh-rpg/DSEC scripts/utils/eventslicer.py unit-test vector (REFERENCE_NOTES).
-UNIT_T = [0, 500, 2100, 5000, 5000, 7100, 7200, 7200, 8100, 9000]
-UNIT_MS_TO_IDX = [0, 2, 2, 3, 3, 3, 5, 5, 8, 9]
-
-
-def write_h5(path, t_rel, x, y, p, ms_to_idx=None):
-    with h5py.File(path, "w") as f:
-        f.create_dataset("events/t", data=np.asarray(t_rel, np.uint32))
-        f.create_dataset("events/x", data=np.asarray(x, np.uint16))
-        f.create_dataset("events/y", data=np.asarray(y, np.uint16))
-        f.create_dataset("events/p", data=np.asarray(p, np.uint8))
-        table = reference_ms_to_idx(list(map(int, t_rel))) if ms_to_idx is None else ms_to_idx
-        f.create_dataset("ms_to_idx", data=np.asarray(table, np.uint64))
-        f.create_dataset("t_offset", data=np.int64(T_OFFSET))
-
-
-def write_rectify_map(path, shift_x=0.0):
-    ys, xs = np.mgrid[0:SH, 0:SW].astype(np.float32)
-    with h5py.File(path, "w") as f:
-        f.create_dataset("rectify_map", data=np.stack([xs + shift_x, ys], axis=-1))
-
-
-def extrinsic() -> np.ndarray:
-    """(4, 4) camera -> LiDAR."""
-    e = np.eye(4)
-    e[:3, :3] = R_LIDAR_CAM
-    e[:3, 3] = CAM_POS
-    return e
-
-
-def _box(rng):
-    return np.array(
-        [
-            rng.uniform(10, 25),
-            rng.uniform(-3, 3),
-            rng.uniform(-0.5, 0.5),
-            rng.uniform(1, 4.5),
-            rng.uniform(0.8, 2),
-            rng.uniform(1.5, 1.8),
-            rng.uniform(-np.pi, np.pi),
-            rng.uniform(-5, 5),
-            rng.uniform(-1, 1),
-        ]
-    )
-
-
-def write_fixture(root: Path, frames: int = 3, seed: int = 0, n_events: int = 1500) -> dict:
-    """Two sequences in the official DSEC-3DOD layout; returns what was written."""
-    rng = np.random.default_rng(seed)
-    root.mkdir(parents=True, exist_ok=True)
-    for split in ("train", "val"):
-        (root / f"detection_{split}_sample_new.txt").write_text("\n".join(SEQS) + "\n")
-    written: dict = {}
-    for s, seq in enumerate(SEQS):
-        d = root / seq
-        for sub in ("disparity_pts", "lidar", "image_0", "raw_events", "voxel", "events/left"):
-            (d / sub).mkdir(parents=True, exist_ok=True)
-        infos = []
-        # The unit-vector events lie before the first frame: in no window.
-        all_t, all_x, all_y, all_p = [list(UNIT_T)], [[3] * 10], [[4] * 10], [[1] * 10]
-        for n in range(frames):
-            number = 10 + 2 * n  # event_0_path's number; the interval after it is number + 2
-            ts = T_OFFSET + 20_000 + n * PERIOD
-            disp = np.column_stack(
-                [rng.uniform(2, 60, 80), rng.uniform(-20, 20, 80), rng.uniform(-1.5, 2, 80)]
-            ).astype(np.float32)
-            lidar = np.column_stack(
-                [rng.uniform(2, 60, 50), rng.uniform(-20, 20, 50), rng.uniform(-1.5, 2, 50)]
-            ).astype(np.float32)
-            np.save(d / "disparity_pts" / f"{number:06d}.npy", disp)
-            np.save(d / "lidar" / f"{number:06d}.npy", lidar)
-            Image.fromarray(rng.integers(0, 256, (SH, SW, 3), dtype=np.uint8)).save(
-                d / "image_0" / f"{number:06d}.png"
-            )
-            t = np.sort(rng.integers(ts, ts + PERIOD, n_events))
-            x, y = rng.integers(0, SW, n_events), rng.integers(0, SH, n_events)
-            p = rng.integers(0, 2, n_events)
-            np.save(d / "raw_events" / f"{number + 2:06d}.npy", np.column_stack([t, x, y, p]))
-            for j in range(1, 10):
-                m = t < ts + j * 10_000
-                grid = events_to_voxel_grid(
-                    x[m], y[m], t[m], p[m] * 2 - 1, 5, SH, SW, True, ts, ts + j * 10_000
-                )
-                np.savez(d / "voxel" / f"{number + 2:06d}_{j}.npz", voxel=grid)
-            all_t.append(t - T_OFFSET)
-            all_x.append(x)
-            all_y.append(y)
-            all_p.append(p)
-            base = np.stack([_box(rng) for _ in range(3)])
-            annos = []
-            for i in range(10):
-                boxes = base.copy()
-                boxes[:, 0] += boxes[:, 7] * i / 100
-                annos.append(
-                    {
-                        "name": np.array(NAMES),
-                        "gt_boxes_lidar": boxes,
-                        "obj_ids": np.array([f"{seq}-a", f"{seq}-b", f"{seq}-c"]),
-                        "difficulty": np.zeros(3, np.int32),
-                        "num_points_in_gt": np.full(3, 10, np.int32),
-                    }
-                )
-            infos.append(
-                {
-                    "sample_idx": n,
-                    "sequence_name": seq,
-                    "sequence_len": frames,
-                    "time_stamp": ts,
-                    "pose": np.eye(4),
-                    "lidar_path": f"{seq}/lidar/{number:06d}.npy",
-                    "disparity_path": f"{seq}/disparity_pts/{number:06d}.npy",
-                    "image": {
-                        "image_shape_0": (SH, SW),
-                        "image_0_extrinsic": extrinsic(),
-                        "image_0_intrinsic": np.array(
-                            [[FX, 0, CX, 0], [0, FX, CY, 0], [0, 0, 1, 0]]
-                        ),
-                        "image_0_path": f"{seq}/image_0/{number:06d}.png",
-                        "event_0_path": f"{seq}/events/{number:06d}.png",
-                    },
-                    "annos": annos,
-                }
-            )
-            written[(s, n)] = {"disp": disp, "lidar": lidar, "events": (t, x, y, p), "ts": ts}
-        t_rel = np.concatenate(all_t)
-        write_h5(
-            d / "events/left/events.h5",
-            t_rel,
-            np.concatenate(all_x),
-            np.concatenate(all_y),
-            np.concatenate(all_p),
-        )
-        write_rectify_map(d / "events/left/rectify_map.h5")
-        with open(d / f"{seq}_interpolate_lidar_check.pkl", "wb") as f:
-            pickle.dump(infos, f)
-    return written
-
-
-def make_cfg(root: Path, **overrides):
-    cfg = cfg_from_yaml_file(REPO / "cfgs/dataset_configs/dsec3dod_dataset.yaml")
-    cfg.DATA_PATH = str(root)
-    cfg.EVENTS.SENSOR_SIZE = [SH, SW]
-    cfg.DATA_PROCESSOR[2].MAX_NUMBER_OF_VOXELS = {"train": 2000, "test": 2000}
-    for key, value in overrides.items():
-        if key.startswith("EVENTS_"):
-            cfg.EVENTS[key[len("EVENTS_") :]] = value
-        else:
-            cfg[key] = value
-    return cfg
+UNIT_MS_TO_IDX = [0, 2, 2, 3, 3, 3, 5, 5, 8, 9]  # eventslicer.py's answer for DSEC_UNIT_T
 
 
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("dsec3dod")
-    return root, write_fixture(root)
+    return root, write_dsec_fixture(root)
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,14 +61,13 @@ def fixture_root(tmp_path_factory):
 
 
 def test_sample_contract_equals_ev_waymo(fixture_root, tmp_path):
-    from test_ev_waymo_dataset import make_cfg as waymo_cfg
-    from test_ev_waymo_dataset import write_fixture as waymo_fixture
-
     root, written = fixture_root
-    ds = DATASET.build(make_cfg(root), class_names=CLASSES, training=False)
+    ds = DATASET.build(dsec_fixture_cfg(root), class_names=CLASSES, training=False)
     assert isinstance(ds, DSEC3DODDataset) and len(ds) == 4  # 2 sequences, last frame dropped
-    waymo_fixture(tmp_path, h=24, w=32)
-    wds = EvWaymoDataset(waymo_cfg(tmp_path), CLASSES, training=False)
+    write_ev_waymo_fixture(tmp_path, h=24, w=32)
+    wds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
     s, w = ds[1], wds[1]
     assert set(s) == set(w)
     for key in w:
@@ -222,17 +81,18 @@ def test_sample_contract_equals_ev_waymo(fixture_root, tmp_path):
     assert s["images"].shape == (3, 24, 32) and s["calib"].image_shape == (24, 32)
     np.testing.assert_array_equal(s["image_shape"], [24, 32])
     assert set(s["metadata"]) == set(w["metadata"])
-    assert s["frame_id"] == f"{SEQS[0]}_001"
+    assert s["frame_id"] == f"{DSEC_SEQS[0]}_001"
     # Sample 2 is the second sequence's frame 0: ids remapped per sample to 1, 2 (Cyclist out).
     s2 = ds[2]
-    assert s2["metadata"]["sequence_name"] == SEQS[1]
-    with open(root / SEQS[1] / f"{SEQS[1]}_interpolate_lidar_check.pkl", "rb") as f:
+    assert s2["metadata"]["sequence_name"] == DSEC_SEQS[1]
+    with open(root / DSEC_SEQS[1] / f"{DSEC_SEQS[1]}_interpolate_lidar_check.pkl", "rb") as f:
         annos = pickle.load(f)[0]["annos"]
     np.testing.assert_array_equal(s2["gt_obj_ids"], [1, 2])
     np.testing.assert_array_equal(s2["gt_boxes"][:, 7], [1, 2])  # classes Vehicle, Pedestrian
     np.testing.assert_allclose(s2["gt_boxes"][:, :6], annos[0]["gt_boxes_lidar"][:2, :6], rtol=1e-6)
-    assert len(s2["gt_boxes_seq"]) == 10 and s2["gt_boxes_seq"][9].shape == (2, 9)
-    np.testing.assert_array_equal(s2["gt_boxes_seq"][9][:, 7:], [[1, 1], [2, 2]])  # id, class
+    assert len(s2["gt_boxes_seq"]) == 10 and s2["gt_boxes_seq"][9].shape == (2, 8)
+    np.testing.assert_array_equal(s2["gt_boxes_seq"][9][:, 7], [1, 2])  # class
+    np.testing.assert_array_equal(s2["gt_obj_ids_seq"][9], [1, 2])
     np.testing.assert_allclose(
         s2["gt_boxes_seq"][9][:, :3], annos[9]["gt_boxes_lidar"][:2, :3], rtol=1e-6
     )
@@ -242,7 +102,7 @@ def test_sample_contract_equals_ev_waymo(fixture_root, tmp_path):
 def test_points_order_flags_and_max_dist(fixture_root):
     root, written = fixture_root
     rng = np.random.default_rng(0)
-    ds = DSEC3DODDataset(make_cfg(root), CLASSES, training=False)
+    ds = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES, training=False)
     raw = ds.get_raw_sample(1, rng)["points"]
     disp, lidar = written[(0, 1)]["disp"], written[(0, 1)]["lidar"]
     expected = np.concatenate(
@@ -255,38 +115,50 @@ def test_points_order_flags_and_max_dist(fixture_root):
     # After prepare_data (no shuffle at test time): the range mask keeps the order.
     keep = (expected[:, 0] >= 0) & (expected[:, 0] <= 52.8) & (np.abs(expected[:, 1]) <= 52.8)
     np.testing.assert_array_equal(ds[1]["points"], expected[keep])
-    cut = DSEC3DODDataset(make_cfg(root, MAX_DIST=30.0), CLASSES, training=False)
+    cut = DSEC3DODDataset(
+        dataset_cfg=dsec_fixture_cfg(root, MAX_DIST=30.0), class_names=CLASSES, training=False
+    )
     pts = cut.get_raw_sample(1, rng)["points"]
     ref = [row for row in expected if np.hypot(row[0], row[1]) <= 30.0]
     assert 0 < len(pts) < len(expected)
     np.testing.assert_array_equal(pts, np.array(ref))
-    only = DSEC3DODDataset(make_cfg(root, PCD_SOURCE="lidar"), CLASSES, training=False)
+    only = DSEC3DODDataset(
+        dataset_cfg=dsec_fixture_cfg(root, PCD_SOURCE="lidar"), class_names=CLASSES, training=False
+    )
     np.testing.assert_array_equal(only.get_raw_sample(1, rng)["points"], expected[len(disp) :])
-    only = DSEC3DODDataset(make_cfg(root, PCD_SOURCE="disparity"), CLASSES, training=False)
+    only = DSEC3DODDataset(
+        dataset_cfg=dsec_fixture_cfg(root, PCD_SOURCE="disparity"),
+        class_names=CLASSES,
+        training=False,
+    )
     np.testing.assert_array_equal(only.get_raw_sample(1, rng)["points"], expected[: len(disp)])
     with pytest.raises(ValueError, match="PCD_SOURCE"):
-        DSEC3DODDataset(make_cfg(root, PCD_SOURCE="merge"), CLASSES, training=False)
+        DSEC3DODDataset(
+            dataset_cfg=dsec_fixture_cfg(root, PCD_SOURCE="merge"),
+            class_names=CLASSES,
+            training=False,
+        )
 
 
 def _reference_pixel(p_lidar):
     """Plain arithmetic: LiDAR point -> camera (inverse of the fixture's pose) -> pixel * 0.5."""
-    d = [p_lidar[i] - CAM_POS[i] for i in range(3)]
-    cam = [sum(R_LIDAR_CAM[r][c] * d[r] for r in range(3)) for c in range(3)]  # R^T d
-    return 0.5 * (FX * cam[0] / cam[2] + CX), 0.5 * (FX * cam[1] / cam[2] + CY)
+    d = [p_lidar[i] - DSEC_CAM_POS[i] for i in range(3)]
+    cam = [sum(DSEC_R_LIDAR_CAM[r][c] * d[r] for r in range(3)) for c in range(3)]  # R^T d
+    return 0.5 * (DSEC_FX * cam[0] / cam[2] + DSEC_CX), 0.5 * (DSEC_FX * cam[1] / cam[2] + DSEC_CY)
 
 
 def test_projected_corners_land_where_the_fixture_put_them(fixture_root):
     root, _ = fixture_root
-    ds = DSEC3DODDataset(make_cfg(root), CLASSES, training=False)
+    ds = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES, training=False)
     s = ds[0]
     corners = boxes_to_corners_3d(s["gt_boxes"][:, :7].astype(np.float64)).reshape(-1, 3)
     uv, _ = s["calib"].lidar_to_img(corners)
     ref = np.array([_reference_pixel(c) for c in corners])
     np.testing.assert_allclose(uv, ref, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(s["calib"].T_cam_lidar, np.linalg.inv(extrinsic()), atol=1e-12)
+    np.testing.assert_allclose(s["calib"].T_cam_lidar, np.linalg.inv(dsec_extrinsic()), atol=1e-12)
     np.testing.assert_allclose(s["calib"].K, [[20, 0, 16], [0, 20, 12], [0, 0, 1]])
     # The image is the PNG at half size: each pixel the mean of a 2 x 2 block (cv2 linear).
-    png = np.asarray(Image.open(root / SEQS[0] / "image_0" / "000010.png"), np.float64) / 255
+    png = np.asarray(Image.open(root / DSEC_SEQS[0] / "image_0" / "000010.png"), np.float64) / 255
     block = png.reshape(24, 2, 32, 2, 3).mean(axis=(1, 3)).transpose(2, 0, 1)
     np.testing.assert_allclose(s["images"], block, atol=1e-6)
 
@@ -300,8 +172,10 @@ def test_event_sources_give_the_same_grids(fixture_root):
         ("h5", {}),
         ("h5rect", {"EVENTS_RECTIFY_MAP_PATH": "{seq}/events/left/rectify_map.h5"}),
     ):
-        cfg = make_cfg(root, EVENTS_SOURCE=source[:2] if source == "h5rect" else source, **extra)
-        ds = DSEC3DODDataset(cfg, CLASSES, training=False)
+        cfg = dsec_fixture_cfg(
+            root, EVENTS_SOURCE=source[:2] if source == "h5rect" else source, **extra
+        )
+        ds = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
         grids[source] = np.stack([ds[i]["event_voxels"] for i in (1, 3)])
     # Reference: full-size grid of each window from the written events, nearest half size.
     ref = []
@@ -312,7 +186,7 @@ def test_event_sources_give_the_same_grids(fixture_root):
         for j in range(10):
             m = (t >= ts) & (t < ts + j * 10_000)
             g = events_to_voxel_grid(
-                x[m], y[m], t[m], p[m] * 2 - 1, 5, SH, SW, True, ts, ts + j * 10_000
+                x[m], y[m], t[m], p[m] * 2 - 1, 5, DSEC_SH, DSEC_SW, True, ts, ts + j * 10_000
             )
             per_t.append(g[:, ::2, ::2])
         ref.append(np.stack(per_t))
@@ -327,11 +201,12 @@ def test_event_sources_give_the_same_grids(fixture_root):
 def test_rectify_map_moves_events(fixture_root, tmp_path):
     root, _ = fixture_root
     rect = tmp_path / "shift.h5"
-    write_rectify_map(rect, shift_x=2.0)  # two sensor columns = one column at half size
-    cfg = make_cfg(root, EVENTS_SOURCE="h5", EVENTS_NORMALIZE=False)
-    plain = DSEC3DODDataset(cfg, CLASSES, training=False)[0]["event_voxels"]
+    write_dsec_rectify_map(rect, shift_x=2.0)  # two sensor columns = one column at half size
+    cfg = dsec_fixture_cfg(root, EVENTS_SOURCE="h5", EVENTS_NORMALIZE=False)
+    plain = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]["event_voxels"]
     cfg.EVENTS.RECTIFY_MAP_PATH = str(rect)  # absolute: used as given
-    shifted = DSEC3DODDataset(cfg, CLASSES, training=False)[0]["event_voxels"]
+    ds = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    shifted = ds[0]["event_voxels"]
     assert np.any(plain[..., :-1] != 0)
     # Events pushed right by 2 sensor pixels (those beyond the edge dropped).
     np.testing.assert_allclose(shifted[..., 1:], plain[..., :-1], atol=1e-5)
@@ -363,16 +238,16 @@ def test_resize_helpers_match_torch_and_cv2_semantics():
         )
         assert abs(out[c, i, j] - v) < 1e-5
     T = np.eye(4)
-    T[:3, :3] = R_LIDAR_CAM
+    T[:3, :3] = DSEC_R_LIDAR_CAM
     T[:3, 3] = [1, 2, 3]
     np.testing.assert_allclose(rigid_inverse(T) @ T, np.eye(4), atol=1e-12)
 
 
 def test_collate_and_augmentation_keep_projections(fixture_root):
-    from test_ev_waymo_dataset import _project_corners, assert_same_corner_pixels
-
     root, _ = fixture_root
-    plain_ds = DSEC3DODDataset(make_cfg(root), CLASSES, training=False)
+    plain_ds = DSEC3DODDataset(
+        dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES, training=False
+    )
     s0, s1 = plain_ds[0], plain_ds[1]
     b = DatasetTemplate.collate_batch([s0, s1])
     n0, n1 = len(s0["points"]), len(s1["points"])
@@ -384,9 +259,9 @@ def test_collate_and_augmentation_keep_projections(fixture_root):
     assert b["gt_boxes"].shape == (2, 2, 8) and len(b["gt_boxes_seq"]) == 10
     assert b["blind_times"].shape == (2, 10) and len(b["calib"]) == 2
     # The shipped (official) augmentation: x-flip, rotation, scaling.
-    cfg = make_cfg(root)
+    cfg = dsec_fixture_cfg(root)
     cfg.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
-    train = DSEC3DODDataset(cfg, CLASSES, training=True)
+    train = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=True)
     checked = 0
     for epoch in range(3):
         train.set_epoch(epoch)
@@ -394,14 +269,44 @@ def test_collate_and_augmentation_keep_projections(fixture_root):
         assert s["frame_id"] == s1["frame_id"]  # not resampled
         assert not np.allclose(s["aug_matrix"], np.eye(4))
         for t in (0, 5, 9):
-            ids = s["gt_boxes_seq"][t][:, 7]
-            ref = s1["gt_boxes_seq"][t][np.isin(s1["gt_boxes_seq"][t][:, 7], ids)]
+            ids = s["gt_obj_ids_seq"][t]
+            ref = s1["gt_boxes_seq"][t][np.isin(s1["gt_obj_ids_seq"][t], ids)]
             assert len(ref) == len(ids) > 0
-            uv0 = _project_corners(s1["calib"], ref)
-            uv1 = _project_corners(s["calib"], s["gt_boxes_seq"][t])
+            uv0 = project_corners(s1["calib"], ref)
+            uv1 = project_corners(s["calib"], s["gt_boxes_seq"][t])
             assert_same_corner_pixels(uv1, uv0, 2e-3)
             checked += 1
     assert checked == 9
+
+
+def test_every_sample_key_has_a_collate_rule(fixture_root, tmp_path):
+    """Both loaders, test and training (augmented) samples, with events and velocities: every
+    key has a COLLATE_RULES entry; a key without one is a ValueError naming it."""
+    from pcdet_ev.datasets.collate import COLLATE_RULES
+
+    root, _ = fixture_root
+    write_ev_waymo_fixture(tmp_path, h=24, w=32)
+    events = {"NUM_BINS": 5, "OUTPUT": ["voxels", "events"]}
+    datasets = []
+    for training in (False, True):
+        dsec_cfg = dsec_fixture_cfg(root, EVENTS_SOURCE="raw", EVENTS_OUTPUT=["voxels", "events"])
+        datasets.append(
+            DSEC3DODDataset(dataset_cfg=dsec_cfg, class_names=CLASSES, training=training)
+        )
+        for speed in (False, True):
+            cfg = ev_waymo_fixture_cfg(tmp_path, TRAIN_WITH_SPEED=speed)
+            cfg.EVENTS.update(events)
+            datasets.append(EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=training))
+    for ds in datasets:
+        sample = ds[1]
+        assert "aug_matrix" in sample or not ds.training
+        assert {"events", "gt_obj_ids_seq"} <= set(sample)
+        missing = sorted(set(sample) - set(COLLATE_RULES))
+        assert not missing, f"{type(ds).__name__}: no collate rule for {missing}"
+        batch = DatasetTemplate.collate_batch([sample, ds[0]])
+        assert set(batch) == set(sample) | {"batch_size"}
+    with pytest.raises(ValueError, match="'mystery_key'.*known keys: .*gt_obj_ids_seq"):
+        DatasetTemplate.collate_batch([{"points": np.zeros((1, 4)), "mystery_key": 1}])
 
 
 # --------------------------------------------------------------------------------------------
@@ -410,19 +315,19 @@ def test_collate_and_augmentation_keep_projections(fixture_root):
 
 def test_bad_inputs_name_the_file(tmp_path):
     root = tmp_path / "d"
-    write_fixture(root, frames=2, n_events=200)
-    seq = SEQS[0]
+    write_dsec_fixture(root, frames=2, n_events=200)
+    seq = DSEC_SEQS[0]
     pkl = root / seq / f"{seq}_interpolate_lidar_check.pkl"
-    cfg = make_cfg(root, EVENTS_SOURCE="raw")
+    cfg = dsec_fixture_cfg(root, EVENTS_SOURCE="raw")
     data = pkl.read_bytes()
     pkl.write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=str(pkl)):
-        DSEC3DODDataset(cfg, CLASSES, training=False)
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     pkl.unlink()
     with pytest.raises(FileNotFoundError, match=str(pkl)):
-        DSEC3DODDataset(cfg, CLASSES, training=False)
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     pkl.write_bytes(data)
-    ds = DSEC3DODDataset(cfg, CLASSES, training=False)
+    ds = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     # Disparity npy: truncated, missing; empty is valid (only the LiDAR points, flag 1).
     npy = root / seq / "disparity_pts" / "000010.npy"
     good = npy.read_bytes()
@@ -441,7 +346,7 @@ def test_bad_inputs_name_the_file(tmp_path):
     evf = root / seq / "raw_events" / "000012.npy"
     ev = np.load(evf)
     bad = ev.copy()
-    bad[5, 1] = SW
+    bad[5, 1] = DSEC_SW
     np.save(evf, bad)
     with pytest.raises(ValueError, match=str(evf)):
         ds[0]
@@ -459,50 +364,52 @@ def test_bad_inputs_name_the_file(tmp_path):
     with h5py.File(h5, "r") as f:
         t_rel, x = f["events/t"][:], f["events/x"][:]
         y, p, table = f["events/y"][:], f["events/p"][:], f["ms_to_idx"][:]
-    h5_cfg = make_cfg(root, EVENTS_SOURCE="h5")
+    h5_cfg = dsec_fixture_cfg(root, EVENTS_SOURCE="h5")
     t_bad = t_rel.copy()
     k = 10 + 100  # inside frame 0's interval
     t_bad[k] = t_bad[k - 1] - 1
-    write_h5(h5, t_bad, x, y, p, ms_to_idx=table)
+    write_dsec_events_h5(h5, t_bad, x, y, p, ms_to_idx=table)
     with pytest.raises(ValueError, match=str(h5)):
-        DSEC3DODDataset(h5_cfg, CLASSES, training=False)[0]
+        DSEC3DODDataset(dataset_cfg=h5_cfg, class_names=CLASSES, training=False)[0]
     x_bad = x.astype(np.int64)
-    x_bad[k] = SW
-    write_h5(h5, t_rel, x_bad, y, p, ms_to_idx=table)
+    x_bad[k] = DSEC_SW
+    write_dsec_events_h5(h5, t_rel, x_bad, y, p, ms_to_idx=table)
     with pytest.raises(ValueError, match=str(h5)):
-        DSEC3DODDataset(h5_cfg, CLASSES, training=False)[0]
-    write_h5(h5, t_rel, x, y, p, ms_to_idx=table)
+        DSEC3DODDataset(dataset_cfg=h5_cfg, class_names=CLASSES, training=False)[0]
+    write_dsec_events_h5(h5, t_rel, x, y, p, ms_to_idx=table)
     raw_h5 = h5.read_bytes()
     h5.write_bytes(raw_h5[: len(raw_h5) // 3])
     with pytest.raises(ValueError, match=str(h5)):
-        DSEC3DODDataset(h5_cfg, CLASSES, training=False)[0]
+        DSEC3DODDataset(dataset_cfg=h5_cfg, class_names=CLASSES, training=False)[0]
     h5.unlink()
     with pytest.raises(FileNotFoundError, match=str(h5)):
-        DSEC3DODDataset(h5_cfg, CLASSES, training=False)[0]
+        DSEC3DODDataset(dataset_cfg=h5_cfg, class_names=CLASSES, training=False)[0]
     # Voxel file missing; image / event size mismatch; missing split file.
     vox = root / seq / "voxel" / "000012_3.npz"
     vox.unlink()
     with pytest.raises(FileNotFoundError, match=str(vox)):
-        DSEC3DODDataset(make_cfg(root), CLASSES, training=False)[0]
+        DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES, training=False)[0]
     with pytest.raises(ValueError, match="EVENT_SCALE"):
-        DSEC3DODDataset(make_cfg(root, EVENT_SCALE=1.0), CLASSES, training=False)[0]
+        DSEC3DODDataset(
+            dataset_cfg=dsec_fixture_cfg(root, EVENT_SCALE=1.0), class_names=CLASSES, training=False
+        )[0]
     split = root / "detection_val_sample_new.txt"
     split.unlink()
     with pytest.raises(FileNotFoundError, match=str(split)):
-        DSEC3DODDataset(cfg, CLASSES, training=False)
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
 
 
 def test_events_outside_the_real_dsec_sensor(tmp_path):
     """The default 640 x 480 sensor: x = 640 in raw_events is rejected, naming the file."""
     root = tmp_path / "r"
-    write_fixture(root, frames=2, n_events=100)
-    evf = root / SEQS[0] / "raw_events" / "000012.npy"
+    write_dsec_fixture(root, frames=2, n_events=100)
+    evf = root / DSEC_SEQS[0] / "raw_events" / "000012.npy"
     ev = np.load(evf)
     ev[3, 1] = 640
     np.save(evf, ev)
-    cfg = make_cfg(root, EVENTS_SOURCE="raw", EVENT_SCALE=0.05)
+    cfg = dsec_fixture_cfg(root, EVENTS_SOURCE="raw", EVENT_SCALE=0.05)
     cfg.EVENTS.SENSOR_SIZE = [480, 640]
-    ds = DSEC3DODDataset(cfg, CLASSES, training=False)
+    ds = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     with pytest.raises(ValueError, match=f"{evf}.*x"):
         ds[0]
     ev[3, 1] = 639
@@ -511,7 +418,7 @@ def test_events_outside_the_real_dsec_sensor(tmp_path):
 
 
 def test_unit_ms_to_idx_vector_in_the_fixture():
-    assert reference_ms_to_idx(UNIT_T) == UNIT_MS_TO_IDX
+    assert reference_ms_to_idx(DSEC_UNIT_T) == UNIT_MS_TO_IDX
 
 
 # --------------------------------------------------------------------------------------------
@@ -553,7 +460,7 @@ def test_disparity_to_points_matches_loop_reference():
     disp[0, 0] = np.nan
     q = dsec_q()
     q[3, 3] = 0.01  # a non-zero (cx - cx') term
-    T = extrinsic()  # noqa: N806 - camera -> LiDAR
+    T = dsec_extrinsic()  # noqa: N806 - camera -> LiDAR
     for kwargs in ({}, {"T_lidar_cam": T}, {"T_lidar_cam": T, "max_dist": 40.0}):
         got = disparity_to_points(disp, q, **kwargs)
         ref = reference_points(disp, q, kwargs.get("T_lidar_cam"), kwargs.get("max_dist"))
@@ -614,8 +521,8 @@ def test_raw_event_output_in_image_pixels(fixture_root):
     root, written = fixture_root
     out = {}
     for source in ("raw", "h5"):
-        cfg = make_cfg(root, EVENTS_SOURCE=source, EVENTS_OUTPUT=["events"])
-        out[source] = DSEC3DODDataset(cfg, CLASSES, training=False)[1]
+        cfg = dsec_fixture_cfg(root, EVENTS_SOURCE=source, EVENTS_OUTPUT=["events"])
+        out[source] = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]
     t, x, y, p = written[(0, 1)]["events"]
     ts = written[(0, 1)]["ts"]
     keep = (t >= ts) & (t < ts + 90_000)

@@ -11,6 +11,7 @@ import pickle
 import numpy as np
 import pytest
 import yaml
+from helpers import reference_ms_to_idx
 
 from pcdet_ev.datasets.dsec3dod import (
     DSECEventSlicer,
@@ -55,19 +56,6 @@ def write_events_h5(path, x, y, t, p, t_offset=0, ms_to_idx=None, skip=(), compr
         if "t_offset" not in skip:
             f.create_dataset("t_offset", data=np.int64(t_offset))
     return path
-
-
-def reference_ms_to_idx(t):
-    """Plain loop: for each ms up to the last event, the first index with t >= 1000 ms."""
-    if not t:
-        return []
-    table = []
-    for ms in range(t[-1] // 1000 + 1):
-        idx = 0
-        while idx < len(t) and t[idx] < ms * 1000:
-            idx += 1
-        table.append(idx)
-    return table
 
 
 def random_stream(rng, n, t_max, dup_at=()):

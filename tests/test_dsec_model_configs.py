@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_dsec3dod_dataset import SH, SW, write_fixture
+from helpers import dsec_model_cfg, write_dsec_fixture
 
-from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
+from pcdet_ev.config import ROOT_DIR
 from pcdet_ev.datasets import DatasetTemplate
 from pcdet_ev.datasets.dsec3dod import DSEC3DODDataset
 from pcdet_ev.models import build_network, load_data_to_gpu
@@ -19,7 +19,7 @@ DSEC_CONFIGS = sorted((ROOT_DIR / "cfgs" / "dsec_models").glob("*.yaml"))
 @pytest.fixture(scope="module")
 def dsec_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("dsec_models")
-    write_fixture(root)
+    write_dsec_fixture(root)
     return root
 
 
@@ -28,14 +28,11 @@ def dsec_root(tmp_path_factory):
 )
 def test_dsec_model_configs_build_train_and_predict(path, dsec_root):
     torch.set_num_threads(1)
-    cfg = cfg_from_yaml_file(path)
-    cfg.DATA_CONFIG.DATA_PATH = str(dsec_root)
-    cfg.DATA_CONFIG.EVENTS.SENSOR_SIZE = [SH, SW]
-    # The fixture's 48 x 64 images at the official 0.5 scale leave 1 x 1 cells at the image
-    # encoder's stride 32, where training-mode BN has one value; the real 240 x 320 do not.
-    cfg.DATA_CONFIG.IMAGE_SCALE = 1.0
-    cfg.DATA_CONFIG.EVENT_SCALE = 1.0
-    train_set = DSEC3DODDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    # The fixture's sensor size, scales 1.0 (why: dsec_model_cfg); the shipped SCORE_THRESH.
+    cfg = dsec_model_cfg(path, dsec_root, score_thresh=None)
+    train_set = DSEC3DODDataset(
+        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True
+    )
     torch.manual_seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
     batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
@@ -43,7 +40,9 @@ def test_dsec_model_configs_build_train_and_predict(path, dsec_root):
     ret["loss"].backward()
     assert torch.isfinite(ret["loss"])
     model.eval()
-    test_set = DSEC3DODDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False)
+    test_set = DSEC3DODDataset(
+        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False
+    )
     batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
     with torch.no_grad():
         preds, _ = model(batch)

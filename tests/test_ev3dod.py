@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_train_test_tools import data_set, run_tool, tiny_args
+from helpers import data_path_args, run_tool, tiny_tool_args
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
@@ -230,11 +230,11 @@ def test_score_fusion_none_keeps_p0_and_product_lowers_it(tiny_synth_root):
 @pytest.mark.parametrize("cfg", EV3DOD_CONFIGS, ids=lambda p: p.stem)
 def test_train_then_test_each_ev3dod_config(cfg, tiny_synth_root, tmp_path):
     out = tmp_path / "exp"
-    common = tiny_args(cfg, tiny_synth_root, out)
+    common = tiny_tool_args(cfg, tiny_synth_root, out)
     res = run_tool(
         "train.py",
         common + ["--epochs", "1", "--pretrained_model", str(STAGE1_CKPT), "--skip_eval"]
-        + data_set(tiny_synth_root) + ["OPTIMIZATION.PCT_START", "0.4"],  # 3 steps
+        + data_path_args(tiny_synth_root) + ["OPTIMIZATION.PCT_START", "0.4"],  # 3 steps
         cwd=tmp_path,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
@@ -246,7 +246,7 @@ def test_train_then_test_each_ev3dod_config(cfg, tiny_synth_root, tmp_path):
     res = run_tool(
         "test.py",
         common + ["--ckpt", str(ckpt), "--oracle_cache", str(tmp_path / "cache")]
-        + data_set(tiny_synth_root),
+        + data_path_args(tiny_synth_root),
         cwd=tmp_path,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]

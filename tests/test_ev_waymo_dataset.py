@@ -1,5 +1,5 @@
 """EvWaymoDataset, DatasetTemplate (prepare_data / collate_batch), augmentor and processor, on
-fixtures this file writes in the official Ev-Waymo layout."""
+fixtures in the official Ev-Waymo layout (written by tests/helpers.py)."""
 
 from __future__ import annotations
 
@@ -8,132 +8,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import (
+    EV_WAYMO_NAMES,
+    EV_WAYMO_PERIOD,
+    EV_WAYMO_SEQ,
+    EV_WAYMO_T0,
+    REPO,
+    assert_same_corner_pixels,
+    box_front,
+    ev_waymo_fixture_cfg,
+    ev_waymo_random_box,
+    project_corners,
+    write_ev_waymo_fixture,
+)
 from PIL import Image
 
-from pcdet_ev.config import cfg_from_yaml_file
 from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
 from pcdet_ev.datasets.augmentor import DataAugmentor
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
-from pcdet_ev.utils.box_utils import boxes_to_corners_3d
 from pcdet_ev.utils.calibration import Calibration
-
-REPO = Path(__file__).resolve().parents[1]
-SEQ = "segment-fixture_with_camera_labels"
-PERIOD = 100_000
-T0 = 1_600_000_000_000_000  # Waymo-like absolute microseconds
-NAMES = ["Vehicle", "Pedestrian", "Cyclist", "Sign"]
-
-
-def _box(rng: np.random.Generator) -> np.ndarray:
-    return np.array(
-        [
-            rng.uniform(12, 30),
-            rng.uniform(-4, 4),
-            rng.uniform(0.5, 1.0),
-            rng.uniform(1, 4.5),
-            rng.uniform(0.8, 2),
-            rng.uniform(1.5, 1.8),
-            rng.uniform(-np.pi, np.pi),
-            rng.uniform(-5, 5),
-            rng.uniform(-1, 1),
-        ]
-    )
-
-
-def write_fixture(
-    root: Path,
-    frames: int = 3,
-    h: int = 48,
-    w: int = 64,
-    n_points: int = 300,
-    n_events: int = 3000,
-    seed: int = 0,
-    seq: str = SEQ,
-) -> dict:
-    """One sequence in the official layout; returns what was written (for reference checks)."""
-    rng = np.random.default_rng(seed)
-    seq_dir = root / seq
-    for sub in ("lidar_fov", "image_0", "raw_events"):
-        (seq_dir / sub).mkdir(parents=True, exist_ok=True)
-    (root / "ImageSets").mkdir(exist_ok=True)
-    for split in ("train", "val"):
-        (root / "ImageSets" / f"{split}_sample.txt").write_text(f"{seq}.tfrecord\n")
-    extrinsic = np.eye(4)  # camera -> vehicle: at (1.5, 0, 2), Waymo axes (x forward)
-    extrinsic[:3, 3] = [1.5, 0.0, 2.0]
-    intrinsic = np.array([[40.0, 0, w / 2, 0], [0, 40.0, h / 2, 0], [0, 0, 1, 0]])
-    infos, events = [], []
-    for n in range(frames):
-        pts = np.column_stack(
-            [
-                rng.uniform(1, 40, n_points),
-                rng.uniform(-15, 15, n_points),
-                rng.uniform(-1.5, 3, n_points),
-                rng.uniform(0, 1, n_points),
-                rng.uniform(0, 1, n_points),  # elongation: dropped by the loader
-            ]
-        ).astype(np.float32)
-        np.save(seq_dir / "lidar_fov" / f"{n:04d}.npy", pts)
-        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
-        Image.fromarray(img).save(seq_dir / "image_0" / f"{n:04d}.png")
-        ts = T0 + n * PERIOD
-        t = np.sort(rng.integers(ts, ts + PERIOD, n_events))
-        ev = np.column_stack(
-            [
-                rng.integers(0, w, n_events),
-                rng.integers(0, h, n_events),
-                rng.integers(0, 2, n_events),
-                t,
-            ]
-        ).astype(np.int64)
-        np.savez(seq_dir / "raw_events" / f"{n:04d}.npz", data=ev)  # events of [t_n, t_n+1)
-        events.append(ev)
-        base = np.stack([_box(rng) for _ in range(4)])
-        annos = []
-        for i in range(10):
-            boxes = base.copy()
-            boxes[:, 0] += boxes[:, 7] * i / 100  # moves along x between label times
-            boxes[:, 6] += 0.05 * i
-            keep = np.arange(4) if i < 5 else np.array([0, 2, 3])  # object b leaves at t = 0.5
-            annos.append(
-                {
-                    "name": np.array(NAMES)[keep],
-                    "gt_boxes_lidar": boxes[keep],
-                    "obj_ids": np.array(["a", "b", "c", "d"])[keep],
-                    "difficulty": np.zeros(len(keep), np.int32),
-                    "num_points_in_gt": np.full(len(keep), 10, np.int32),
-                }
-            )
-        infos.append(
-            {
-                "sample_idx": n,
-                "sequence_name": seq,
-                "time_stamp": ts,
-                "lidar_path": f"{seq}/lidar_fov/{n:04d}.npy",
-                "event_path": f"{seq}/raw_events/{n:04d}.npz",
-                "pose": np.eye(4),
-                "image": {
-                    "image_shape_0": (h, w),
-                    "image_0_extrinsic": extrinsic,
-                    "image_0_intrinsic": intrinsic,
-                    "image_0_path": f"{seq}/image_0/{n:04d}.png",
-                },
-                "annos": annos,
-            }
-        )
-    with open(seq_dir / f"{seq}_interpolate_fov_bbox_lidar_check.pkl", "wb") as f:
-        pickle.dump(infos, f)
-    return {"infos": infos, "events": events, "h": h, "w": w}
-
-
-def make_cfg(root: Path, **overrides) -> dict:
-    cfg = cfg_from_yaml_file(REPO / "cfgs/dataset_configs/ev_waymo_dataset.yaml")
-    cfg.DATA_PATH = str(root)
-    cfg.DATA_PROCESSOR[2].MAX_NUMBER_OF_VOXELS = {"train": 2000, "test": 2000}
-    for key, value in overrides.items():
-        cfg[key] = value
-    return cfg
-
 
 CLASSES = ["Vehicle", "Pedestrian", "Cyclist"]
 
@@ -141,14 +35,14 @@ CLASSES = ["Vehicle", "Pedestrian", "Cyclist"]
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory) -> tuple:
     root = tmp_path_factory.mktemp("ev_waymo")
-    return root, write_fixture(root)
+    return root, write_ev_waymo_fixture(root)
 
 
 def reference_grids(ev: np.ndarray, ts: int, times, h: int, w: int) -> np.ndarray:
     """Window [ts, ts + t * period) of every blind time, masked with plain comparisons."""
     out = []
     for t in times:
-        t1 = ts + int(round(t * PERIOD))
+        t1 = ts + int(round(t * EV_WAYMO_PERIOD))
         m = (ev[:, 3] >= ts) & (ev[:, 3] < t1)
         p = ev[m, 2] * 2 - 1
         out.append(events_to_voxel_grid(ev[m, 0], ev[m, 1], ev[m, 3], p, 5, h, w, True, ts, t1))
@@ -157,15 +51,15 @@ def reference_grids(ev: np.ndarray, ts: int, times, h: int, w: int) -> np.ndarra
 
 def test_sample_keys_shapes_and_values(fixture_root):
     root, written = fixture_root
-    ds = DATASET.build(make_cfg(root), class_names=CLASSES, training=False)
+    ds = DATASET.build(ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False)
     assert isinstance(ds, EvWaymoDataset) and len(ds) == 2  # last frame dropped
     s = ds[1]
     h, w = written["h"], written["w"]
     info = written["infos"][1]
-    assert s["frame_id"] == f"{SEQ}_001"
+    assert s["frame_id"] == f"{EV_WAYMO_SEQ}_001"
     assert s["points"].dtype == np.float32 and s["points"].shape[1] == 4
     assert s["images"].shape == (3, h, w) and s["images"].dtype == np.float32
-    png = np.asarray(Image.open(root / SEQ / "image_0" / "0001.png"))
+    png = np.asarray(Image.open(root / EV_WAYMO_SEQ / "image_0" / "0001.png"))
     np.testing.assert_allclose(s["images"], png.transpose(2, 0, 1) / 255.0, atol=1e-7)
     assert s["event_voxels"].shape == (10, 5, h, w) and s["event_voxels"].dtype == np.float32
     np.testing.assert_allclose(s["blind_times"], np.arange(10) / 10, atol=1e-7)
@@ -178,15 +72,19 @@ def test_sample_keys_shapes_and_values(fixture_root):
     np.testing.assert_allclose(s["gt_boxes"][:, :6], a0["gt_boxes_lidar"][:3, :6], rtol=1e-6)
     np.testing.assert_array_equal(s["gt_boxes"][:, 7], [1, 2, 3])
     np.testing.assert_array_equal(s["gt_obj_ids"], [1, 2, 3])
-    assert len(s["gt_boxes_seq"]) == 10
-    for i, boxes in enumerate(s["gt_boxes_seq"]):
+    assert s["gt_obj_ids"].dtype == np.int64
+    assert len(s["gt_boxes_seq"]) == len(s["gt_obj_ids_seq"]) == 10
+    for i, (boxes, obj_ids) in enumerate(zip(s["gt_boxes_seq"], s["gt_obj_ids_seq"])):
         ann = info["annos"][i]
         keep = [k for k, n in enumerate(ann["name"]) if n != "Sign"]
-        assert boxes.shape == (len(keep), 9)
+        assert boxes.shape == (len(keep), 8) and boxes.dtype == np.float32  # as gt_boxes
         np.testing.assert_allclose(boxes[:, :3], ann["gt_boxes_lidar"][keep, :3], rtol=1e-6)
         ids = {"a": 1, "b": 2, "c": 3}
-        np.testing.assert_array_equal(boxes[:, 7], [ids[o] for o in ann["obj_ids"][keep]])
-        np.testing.assert_array_equal(boxes[:, 8], [NAMES.index(n) + 1 for n in ann["name"][keep]])
+        assert obj_ids.dtype == np.int64
+        np.testing.assert_array_equal(obj_ids, [ids[o] for o in ann["obj_ids"][keep]])
+        np.testing.assert_array_equal(
+            boxes[:, 7], [EV_WAYMO_NAMES.index(n) + 1 for n in ann["name"][keep]]
+        )
     assert s["voxels"].ndim == 3 and s["voxel_coords"].shape[1] == 3
     assert s["voxel_num_points"].sum() == len(s["points"])  # all fit: max 5 points per voxel
     assert isinstance(s["calib"], Calibration) and s["calib"].image_shape == (h, w)
@@ -194,7 +92,7 @@ def test_sample_keys_shapes_and_values(fixture_root):
 
 def test_collate_two_samples(fixture_root):
     root, written = fixture_root
-    ds = EvWaymoDataset(make_cfg(root), CLASSES, training=False)
+    ds = EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False)
     s0, s1 = ds[0], ds[1]
     b = DatasetTemplate.collate_batch([s0, s1])
     h, w = written["h"], written["w"]
@@ -210,24 +108,29 @@ def test_collate_two_samples(fixture_root):
     assert b["voxels"].shape[0] == b["voxel_num_points"].shape[0] == b["voxel_coords"].shape[0]
     assert b["gt_boxes"].shape == (2, 3, 8)
     assert len(b["gt_boxes_seq"]) == 10
-    assert b["gt_boxes_seq"][7].shape == (2, 2, 9)  # object b has left by t = 0.7
+    assert b["gt_boxes_seq"][7].shape == (2, 2, 8)  # object b has left by t = 0.7
     np.testing.assert_array_equal(b["gt_boxes_seq"][7][1], s1["gt_boxes_seq"][7])
     assert b["gt_obj_ids"].shape == (2, 3)
+    assert len(b["gt_obj_ids_seq"]) == 10
+    assert b["gt_obj_ids_seq"][7].shape == (2, 2) and b["gt_obj_ids_seq"][7].dtype == np.int64
+    np.testing.assert_array_equal(b["gt_obj_ids_seq"][7], [[1, 3], [1, 3]])
+    np.testing.assert_array_equal(b["gt_obj_ids_seq"][0], [[1, 2, 3], [1, 2, 3]])
     assert b["images"].shape == (2, 3, h, w)
     assert b["event_voxels"].shape == (2, 10, 5, h, w)
     np.testing.assert_array_equal(b["event_voxels"][1], s1["event_voxels"])
     assert b["blind_times"].shape == (2, 10)
-    assert list(b["frame_id"]) == [f"{SEQ}_000", f"{SEQ}_001"]
+    assert list(b["frame_id"]) == [f"{EV_WAYMO_SEQ}_000", f"{EV_WAYMO_SEQ}_001"]
     assert len(b["calib"]) == 2
 
 
 def test_paths_resolve_against_the_repo_root(fixture_root):
     root, _ = fixture_root
-    cfg = make_cfg(root)
+    cfg = ev_waymo_fixture_cfg(root)
     cfg.DATA_PATH = "no/such/dir"
     with pytest.raises(FileNotFoundError, match=str(REPO / "no/such/dir" / "ImageSets")):
-        EvWaymoDataset(cfg, CLASSES, training=False)
-    assert len(EvWaymoDataset(cfg, CLASSES, training=False, root_path=root)) == 2
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False, root_path=root)
+    assert len(ds) == 2
 
 
 def test_collate_pads_unequal_box_counts():
@@ -250,29 +153,6 @@ AUG = {
 }
 
 
-def _project_corners(calib: Calibration, boxes: np.ndarray) -> np.ndarray:
-    """(G, 8, 2) pixels of the box corners."""
-    corners = boxes_to_corners_3d(np.asarray(boxes[:, :7], np.float64)).reshape(-1, 3)
-    uv, _ = calib.lidar_to_img(corners)
-    return uv.reshape(-1, 8, 2)
-
-
-def _front(boxes: np.ndarray) -> np.ndarray:
-    """(G, 3) centre of each box's front face (+dx / 2 along the heading)."""
-    h = boxes[:, 6]
-    return boxes[:, :3] + np.column_stack([np.cos(h), np.sin(h), 0 * h]) * boxes[:, 3:4] / 2
-
-
-def assert_same_corner_pixels(uv1: np.ndarray, uv0: np.ndarray, atol: float) -> None:
-    """Same pixels per box as sets: a mirror flip permutes the corner order."""
-    assert uv1.shape == uv0.shape
-    d = np.linalg.norm(uv1[:, :, None, :] - uv0[:, None, :, :], axis=-1)  # (G, 8, 8)
-    assert d.min(axis=2).max() <= atol and d.min(axis=1).max() <= atol
-    # A bijection: every corner's nearest partner is a different corner.
-    nearest = d.argmin(axis=2)
-    assert all(len(set(row)) == 8 for row in nearest)
-
-
 def test_augmentor_keeps_projections_exact():
     """float64 boxes and points: augmented corners project to the same pixels within 1e-6."""
     rng = np.random.default_rng(3)
@@ -283,7 +163,7 @@ def test_augmentor_keeps_projections_exact():
     )
     aug = DataAugmentor(AUG, CLASSES)
     for trial in range(20):
-        boxes = np.stack([_box(rng)[:7] for _ in range(5)])
+        boxes = np.stack([ev_waymo_random_box(rng)[:7] for _ in range(5)])
         seq = [boxes + [0.1 * t, 0, 0, 0, 0, 0, 0.02 * t] for t in range(10)]
         pts = np.column_stack([rng.uniform(5, 40, (50, 3)), rng.uniform(0, 1, 50)])
         d = {
@@ -299,12 +179,12 @@ def test_augmentor_keeps_projections_exact():
         np.testing.assert_allclose(d["points"][:, :3], pts[:, :3] @ A[:3, :3].T, atol=1e-9)
         np.testing.assert_array_equal(d["points"][:, 3], pts[:, 3])
         for before, after in zip([boxes] + seq, [d["gt_boxes"]] + d["gt_boxes_seq"]):
-            uv0 = _project_corners(calib, before)
-            uv1 = _project_corners(aug_calib, after)
+            uv0 = project_corners(calib, before)
+            uv1 = project_corners(aug_calib, after)
             assert_same_corner_pixels(uv1, uv0, 1e-6)
             # Corners cannot tell heading h from h + pi: the front face centre can.
-            np.testing.assert_allclose(_front(after), _front(before) @ A[:3, :3].T, atol=1e-9)
-            moved = _project_corners(calib, after)  # the old calibration is wrong now
+            np.testing.assert_allclose(box_front(after), box_front(before) @ A[:3, :3].T, atol=1e-9)
+            moved = project_corners(calib, after)  # the old calibration is wrong now
             assert not np.isclose(moved, uv0, atol=1.0).all()  # NaN: behind the camera
         uvp0, _ = calib.lidar_to_img(pts)
         uvp1, _ = aug_calib.lidar_to_img(d["points"])
@@ -313,10 +193,12 @@ def test_augmentor_keeps_projections_exact():
 
 def test_dataset_augmentation_consistent_and_seeded(fixture_root):
     root, _ = fixture_root
-    cfg = make_cfg(root, DATA_AUGMENTOR=AUG)
+    cfg = ev_waymo_fixture_cfg(root, DATA_AUGMENTOR=AUG)
     cfg.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
-    plain = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[1]
-    train = EvWaymoDataset(cfg, CLASSES, training=True)
+    plain = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False
+    )[1]
+    train = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=True)
     s = train[1]
     assert not np.allclose(s["aug_matrix"], np.eye(4))
     # Same sample, same seed -> same augmentation; another epoch -> another one.
@@ -325,21 +207,28 @@ def test_dataset_augmentation_consistent_and_seeded(fixture_root):
     assert not np.allclose(train[1]["aug_matrix"], s["aug_matrix"])
     # float32 boxes: sub-milli-pixel agreement (the exact float64 check is the test above).
     for t in (0, 4, 9):
-        uv0 = _project_corners(plain["calib"], plain["gt_boxes_seq"][t])
-        uv1 = _project_corners(s["calib"], s["gt_boxes_seq"][t])
+        uv0 = project_corners(plain["calib"], plain["gt_boxes_seq"][t])
+        uv1 = project_corners(s["calib"], s["gt_boxes_seq"][t])
         assert_same_corner_pixels(uv1, uv0, 2e-3)
         np.testing.assert_array_equal(s["gt_boxes_seq"][t][:, 7:], plain["gt_boxes_seq"][t][:, 7:])
+        np.testing.assert_array_equal(s["gt_obj_ids_seq"][t], plain["gt_obj_ids_seq"][t])
     # Augmented points mapped back by A^-1 are raw points (the range mask may drop some).
     back = s["points"][:, :3].astype(np.float64) @ np.linalg.inv(s["aug_matrix"][:3, :3]).T
-    raw = np.load(root / SEQ / "lidar_fov" / "0001.npy")[:, :3].astype(np.float64)
+    raw = np.load(root / EV_WAYMO_SEQ / "lidar_fov" / "0001.npy")[:, :3].astype(np.float64)
     d = np.abs(back[:, None, :] - raw[None, :, :]).max(axis=-1).min(axis=1)
     assert d.max() < 1e-4
 
 
 def test_blind_time_subset(fixture_root):
     root, written = fixture_root
-    full = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[0]
-    ds = EvWaymoDataset(make_cfg(root, BLIND_TIMES={"train": 3, "test": 3}), CLASSES, True)
+    full = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False
+    )[0]
+    ds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root, BLIND_TIMES={"train": 3, "test": 3}),
+        class_names=CLASSES,
+        training=True,
+    )
     draws = set()
     for epoch in range(4):
         ds.set_epoch(epoch)
@@ -354,8 +243,10 @@ def test_blind_time_subset(fixture_root):
     ds.set_epoch(3)  # the same (seed, epoch, index) draws the same subset
     np.testing.assert_array_equal(ds[0]["metadata"]["label_indices"], idx)
     listed = EvWaymoDataset(
-        make_cfg(root, BLIND_TIMES={"train": [0.3, 0.7], "test": [0.3, 0.7]}),
-        CLASSES,
+        dataset_cfg=ev_waymo_fixture_cfg(
+            root, BLIND_TIMES={"train": [0.3, 0.7], "test": [0.3, 0.7]}
+        ),
+        class_names=CLASSES,
         training=False,
     )[0]
     np.testing.assert_allclose(listed["blind_times"], [0.3, 0.7], atol=1e-7)
@@ -363,41 +254,45 @@ def test_blind_time_subset(fixture_root):
     np.testing.assert_array_equal(listed["gt_boxes_seq"][1], full["gt_boxes_seq"][7])
     with pytest.raises(ValueError, match="not a label time"):
         EvWaymoDataset(
-            make_cfg(root, BLIND_TIMES={"train": [0.35], "test": [0.35]}), CLASSES, training=False
+            dataset_cfg=ev_waymo_fixture_cfg(root, BLIND_TIMES={"train": [0.35], "test": [0.35]}),
+            class_names=CLASSES,
+            training=False,
         )[0]
 
 
 def test_voxel_source_matches_raw(tmp_path):
-    written = write_fixture(tmp_path, frames=2)
-    raw = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
-    (tmp_path / SEQ / "voxel").mkdir()
+    written = write_ev_waymo_fixture(tmp_path, frames=2)
+    raw = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )[0]
+    (tmp_path / EV_WAYMO_SEQ / "voxel").mkdir()
     for j in range(1, 10):
-        np.savez(tmp_path / SEQ / "voxel" / f"0001_{j}.npz", voxel=raw["event_voxels"][j])
-    cfg = make_cfg(tmp_path)
+        np.savez(tmp_path / EV_WAYMO_SEQ / "voxel" / f"0001_{j}.npz", voxel=raw["event_voxels"][j])
+    cfg = ev_waymo_fixture_cfg(tmp_path)
     cfg.EVENTS.SOURCE = "voxel"
-    s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
+    s = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
     np.testing.assert_array_equal(s["event_voxels"], raw["event_voxels"])
     assert written["h"] == s["images"].shape[1]
 
 
 def test_bad_inputs_name_the_file(tmp_path):
     root = tmp_path / "a"
-    write_fixture(root)
-    pkl = root / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
-    cfg = make_cfg(root)
+    write_ev_waymo_fixture(root)
+    pkl = root / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    cfg = ev_waymo_fixture_cfg(root)
     # Truncated pkl.
     data = pkl.read_bytes()
     pkl.write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=str(pkl)):
-        EvWaymoDataset(cfg, CLASSES, training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     # Missing pkl: a sequence without labels.
     pkl.unlink()
     with pytest.raises(FileNotFoundError, match=str(pkl)):
-        EvWaymoDataset(cfg, CLASSES, training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     pkl.write_bytes(data)
-    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     # Truncated npy.
-    npy = root / SEQ / "lidar_fov" / "0000.npy"
+    npy = root / EV_WAYMO_SEQ / "lidar_fov" / "0000.npy"
     good = npy.read_bytes()
     npy.write_bytes(good[: len(good) - 200])
     with pytest.raises(ValueError, match=str(npy)):
@@ -413,7 +308,7 @@ def test_bad_inputs_name_the_file(tmp_path):
     assert DatasetTemplate.collate_batch([s, ds[1]])["points"].shape[0] == len(ds[1]["points"])
     npy.write_bytes(good)
     # Events outside the sensor.
-    evf = root / SEQ / "raw_events" / "0001.npz"  # frame 1's interval
+    evf = root / EV_WAYMO_SEQ / "raw_events" / "0001.npz"  # frame 1's interval
     ev = np.load(evf)["data"].copy()
     ev[5, 0] = 64  # x == width
     np.savez(evf, data=ev)
@@ -427,69 +322,83 @@ def test_bad_inputs_name_the_file(tmp_path):
     with pytest.raises(ValueError, match=f"{evf}.*non-decreasing"):
         ds[1]
     # Relative timestamps read with TIME_REFERENCE time_stamp: an error, not all-zero grids.
-    ev[:, 3] = np.sort(ev[:, 3]) - T0 - PERIOD
+    ev[:, 3] = np.sort(ev[:, 3]) - EV_WAYMO_T0 - EV_WAYMO_PERIOD
     np.savez(evf, data=ev)
-    strict = make_cfg(root)
+    strict = ev_waymo_fixture_cfg(root)
     strict.EVENTS.TIME_REFERENCE = "time_stamp"
     with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE 'time_stamp'"):
-        EvWaymoDataset(strict, CLASSES, training=False)[1]
+        EvWaymoDataset(dataset_cfg=strict, class_names=CLASSES, training=False)[1]
     # Times in neither clock: an error under `auto` too.
-    ev[:, 3] += 5 * PERIOD
+    ev[:, 3] += 5 * EV_WAYMO_PERIOD
     np.savez(evf, data=ev)
     with pytest.raises(ValueError, match=f"{evf}.*TIME_REFERENCE 'auto'"):
         ds[1]
     # Truncated png.
-    png = root / SEQ / "image_0" / "0000.png"
+    png = root / EV_WAYMO_SEQ / "image_0" / "0000.png"
     png.write_bytes(png.read_bytes()[:60])
     with pytest.raises(ValueError, match=str(png)):
         ds[0]
     # Missing split file.
     (root / "ImageSets" / "val_sample.txt").unlink()
     with pytest.raises(FileNotFoundError, match="val_sample.txt"):
-        EvWaymoDataset(cfg, CLASSES, training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
 
 
 def test_interval_time_reference(tmp_path):
-    written = write_fixture(tmp_path, frames=3)
-    ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]["event_voxels"]
+    written = write_ev_waymo_fixture(tmp_path, frames=3)
+    ds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
+    ref = ds[0]["event_voxels"]
     ev = written["events"][0].copy()
-    ev[:, 3] -= T0
-    np.savez(tmp_path / SEQ / "raw_events" / "0000.npz", data=ev)
-    cfg = make_cfg(tmp_path)
+    ev[:, 3] -= EV_WAYMO_T0
+    np.savez(tmp_path / EV_WAYMO_SEQ / "raw_events" / "0000.npz", data=ev)
+    cfg = ev_waymo_fixture_cfg(tmp_path)
     for mode in ("interval", "auto"):
         cfg.EVENTS.TIME_REFERENCE = mode
-        s = EvWaymoDataset(cfg, CLASSES, training=False)[0]
+        s = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
         np.testing.assert_allclose(s["event_voxels"], ref, atol=1e-6)
     # auto reads absolute times too (frame 1 still has them); interval then fails on them.
     absolute = EvWaymoDataset(
-        make_cfg(tmp_path, EVENTS=dict(cfg.EVENTS, TIME_REFERENCE="time_stamp")), CLASSES, False
+        dataset_cfg=ev_waymo_fixture_cfg(
+            tmp_path, EVENTS=dict(cfg.EVENTS, TIME_REFERENCE="time_stamp")
+        ),
+        class_names=CLASSES,
+        training=False,
     )[1]
     np.testing.assert_array_equal(
-        EvWaymoDataset(cfg, CLASSES, False)[1]["event_voxels"], absolute["event_voxels"]
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]["event_voxels"],
+        absolute["event_voxels"],
     )
     cfg.EVENTS.TIME_REFERENCE = "interval"
     with pytest.raises(ValueError, match="TIME_REFERENCE 'interval'"):
-        EvWaymoDataset(cfg, CLASSES, training=False)[1]
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]
 
 
 def test_training_resamples_frames_without_gt(tmp_path):
-    write_fixture(tmp_path, frames=3)
-    pkl = tmp_path / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    write_ev_waymo_fixture(tmp_path, frames=3)
+    pkl = tmp_path / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
     infos = pickle.loads(pkl.read_bytes())
     for a in infos[0]["annos"]:  # frame 0: only a Sign, no box of the classes
         keep = np.array([3]) if len(a["name"]) == 4 else np.array([2])
         for k in ("name", "gt_boxes_lidar", "obj_ids", "difficulty", "num_points_in_gt"):
             a[k] = a[k][keep]
     pkl.write_bytes(pickle.dumps(infos))
-    test_ds = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)
+    test_ds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
     assert test_ds[0]["gt_boxes"].shape == (0, 8)  # evaluation keeps the frame
-    s = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=True)[0]
-    assert s["frame_id"] == f"{SEQ}_001" and len(s["gt_boxes"]) > 0
+    s = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=True
+    )[0]
+    assert s["frame_id"] == f"{EV_WAYMO_SEQ}_001" and len(s["gt_boxes"]) > 0
 
 
 def test_batch_of_four_at_320x240(tmp_path):
-    write_fixture(tmp_path, frames=5, h=240, w=320, n_points=20000, n_events=200_000)
-    ds = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)
+    write_ev_waymo_fixture(tmp_path, frames=5, h=240, w=320, n_points=20000, n_events=200_000)
+    ds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
     batch = DatasetTemplate.collate_batch([ds[i] for i in range(4)])
     assert batch["event_voxels"].shape == (4, 10, 5, 240, 320)
     assert batch["images"].shape == (4, 3, 240, 320)
@@ -558,17 +467,25 @@ def test_processor_steps_and_encoder():
 
 
 def test_info_paths(tmp_path):
-    write_fixture(tmp_path, frames=2)
-    pkl = tmp_path / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    write_ev_waymo_fixture(tmp_path, frames=2)
+    pkl = tmp_path / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
     infos = pickle.loads(pkl.read_bytes())
-    ref = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
+    ref = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )[0]
     (tmp_path / "moved").mkdir()
-    (tmp_path / SEQ / "lidar_fov" / "0000.npy").rename(tmp_path / "moved" / "pts.npy")
+    (tmp_path / EV_WAYMO_SEQ / "lidar_fov" / "0000.npy").rename(tmp_path / "moved" / "pts.npy")
     infos[0]["lidar_path"] = "moved/pts.npy"
     pkl.write_bytes(pickle.dumps(infos))
-    s = EvWaymoDataset(make_cfg(tmp_path), CLASSES, training=False)[0]
+    s = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )[0]
     np.testing.assert_array_equal(s["points"], ref["points"])
-    fixed = EvWaymoDataset(make_cfg(tmp_path, INFO_PATHS=False), CLASSES, training=False)
+    fixed = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path, INFO_PATHS=False),
+        class_names=CLASSES,
+        training=False,
+    )
     with pytest.raises(FileNotFoundError, match="lidar_fov/0000.npy"):
         fixed[0]
 
@@ -576,33 +493,44 @@ def test_info_paths(tmp_path):
 def test_train_with_speed_keeps_and_rotates_velocities(fixture_root):
     """TRAIN_WITH_SPEED: (vx, vy) after the box, as in the pkl, rotated with the world."""
     root, _ = fixture_root
-    infos = pickle.loads((root / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl").read_bytes())
-    cfg = make_cfg(root, TRAIN_WITH_SPEED=True)
+    infos = pickle.loads(
+        (root / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl").read_bytes()
+    )
+    cfg = ev_waymo_fixture_cfg(root, TRAIN_WITH_SPEED=True)
     cfg.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
-    plain = EvWaymoDataset(cfg, CLASSES, training=False)[1]
+    plain = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]
     assert plain["gt_boxes"].shape[1] == 10
-    assert all(b.shape[1] == 11 for b in plain["gt_boxes_seq"])
+    assert all(b.shape[1] == 10 for b in plain["gt_boxes_seq"])  # [box 7, vx, vy, class]
     for t, boxes in zip(plain["metadata"]["label_indices"], plain["gt_boxes_seq"]):
         raw = np.asarray(infos[1]["annos"][t]["gt_boxes_lidar"], np.float64)
         for box in boxes:
             k = np.argmin(np.abs(raw[:, :3] - box[:3]).sum(axis=1))
             np.testing.assert_allclose(box[:9], raw[k, :9], atol=1e-5)
     # Same object ids and classes as without speed.
-    no_speed = EvWaymoDataset(make_cfg(root), CLASSES, training=False)[1]
+    no_speed = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False
+    )[1]
     np.testing.assert_array_equal(plain["gt_obj_ids"], no_speed["gt_obj_ids"])
     np.testing.assert_array_equal(plain["gt_boxes"][:, -1], no_speed["gt_boxes"][:, -1])
-    cfg_aug = make_cfg(root, TRAIN_WITH_SPEED=True, DATA_AUGMENTOR=AUG)
+    for k in range(10):
+        np.testing.assert_array_equal(plain["gt_obj_ids_seq"][k], no_speed["gt_obj_ids_seq"][k])
+        np.testing.assert_array_equal(
+            plain["gt_boxes_seq"][k][:, -1], no_speed["gt_boxes_seq"][k][:, -1]
+        )
+    cfg_aug = ev_waymo_fixture_cfg(root, TRAIN_WITH_SPEED=True, DATA_AUGMENTOR=AUG)
     cfg_aug.DATA_PROCESSOR[1].SHUFFLE_ENABLED = {"train": False, "test": False}
     cfg_aug.DATA_PROCESSOR[0].REMOVE_OUTSIDE_BOXES = False
     cfg.DATA_PROCESSOR[0].REMOVE_OUTSIDE_BOXES = False
-    plain = EvWaymoDataset(cfg, CLASSES, training=False)[1]
-    s = EvWaymoDataset(cfg_aug, CLASSES, training=True)[1]
+    plain = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]
+    s = EvWaymoDataset(dataset_cfg=cfg_aug, class_names=CLASSES, training=True)[1]
     lin = s["aug_matrix"][:2, :2]
-    for before, after in zip(plain["gt_boxes_seq"], s["gt_boxes_seq"]):
-        np.testing.assert_array_equal(after[:, 9], before[:, 9])  # same objects, same order
+    for t, (before, after) in enumerate(zip(plain["gt_boxes_seq"], s["gt_boxes_seq"])):
+        # same objects, same order
+        np.testing.assert_array_equal(s["gt_obj_ids_seq"][t], plain["gt_obj_ids_seq"][t])
+        np.testing.assert_array_equal(after[:, 9], before[:, 9])
         np.testing.assert_allclose(after[:, 7:9], before[:, 7:9] @ lin.T, atol=1e-4)
     # A pkl with 7-wide boxes cannot serve TRAIN_WITH_SPEED: a clear error.
-    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     ds.infos[1] = dict(ds.infos[1])
     ds.infos[1]["annos"] = [
         dict(a, gt_boxes_lidar=np.asarray(a["gt_boxes_lidar"])[:, :7]) for a in ds.infos[1]["annos"]
@@ -614,17 +542,17 @@ def test_train_with_speed_keeps_and_rotates_velocities(fixture_root):
 def test_raw_event_output(fixture_root):
     """EVENTS.OUTPUT events: the raw events of [t0, t0 + 0.9 P) with per-time counts."""
     root, written = fixture_root
-    cfg = make_cfg(root)
+    cfg = ev_waymo_fixture_cfg(root)
     cfg.EVENTS.OUTPUT = ["voxels", "events"]
-    ds = EvWaymoDataset(cfg, CLASSES, training=False)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     s = ds[1]
     ts = written["infos"][1]["time_stamp"]
     x, y, p, t = written["events"][1].T
-    keep = (t >= ts) & (t < ts + 0.9 * PERIOD)
+    keep = (t >= ts) & (t < ts + 0.9 * EV_WAYMO_PERIOD)
     ref = np.column_stack([x[keep], y[keep], t[keep] - ts, 2 * p[keep] - 1])
     assert s["events"].dtype == np.float32 and s["events"].shape == ref.shape
     np.testing.assert_array_equal(s["events"], ref.astype(np.float32))
-    want = [np.count_nonzero(t[keep] < ts + j * PERIOD // 10) for j in range(10)]
+    want = [np.count_nonzero(t[keep] < ts + j * EV_WAYMO_PERIOD // 10) for j in range(10)]
     np.testing.assert_array_equal(s["event_counts"], want)
     assert s["event_counts"][0] == 0 and s["event_counts"][-1] == len(ref)
     # The grids of the sample are those of events[:event_counts[k]].
@@ -639,15 +567,15 @@ def test_raw_event_output(fixture_root):
     assert batch["event_counts"].shape == (2, 10)
     # Events only: no grids are computed; a voxel source has no raw events to give.
     cfg.EVENTS.OUTPUT = ["events"]
-    only = EvWaymoDataset(cfg, CLASSES, training=False)[1]
+    only = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[1]
     assert "event_voxels" not in only
     np.testing.assert_array_equal(only["events"], s["events"])
     cfg.EVENTS.SOURCE = "voxel"
     with pytest.raises(ValueError, match="EVENTS.OUTPUT"):
-        EvWaymoDataset(cfg, CLASSES, training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
     cfg.EVENTS.SOURCE, cfg.EVENTS.OUTPUT = "raw", ["grids"]
     with pytest.raises(ValueError, match="EVENTS.OUTPUT"):
-        EvWaymoDataset(cfg, CLASSES, training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
 
 
 def test_dataloader_workers_give_the_same_batches(fixture_root):
@@ -655,8 +583,8 @@ def test_dataloader_workers_give_the_same_batches(fixture_root):
     import torch
 
     root, _ = fixture_root
-    cfg = make_cfg(root, DATA_AUGMENTOR=AUG)
-    ds = EvWaymoDataset(cfg, CLASSES, training=True)
+    cfg = ev_waymo_fixture_cfg(root, DATA_AUGMENTOR=AUG)
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=True)
     loader = torch.utils.data.DataLoader(
         ds,
         batch_size=2,
@@ -669,3 +597,108 @@ def test_dataloader_workers_give_the_same_batches(fixture_root):
     ref = DatasetTemplate.collate_batch([ds[0], ds[1]])
     for key in ("points", "voxels", "voxel_coords", "gt_boxes", "event_voxels", "aug_matrix"):
         np.testing.assert_array_equal(batches[0][key], ref[key], err_msg=key)
+
+
+def test_obj_ids_follow_their_boxes_through_augmentation_and_filtering(fixture_root):
+    """gt_obj_ids_seq[t] names the object of gt_boxes_seq[t]'s row r, for every r and t, after
+    flips, rotation, scaling and the training range mask (which drops boxes that left it)."""
+    from pcdet_ev.utils.box_utils import mask_boxes_outside_range_numpy
+
+    root, _ = fixture_root
+    pcr = [0, -24, -2, 24, 24, 4]  # boxes lie at x 12..30: the mask drops some, not all
+    aug = {
+        "AUG_CONFIG_LIST": [
+            {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]},
+            {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": [-0.78, 0.78]},
+            {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.9, 1.1]},
+        ]
+    }
+    plain_ds = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root, POINT_CLOUD_RANGE=pcr),
+        class_names=CLASSES,
+        training=False,
+    )
+    plain = {plain_ds[i]["frame_id"]: plain_ds[i] for i in range(len(plain_ds))}
+    train = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(root, POINT_CLOUD_RANGE=pcr, DATA_AUGMENTOR=aug),
+        class_names=CLASSES,
+        training=True,
+    )
+    dropped = 0
+    for epoch in range(4):
+        train.set_epoch(epoch)
+        for index in range(len(train)):
+            s = train[index]
+            ref = plain[s["frame_id"]]
+            A = s["aug_matrix"]  # noqa: N806
+            scale = np.cbrt(abs(np.linalg.det(A[:3, :3])))
+            pairs = [(s["gt_boxes"], s["gt_obj_ids"], ref["gt_boxes"], ref["gt_obj_ids"])]
+            pairs += zip(
+                s["gt_boxes_seq"], s["gt_obj_ids_seq"], ref["gt_boxes_seq"], ref["gt_obj_ids_seq"]
+            )
+            for boxes, ids, ref_boxes, ref_ids in pairs:
+                assert ids.dtype == np.int64 and ids.shape == (len(boxes),)
+                # The rows kept are the reference rows whose augmented centre is in range.
+                moved = ref_boxes.astype(np.float64).copy()
+                moved[:, :3] = moved[:, :3] @ A[:3, :3].T + A[:3, 3]
+                inside = mask_boxes_outside_range_numpy(moved, pcr)
+                np.testing.assert_array_equal(ids, ref_ids[inside])
+                dropped += int((~inside).sum())
+                # Row r is that object: centre, size and class match the reference's row.
+                matched = ref_boxes[inside]
+                np.testing.assert_allclose(boxes[:, :3], moved[inside, :3], atol=2e-3)
+                np.testing.assert_allclose(boxes[:, 3:6], matched[:, 3:6] * scale, rtol=1e-4)
+                np.testing.assert_array_equal(boxes[:, -1], matched[:, -1])
+    assert dropped > 0  # the range mask really dropped rows
+
+
+def test_collate_pads_obj_ids_with_zero():
+    """gt_obj_ids / gt_obj_ids_seq[t] collate to (B, max G) int64 with 0 padding, beside
+    gt_boxes / gt_boxes_seq[t] (B, max G, 8) float32 with all-zero padding rows."""
+    boxes = np.ones((2, 8), np.float32)
+
+    def mk(g: int, g_t: int) -> dict:  # g boxes at t = 0 and at t_0, g_t of them at t_1
+        return {
+            "gt_boxes": boxes[:g],
+            "gt_obj_ids": np.arange(1, g + 1, dtype=np.int64),
+            "gt_boxes_seq": [boxes[:g], boxes[:g_t]],
+            "gt_obj_ids_seq": [np.arange(1, g + 1), np.array([g], np.int64)[:g_t]],
+        }
+
+    b = DatasetTemplate.collate_batch([mk(2, 1), mk(1, 0)])
+    assert b["gt_obj_ids"].dtype == np.int64
+    np.testing.assert_array_equal(b["gt_obj_ids"], [[1, 2], [1, 0]])
+    assert len(b["gt_obj_ids_seq"]) == 2
+    assert all(ids.dtype == np.int64 for ids in b["gt_obj_ids_seq"])
+    np.testing.assert_array_equal(b["gt_obj_ids_seq"][0], [[1, 2], [1, 0]])
+    np.testing.assert_array_equal(b["gt_obj_ids_seq"][1], [[2], [0]])
+    assert b["gt_boxes_seq"][1].shape == (2, 1, 8) and b["gt_boxes_seq"][1].dtype == np.float32
+    assert np.all(b["gt_boxes_seq"][1][1] == 0)
+    # No box at t for any sample: one all-padding column, as gt_boxes.
+    empty = DatasetTemplate.collate_batch([mk(1, 0), mk(1, 0)])
+    np.testing.assert_array_equal(empty["gt_obj_ids_seq"][1], [[0], [0]])
+    with pytest.raises(ValueError, match="blind times"):
+        DatasetTemplate.collate_batch(
+            [{"gt_obj_ids_seq": [np.ones(1, np.int64)]}, {"gt_obj_ids_seq": []}]
+        )
+
+
+def test_subclass_reads_its_keys_before_the_infos(fixture_root):
+    """Construction is a template method: a subclass's _configure runs after the base keys are
+    read and before any info is loaded through its hooks; constructors are keyword-only."""
+    root, _ = fixture_root
+    seen = []
+
+    class Renamed(EvWaymoDataset):
+        def _configure(self, dataset_cfg) -> None:
+            super()._configure(dataset_cfg)
+            seen.append(self.split)  # the base attributes exist here
+            self.split_name = "val_sample.txt"
+
+        def split_file(self, split: str) -> Path:
+            return self.root_path / "ImageSets" / self.split_name  # set in _configure
+
+    ds = Renamed(dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False)
+    assert seen == ["val"] and len(ds) == 2
+    with pytest.raises(TypeError):  # positional: OpenPCDet uses kw
+        EvWaymoDataset(ev_waymo_fixture_cfg(root), CLASSES, training=False)

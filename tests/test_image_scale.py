@@ -16,7 +16,9 @@ def _dataset(root, **overrides) -> EvWaymoDataset:
     cfg_from_list(["DATA_PATH", str(root)], cfg)
     cfg.BLIND_TIMES = {"train": [0.0, 0.5], "test": [0.0, 0.5]}
     cfg.update(overrides)
-    return EvWaymoDataset(cfg, ["Vehicle", "Pedestrian", "Cyclist"], training=False)
+    return EvWaymoDataset(
+        dataset_cfg=cfg, class_names=["Vehicle", "Pedestrian", "Cyclist"], training=False
+    )
 
 
 def test_image_scale_resizes_image_calibration_and_event_grids(tiny_synth_root):

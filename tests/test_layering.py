@@ -71,3 +71,19 @@ def test_frame_helpers_are_one_implementation():
 
     for name in ("BLIND_TIMES", "frame_id_of", "time_to_index", "index_to_time"):
         assert getattr(blind_time, name) is getattr(frames, name), name
+
+
+def test_datasets_import_no_private_name_from_another_module():
+    """A leading underscore means "this module only": shared dataset helpers (sensor_io,
+    events, image_resize, ...) are imported by their public names."""
+    import ast
+
+    leaks = []
+    for path in sorted((ROOT / "pcdet_ev" / "datasets").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+                for alias in node.names:
+                    if alias.name.startswith("_") and not alias.name.startswith("__"):
+                        where = f"{path.relative_to(ROOT)}:{node.lineno}"
+                        leaks.append(f"{where} imports {alias.name} from {node.module}")
+    assert not leaks, "\n".join(leaks)

@@ -1,4 +1,4 @@
-"""The online Kalman baseline on synthetic scenes with known kinematics (tests/test_baselines.py).
+"""The online Kalman baseline on synthetic scenes with known kinematics (tests/helpers.py).
 
 Exact detections check the motion model, seeded noisy ones check that the filter averages the
 noise that the two-frame const-velocity extrapolation amplifies.
@@ -8,13 +8,13 @@ import math
 
 import numpy as np
 import pytest
-from test_baselines import (
+from helpers import (
     MOVING_LINEAR,
     MOVING_TURNING,
-    _pose,
     linear_motion,
-    make_infos,
+    make_scene_infos,
     max_box_error,
+    planar_pose,
 )
 
 from pcdet_ev.evaluation.association import wrap_angle
@@ -64,7 +64,7 @@ def test_turn_matrices_straight_and_quarter_turn():
 
 
 def test_straight_motion_converges_and_beats_hold():
-    infos = make_infos(MOVING_LINEAR, 6)
+    infos = make_scene_infos(MOVING_LINEAR, 6)
     dets = gt_detections(infos)
     kalman = online_kalman(infos, dets)
     hold = online_hold(infos, dets)
@@ -77,7 +77,7 @@ def test_straight_motion_converges_and_beats_hold():
 
 
 def test_constant_turn_rate_beats_hold():
-    infos = make_infos(MOVING_TURNING, 8)
+    infos = make_scene_infos(MOVING_TURNING, 8)
     dets = gt_detections(infos)
     kalman = online_kalman(infos, dets)
     hold = online_hold(infos, dets)
@@ -96,7 +96,7 @@ def test_noisy_straight_track_beats_const_velocity_at_t09():
         ("Cyclist", linear_motion((115.0, -20.0, 0.9), (0.0, -0.5), -math.pi / 2)),
         ("Pedestrian", linear_motion((110.0, -30.0, 0.9), (0.12, 0.05), 0.4)),
     ]
-    infos = make_infos(objects, 30)
+    infos = make_scene_infos(objects, 30)
     frames = [f"seq_a_{k:03d}" for k in range(5, 30)]
     errors = {"kalman": [], "const_velocity": [], "hold": []}
     for seed in range(4):
@@ -116,7 +116,7 @@ def test_noisy_straight_track_beats_const_velocity_at_t09():
 
 
 def test_first_frame_empty_and_missing_frames_are_held():
-    infos = make_infos(MOVING_LINEAR, 5)
+    infos = make_scene_infos(MOVING_LINEAR, 5)
     dets = gt_detections(infos)
     hold = online_hold(infos, dets)
     kalman = online_kalman(infos, dets)
@@ -146,7 +146,9 @@ def test_first_frame_empty_and_missing_frames_are_held():
 
 
 def test_output_one_entry_per_frame_and_time_with_the_detections_boxes():
-    infos = make_infos(MOVING_LINEAR, 4) + make_infos(MOVING_TURNING[:2], 3, seq="seq_b")
+    infos = make_scene_infos(MOVING_LINEAR, 4) + make_scene_infos(
+        MOVING_TURNING[:2], 3, seq="seq_b"
+    )
     dets = gt_detections(infos)
     # A false positive and a duplicate: one output box per detection all the same.
     extra = dets["seq_a_002"]
@@ -170,7 +172,7 @@ def test_output_one_entry_per_frame_and_time_with_the_detections_boxes():
 
 
 def test_heading_flip_is_not_a_half_turn():
-    infos = make_infos(MOVING_TURNING, 6)
+    infos = make_scene_infos(MOVING_TURNING, 6)
     dets = gt_detections(infos)
     flipped = {k: dict(v) for k, v in dets.items()}
     for k in ("seq_a_002", "seq_a_004"):
@@ -188,7 +190,7 @@ def test_heading_flip_is_not_a_half_turn():
 
 
 def test_gaps_context_and_input_errors():
-    infos = make_infos(MOVING_LINEAR, 6)
+    infos = make_scene_infos(MOVING_LINEAR, 6)
     kept = [i for i in infos if i["sample_idx"] != 3]
     dets = gt_detections(kept)
     # max_frame_gap 1: the gap ends the tracks and frame 4 is held; 2: predicted across it.
@@ -209,12 +211,12 @@ def test_gaps_context_and_input_errors():
     bad[1]["frame_id"] = "x"
     with pytest.raises(ValueError, match="frame 'x'.*sample_idx"):
         online_kalman(bad, gt_detections(infos))
-    static = make_infos(MOVING_LINEAR[:1], 2, ego=lambda tau: _pose(0, 0, 0, 0))
+    static = make_scene_infos(MOVING_LINEAR[:1], 2, ego=lambda tau: planar_pose(0, 0, 0, 0))
     assert len(online_kalman(static, gt_detections(static))) == 20
 
 
 def test_uses_only_the_past():
-    infos = make_infos(MOVING_TURNING, 6)
+    infos = make_scene_infos(MOVING_TURNING, 6)
     dets = _noisy(gt_detections(infos), np.random.default_rng(5))
     full = {(p["frame_id"], p["time_index"]): p["boxes_lidar"] for p in online_kalman(infos, dets)}
     for p in online_kalman(infos[:4], dets):  # the later frames' detections are still given

@@ -115,7 +115,9 @@ def _dataset(root, data_overrides: str, training: bool) -> EvWaymoDataset:
     cfg.EVENTS.OUTPUT = []
     cfg.BLIND_TIMES = {"train": [0.0], "test": [0.0]}
     cfg.update(yaml.safe_load(data_overrides) or {})
-    return EvWaymoDataset(cfg, ["Vehicle", "Pedestrian", "Cyclist"], training=training)
+    return EvWaymoDataset(
+        dataset_cfg=cfg, class_names=["Vehicle", "Pedestrian", "Cyclist"], training=training
+    )
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -174,7 +176,9 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     torch.set_num_threads(1)
     cfg = cfg_from_yaml_file(path)
     cfg_from_list(["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)], cfg)
-    train_set = EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    train_set = EvWaymoDataset(
+        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True
+    )
     torch.manual_seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
     batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
@@ -182,7 +186,9 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     ret["loss"].backward()
     assert torch.isfinite(ret["loss"])
     model.eval()
-    test_set = EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False)
+    test_set = EvWaymoDataset(
+        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False
+    )
     batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
     with torch.no_grad():
         preds, _ = model(batch)

@@ -87,7 +87,12 @@ def test_typo_at_each_level_fails_when_built(level):
     typo, key_path, allowed = TYPOS[level]
     typo(cfg.DATA_CONFIG)
     with pytest.raises(ConfigError) as err:
-        EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True, include_infos=False)
+        EvWaymoDataset(
+            dataset_cfg=cfg.DATA_CONFIG,
+            class_names=cfg.CLASS_NAMES,
+            training=True,
+            include_infos=False,
+        )
     _assert_one_line(str(err.value), key_path, allowed)
 
 
@@ -108,7 +113,7 @@ def test_dsec_event_keys_are_its_own():
     check_dataset_cfg(DSEC3DODDataset, cfg)
     cfg.EVENTS.SENSOR_SIZ = [480, 640]
     with pytest.raises(ConfigError, match=r"DATA_CONFIG.EVENTS.SENSOR_SIZ: unknown key .*"):
-        DSEC3DODDataset(cfg, ["Vehicle"], training=False)
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=["Vehicle"], training=False)
     # Ev-Waymo has no DSEC keys.
     ev = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "dataset_configs" / "ev_waymo_dataset.yaml")
     ev.EVENTS.SENSOR_SIZE = [480, 640]
@@ -137,7 +142,7 @@ def test_openpcdet_dataset_keys_are_accepted():
         SHARED_MEMORY_FILE_LIMIT=35000,
     )
     cfg.DATA_PROCESSOR[0].FILTER_Z = False
-    EvWaymoDataset(cfg, ["Vehicle"], training=True, include_infos=False)
+    EvWaymoDataset(dataset_cfg=cfg, class_names=["Vehicle"], training=True, include_infos=False)
 
 
 def test_unknown_dataset_class_loads_and_prints_unchecked(tmp_path):
@@ -215,7 +220,10 @@ def test_every_shipped_config_passes_the_key_check(path):
     if cls is EvWaymoDataset:  # builds without data; DSEC3DODDataset reads its split file
         for training in (True, False):
             EvWaymoDataset(
-                copy.deepcopy(data_cfg), ["Vehicle"], training=training, include_infos=False
+                dataset_cfg=copy.deepcopy(data_cfg),
+                class_names=["Vehicle"],
+                training=training,
+                include_infos=False,
             )
 
 

@@ -304,7 +304,9 @@ def test_the_ev_waymo_loader_reads_the_output(dataset):
     root, _ = dataset
     cfg = cfg_from_yaml_file(os.path.join(REPO, "cfgs/dataset_configs/ev_synth_dataset.yaml"))
     cfg.DATA_PATH = root
-    ds = loader.EvWaymoDataset(cfg, ["Vehicle", "Pedestrian", "Cyclist"], training=False)
+    ds = loader.EvWaymoDataset(
+        dataset_cfg=cfg, class_names=["Vehicle", "Pedestrian", "Cyclist"], training=False
+    )
     assert len(ds) == FRAMES - 1  # the val sequence, last frame dropped as the official loader
     seq = sequence_names(SEED, 2)[1]
     sample = ds[0]

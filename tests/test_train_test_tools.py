@@ -8,10 +8,10 @@ import os
 import pickle
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import data_path_args, run_tool, tiny_tool_args
 
 from pcdet_ev.config import ROOT_DIR
 
@@ -19,40 +19,14 @@ STAGE1_CONFIGS = sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("centerpoin
 STAGE1_CONFIGS += sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("stage1*rcnn*.yaml"))
 
 
-def run_tool(tool: str, args: list, cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, str(ROOT_DIR / "tools" / tool), *args]
-    return subprocess.run(
-        cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env, check=False
-    )
-
-
-def tiny_args(cfg: Path, data: Path, out: Path) -> list:
-    return [
-        "--cfg_file",
-        str(cfg),
-        "--batch_size",
-        "2",
-        "--workers",
-        "0",
-        "--output_dir",
-        str(out),
-        "--no_progress",
-        "--threads",
-        "1",
-    ]
-
-
-def data_set(data: Path) -> list:
-    return ["--set", "DATA_CONFIG.DATA_PATH", str(data)]
-
-
 @pytest.mark.parametrize("cfg", STAGE1_CONFIGS, ids=lambda p: p.stem)
 def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_path):
     out = tmp_path / "exp"
     res = run_tool(
         "train.py",
-        tiny_args(cfg, tiny_synth_root, out) + ["--epochs", "1"] + data_set(tiny_synth_root),
+        tiny_tool_args(cfg, tiny_synth_root, out)
+        + ["--epochs", "1"]
+        + data_path_args(tiny_synth_root),
         cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr[-3000:]
@@ -76,7 +50,9 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
 
     res = run_tool(
         "test.py",
-        tiny_args(cfg, tiny_synth_root, out) + ["--ckpt", str(ckpt)] + data_set(tiny_synth_root),
+        tiny_tool_args(cfg, tiny_synth_root, out)
+        + ["--ckpt", str(ckpt)]
+        + data_path_args(tiny_synth_root),
         cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr[-3000:]
@@ -97,10 +73,10 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
 def test_resume_continues_where_training_stopped(tiny_synth_root, tmp_path):
     cfg = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
     out = tmp_path / "exp"
-    base = tiny_args(cfg, tiny_synth_root, out) + ["--skip_eval", "--fix_random_seed"]
-    res = run_tool("train.py", base + ["--epochs", "1"] + data_set(tiny_synth_root), tmp_path)
+    base = tiny_tool_args(cfg, tiny_synth_root, out) + ["--skip_eval", "--fix_random_seed"]
+    res = run_tool("train.py", base + ["--epochs", "1"] + data_path_args(tiny_synth_root), tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
-    res = run_tool("train.py", base + ["--epochs", "2"] + data_set(tiny_synth_root), tmp_path)
+    res = run_tool("train.py", base + ["--epochs", "2"] + data_path_args(tiny_synth_root), tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     log = sorted(out.glob("log_train_*.txt"))[-1].read_text()
     assert "resumed from" in log and "epoch 1, iteration 3" in log
@@ -193,7 +169,7 @@ def test_killed_run_resumes_from_its_last_checkpoint(tiny_synth_root, tmp_path):
         "--skip_eval",
         "--ckpt_save_time_interval",
         "0",
-    ] + data_set(tiny_synth_root)
+    ] + data_path_args(tiny_synth_root)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(
         [sys.executable, str(ROOT_DIR / "tools" / "train.py"), *args],

@@ -197,7 +197,7 @@ def test_dataset_info_pkl_with_code_is_refused(tmp_path):
     cfg = _evil_dataset(tmp_path / "data", _in_infos(_Evil(os.system, f"touch {marker}")))
     pkl = tmp_path / "data" / SEQ / f"{SEQ}_interpolate_fov_bbox_lidar_check.pkl"
     with pytest.raises(ValueError, match=f"{pkl}: refused to unpickle 'posix.system'"):
-        EvWaymoDataset(cfg, ["Vehicle"], training=False)
+        EvWaymoDataset(dataset_cfg=cfg, class_names=["Vehicle"], training=False)
     assert not marker.exists()
 
 

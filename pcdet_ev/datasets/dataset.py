@@ -4,9 +4,10 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
 `prepare_data`. Raw sample keys (required unless marked optional):
     points        (N, len(src_feature_list)) float32, LiDAR frame at t = 0
     frame_id      str
-    gt_names      (G,) str, gt_boxes (G, 7 + C) float32 at t = 0 (C extra columns, e.g. obj id)
-    gt_names_seq / gt_boxes_seq  optional, list over the sample's blind times of (G_t,) str and
-                  (G_t, 7 + C) float32
+    gt_names      (G,) str, gt_boxes (G, 7 + C) float32 at t = 0 (C extra columns: velocity)
+    gt_obj_ids    optional (G,) int object id of each gt_boxes row (1, 2, ... per sample)
+    gt_names_seq / gt_boxes_seq / gt_obj_ids_seq  optional, list over the sample's blind times
+                  of (G_t,) str, (G_t, 7 + C) float32 and (G_t,) int
     calib         optional Calibration (LiDAR -> image_0 / event camera)
     images        optional (3, H, W) float32; event_voxels optional (T, bins, H, W) float32;
     events        optional (E, 4) float32 [x, y, t, p] with event_counts (T,) int64;
@@ -15,9 +16,11 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
 replaces `calib` by `calib.transformed(aug_matrix)`), heading wrap to [-pi, pi), class filter
 (boxes of other classes dropped at every t) and 1-based class appended as the LAST column of
-`gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor. With training and
-no GT box left at t = 0 it returns None and `__getitem__` should draw another index
-(`resample_index`). `collate_batch` batches samples (see its docstring).
+`gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor. Every step that
+drops box rows (class filter, range mask) drops the same rows of `gt_names*` and
+`gt_obj_ids*`, so ids stay row-aligned; no step reorders rows. With training and no GT box left
+at t = 0 it returns None and `__getitem__` should draw another index (`resample_index`).
+`collate_batch` batches samples by the key -> rule table COLLATE_RULES (see its docstring).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import torch
 
 from ..utils.common_utils import limit_period
 from .augmentor import DataAugmentor
+from .collate import COLLATE_RULES
 from .dataset_config import OPENPCDET_DATASET_KEYS, Section, StepList, check_dataset_cfg
 from .processor import DataProcessor, PointFeatureEncoder
 
@@ -44,7 +48,9 @@ class DatasetTemplate(torch.utils.data.Dataset):
     """Base dataset: builds the encoder, augmentor (training only) and processor from the cfg.
 
     CONFIG_KEYS declares the DATA_CONFIG keys it reads (pcdet_ev.datasets.dataset_config); a
-    subclass extends it with its own, and the constructor rejects any other key.
+    subclass extends it with its own, and the constructor rejects any other key. The
+    constructor is keyword-only, OpenPCDet's call `Dataset(dataset_cfg=..., class_names=...,
+    training=..., root_path=..., logger=...)`; it reads no sample file.
     """
 
     CONFIG_KEYS = {
@@ -78,6 +84,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
 
     def __init__(
         self,
+        *,
         dataset_cfg: Mapping,
         class_names: Sequence[str],
         training: bool = True,
@@ -139,20 +146,37 @@ class DatasetTemplate(torch.utils.data.Dataset):
 
     # ------------------------------------------------------------------------------------------
     def _filter_and_label(self, boxes: np.ndarray, names: np.ndarray) -> tuple:
+        """boxes (G, 7 + C) float, names (G,) str -> (the boxes of class_names as (G', 8 + C)
+        float32, heading wrapped, 1-based class last; their names; keep (G,) bool)."""
         keep = np.array([n in self.class_names for n in names], dtype=bool)
         boxes, names = boxes[keep], names[keep]
         classes = np.array([self.class_names.index(n) + 1 for n in names], dtype=np.float32)
         boxes = boxes.astype(np.float32, copy=True)
         if boxes.shape[0]:
             boxes[:, 6] = limit_period(boxes[:, 6].astype(np.float64), 0.5, 2 * np.pi)
-        return np.concatenate([boxes, classes[:, None]], axis=1), names
+        return np.concatenate([boxes, classes[:, None]], axis=1), names, keep
+
+    @staticmethod
+    def _row_ids(ids: Any, rows: int, key: str) -> np.ndarray:
+        """ids: (G,) integer object ids of `rows` box rows -> (G,) int64 (ValueError naming
+        `key` when they are not one integer per row)."""
+        arr = np.asarray(ids)
+        if arr.size == 0 and rows == 0:
+            return np.zeros(0, np.int64)
+        if arr.ndim != 1 or len(arr) != rows or arr.dtype.kind not in "iu":
+            raise ValueError(
+                f"{key}: expected ({rows},) integer object ids, one per box row, got "
+                f"{arr.dtype} {arr.shape}"
+            )
+        return arr.astype(np.int64)
 
     def prepare_data(self, data_dict: Dict[str, Any]) -> Optional[Dict[str, Any]]:
         """Raw sample -> model sample (keys in the module docstring); None when a training
         sample has no GT at t = 0 (the caller draws another index).
 
         Adds `gt_boxes (G, 8 + C)` float32 (class last), `gt_boxes_seq` likewise per t,
-        `voxels`, `voxel_coords`, `voxel_num_points` (processor), `aug_matrix` (training).
+        `voxels`, `voxel_coords`, `voxel_num_points` (processor), `aug_matrix` (training);
+        `gt_obj_ids (G,)` / `gt_obj_ids_seq[t] (G_t,)` become int64 with their boxes' rows.
         Removes `rng`.
         """
         if "rng" not in data_dict:
@@ -162,16 +186,30 @@ class DatasetTemplate(torch.utils.data.Dataset):
             if data_dict.get("calib") is not None:
                 data_dict["calib"] = data_dict["calib"].transformed(data_dict["aug_matrix"])
         if "gt_boxes" in data_dict:
-            data_dict["gt_boxes"], data_dict["gt_names"] = self._filter_and_label(
+            boxes, names, keep = self._filter_and_label(
                 data_dict["gt_boxes"], np.asarray(data_dict["gt_names"])
             )
+            data_dict["gt_boxes"], data_dict["gt_names"] = boxes, names
+            if "gt_obj_ids" in data_dict:
+                ids = self._row_ids(data_dict["gt_obj_ids"], len(keep), "gt_obj_ids")
+                data_dict["gt_obj_ids"] = ids[keep]
         if "gt_boxes_seq" in data_dict:
             seq = [
                 self._filter_and_label(b, np.asarray(n))
                 for b, n in zip(data_dict["gt_boxes_seq"], data_dict["gt_names_seq"])
             ]
-            data_dict["gt_boxes_seq"] = [b for b, _ in seq]
-            data_dict["gt_names_seq"] = [n for _, n in seq]
+            data_dict["gt_boxes_seq"] = [b for b, _, _ in seq]
+            data_dict["gt_names_seq"] = [n for _, n, _ in seq]
+            if "gt_obj_ids_seq" in data_dict:
+                ids_seq = data_dict["gt_obj_ids_seq"]
+                if len(ids_seq) != len(seq):
+                    raise ValueError(
+                        f"gt_obj_ids_seq: {len(ids_seq)} blind times, gt_boxes_seq has {len(seq)}"
+                    )
+                data_dict["gt_obj_ids_seq"] = [
+                    self._row_ids(ids, len(keep), f"gt_obj_ids_seq[{t}]")[keep]
+                    for t, (ids, (_, _, keep)) in enumerate(zip(ids_seq, seq))
+                ]
         data_dict = self.point_feature_encoder.forward(data_dict)
         data_dict = self.data_processor.forward(data_dict)
         data_dict.pop("rng", None)
@@ -181,26 +219,16 @@ class DatasetTemplate(torch.utils.data.Dataset):
 
     # ------------------------------------------------------------------------------------------
     @staticmethod
-    def _pad_boxes(boxes_list: Sequence[np.ndarray], key: str) -> np.ndarray:
-        widths = {b.shape[1] for b in boxes_list}
-        if len(widths) != 1:
-            raise ValueError(f"{key}: samples have different box widths {sorted(widths)}")
-        max_g = max(max(len(b) for b in boxes_list), 1)
-        out = np.zeros((len(boxes_list), max_g, widths.pop()), dtype=np.float32)
-        for k, b in enumerate(boxes_list):
-            out[k, : len(b)] = b
-        return out
-
-    @staticmethod
     def collate_batch(batch_list: List[Dict[str, Any]], _unused: bool = False) -> Dict[str, Any]:
-        """Batches samples (numpy out, OpenPCDet layout):
-        points (sum N, 1 + F), voxel_coords (sum M, 4) [b, z, y, x] and events (sum E, 5)
-        [b, x, y, t, p] with the batch index left-padded; voxels / voxel_num_points
-        concatenated; gt_boxes (B, maxG, 8 + C) and gt_boxes_seq list over t of
-        (B, maxG_t, 8 + C) and gt_obj_ids (B, maxG) int64 zero-padded (0 = padding); images
-        (B, 3, H, W), event_counts (B, T),
-        event_voxels (B, T, bins, H, W), blind_times (B, T) and other arrays stacked; calib,
-        frame_id, names and *_seq lists kept as lists (frame_id as a str array); batch_size.
+        """Batches samples (numpy out, OpenPCDet layout), each key by its rule in
+        COLLATE_RULES: points (sum N, 1 + F), voxel_coords (sum M, 4) [b, z, y, x] and events
+        (sum E, 5) [b, x, y, t, p] with the batch index left-padded; voxels / voxel_num_points
+        concatenated; gt_boxes (B, maxG, 8 + C) float32 and gt_obj_ids (B, maxG) int64, and per
+        blind time gt_boxes_seq[t] (B, maxG_t, 8 + C) and gt_obj_ids_seq[t] (B, maxG_t), zero
+        padded (0 = padding); images, event_voxels, event_counts, blind_times, image_shape,
+        calib_K, T_cam_lidar, aug_matrix stacked; calib, gt_names, gt_names_seq, metadata kept
+        as lists; frame_id as a str array; use_lead_xyz one bool; adds batch_size. A key with no
+        rule, or one that some samples lack, is a ValueError naming it.
         """
         data_dict: Dict[str, List[Any]] = defaultdict(list)
         for sample in batch_list:
@@ -211,45 +239,14 @@ class DatasetTemplate(torch.utils.data.Dataset):
         for key, val in data_dict.items():
             if len(val) != batch_size:
                 raise ValueError(f"collate_batch: key {key!r} is missing from some samples")
-            if key in ("voxels", "voxel_num_points"):
-                ret[key] = np.concatenate(val, axis=0)
-            elif key in ("points", "voxel_coords", "events"):
-                ret[key] = np.concatenate(
-                    [
-                        np.pad(c, ((0, 0), (1, 0)), mode="constant", constant_values=i)
-                        for i, c in enumerate(val)
-                    ],
-                    axis=0,
+            rule = COLLATE_RULES.get(key)
+            if rule is None:
+                raise ValueError(
+                    f"collate_batch: no rule for key {key!r} (known keys: "
+                    f"{', '.join(sorted(COLLATE_RULES))}); a dataset that adds a sample key adds "
+                    "its rule to pcdet_ev.datasets.collate.COLLATE_RULES"
                 )
-            elif key == "gt_boxes":
-                ret[key] = DatasetTemplate._pad_boxes(val, key)
-            elif key == "gt_obj_ids":
-                ids = np.zeros((batch_size, max(max(len(v) for v in val), 1)), dtype=np.int64)
-                for k, v in enumerate(val):
-                    ids[k, : len(v)] = v
-                ret[key] = ids
-            elif key == "gt_boxes_seq":
-                lengths = {len(v) for v in val}
-                if len(lengths) != 1:
-                    raise ValueError(
-                        f"gt_boxes_seq: samples carry different numbers of blind times "
-                        f"{sorted(lengths)}; use a fixed count (BLIND_TIMES)"
-                    )
-                ret[key] = [
-                    DatasetTemplate._pad_boxes([v[t] for v in val], f"{key}[{t}]")
-                    for t in range(lengths.pop())
-                ]
-            elif key in ("calib", "gt_names", "gt_names_seq", "metadata", "frame_ids_seq"):
-                ret[key] = val
-            elif key == "frame_id":
-                ret[key] = np.array(val)
-            elif key == "use_lead_xyz":
-                ret[key] = bool(val[0])
-            else:
-                try:
-                    ret[key] = np.stack(val, axis=0)
-                except ValueError as err:
-                    raise ValueError(f"collate_batch: cannot stack key {key!r}: {err}") from None
+            ret[key] = rule(val, key)
         ret["batch_size"] = batch_size
         return ret
 

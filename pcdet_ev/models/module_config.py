@@ -11,6 +11,16 @@ before the constructor) raises one-line ConfigError for a key that is neither de
 `NAME` (naming the section, the key and the allowed keys), and for a key of UNSUPPORTED_KEYS
 (a key OpenPCDet has that pcdet_ev refuses rather than silently ignores). The declared keys are
 the module's config documentation: `describe_module(cls)` prints them.
+
+A module whose constructor also checks nested keys (a head's LOSS_CONFIG, TARGET_CONFIG, ...)
+exposes that check without building anything as a classmethod
+
+    check_config(model_cfg, context)   # context: {class_names, has_image_backbone}
+
+and `check_model_keys(cfg, where)` runs all of it when a tool loads a config (the file named):
+MODEL's own keys against its DETECTOR class, POST_PROCESSING, and every section the detector
+class lists in `MODULE_SECTIONS` against the class its NAME registers. A NAME pcdet_ev does not
+have is left to fail when built (it lists the known names).
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ from typing import Any, Optional
 
 from ..config import ConfigError
 
-__all__ = ["check_module_cfg", "describe_module", "section_keys"]
+__all__ = ["check_model_keys", "check_module_cfg", "describe_module", "section_keys"]
 
 
 def section_keys(cls: Any) -> Mapping[str, str]:
@@ -58,3 +68,42 @@ def describe_module(cls: Any) -> str:
     for key, why in sorted((getattr(cls, "UNSUPPORTED_KEYS", None) or {}).items()):
         lines.append(f"  {key}: not supported ({why})")
     return "\n".join(lines)
+
+
+def check_model_keys(cfg: Mapping, where: str = "") -> None:
+    """Checks the MODEL section of a loaded config (see the module docstring); a ConfigError
+    starts with `where` (the config file) when given. No MODEL, or a DETECTOR NAME pcdet_ev
+    does not have, checks nothing."""
+    from ..registry import DETECTOR, UnknownModuleError
+    from .detectors.detector3d_template import check_post_processing_cfg
+
+    model = cfg.get("MODEL") if isinstance(cfg, Mapping) else None
+    if not isinstance(model, Mapping) or not isinstance(model.get("NAME"), str):
+        return
+    try:
+        detector = DETECTOR.get(model["NAME"])
+    except UnknownModuleError:
+        return
+    context = {
+        "class_names": cfg.get("CLASS_NAMES"),
+        "has_image_backbone": model.get("IMAGE_BACKBONE") is not None,
+    }
+    try:
+        check_module_cfg(detector, model, "MODEL")
+        check_post_processing_cfg(model.get("POST_PROCESSING", None))
+        for section, registry in getattr(detector, "MODULE_SECTIONS", {}).items():
+            sub = model.get(section, None)
+            if not isinstance(sub, Mapping) or not isinstance(sub.get("NAME"), str):
+                continue  # absent, or malformed: building names the problem
+            try:
+                cls = registry.get(sub["NAME"])
+            except UnknownModuleError:
+                continue
+            check_module_cfg(cls, sub, f"MODEL.{section}")
+            checker = getattr(cls, "check_config", None)
+            if checker is not None:
+                checker(sub, context)
+    except ConfigError as exc:
+        if where and not str(exc).startswith(where):
+            raise ConfigError(f"{where}: {exc}") from None
+        raise

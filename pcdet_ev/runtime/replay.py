@@ -51,7 +51,11 @@ def recorded_dataset(
     `split`, to replay frames from."""
     cfg = dict(detector.dataset.dataset_cfg, DATA_SPLIT={"train": split, "test": split})
     return EvWaymoDataset(
-        cfg, detector.dataset.class_names, training=False, root_path=root, logger=logger
+        dataset_cfg=cfg,
+        class_names=detector.dataset.class_names,
+        training=False,
+        root_path=root,
+        logger=logger,
     )
 
 

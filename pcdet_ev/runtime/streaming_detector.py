@@ -167,8 +167,13 @@ class StreamingDetector:
                 f"{cfg_file}: DATA_CONFIG.DATASET {name!r}: only EvWaymoDataset configs stream "
                 "(pixel-aligned events); DSEC-3DOD does not yet"
             )
-        dataset = EvWaymoDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False,
-                                 logger=logger, include_infos=False)  # fmt: skip
+        dataset = EvWaymoDataset(
+            dataset_cfg=cfg.DATA_CONFIG,
+            class_names=cfg.CLASS_NAMES,
+            training=False,
+            logger=logger,
+            include_infos=False,
+        )
         model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
         model.load_params_for_eval(str(ckpt), logger=logger, to_cpu=True)
         return cls(model.to(device), dataset, device=device, **options)

@@ -20,6 +20,7 @@ from ..utils.cli import add_debug_argument, run_cli
 
 __all__ = [
     "add_common_arguments",
+    "check_loaded_config",
     "experiment_dir",
     "load_tool_config",
     "run_tool",
@@ -72,17 +73,30 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     add_debug_argument(parser)
 
 
-def load_tool_config(args: argparse.Namespace) -> Any:
-    """The resolved config (+ `--set`), with CUSTOM_IMPORTS imported and the DATA_CONFIG keys
-    checked (ConfigError naming the file); TAG and EXP_GROUP_PATH set as OpenPCDet's train.py
-    does."""
+def check_loaded_config(cfg: Any, where: str = "") -> None:
+    """Every declared key of a loaded config, at load: DATA_CONFIG against its DATASET class,
+    MODEL against its DETECTOR and each section's module, OPTIMIZATION against the optimizer
+    builder's keys. One-line ConfigError naming `where` (the file), the key path and the
+    allowed keys; names pcdet_ev does not have are left to fail when built."""
     from ..datasets.dataset_config import check_config_keys
+    from ..models.module_config import check_model_keys
+    from .optimization import check_optimization_cfg
 
+    check_config_keys(cfg, where=where)
+    check_model_keys(cfg, where=where)
+    if isinstance(cfg, dict) and cfg.get("OPTIMIZATION") is not None:
+        check_optimization_cfg(cfg["OPTIMIZATION"], where=where)
+
+
+def load_tool_config(args: argparse.Namespace) -> Any:
+    """The resolved config (+ `--set`), with CUSTOM_IMPORTS imported and every declared key
+    checked (`check_loaded_config`, ConfigError naming the file); TAG and EXP_GROUP_PATH set as
+    OpenPCDet's train.py does."""
     cfg = cfg_from_yaml_file(args.cfg_file)
     if args.set_cfgs:
         cfg_from_list(args.set_cfgs, cfg)
     import_custom_modules(cfg)
-    check_config_keys(cfg, where=str(args.cfg_file))  # the file named; building checks too
+    check_loaded_config(cfg, where=str(args.cfg_file))  # the file named; building checks too
     path = Path(args.cfg_file)
     parts = path.with_suffix("").parts
     if "cfgs" in parts:  # the path below the last cfgs/ folder, as OpenPCDet's output layout

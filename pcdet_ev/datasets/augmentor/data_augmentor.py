@@ -11,9 +11,11 @@ Keys of every step: requires `points (N, 3 + C)`, `gt_boxes (G, 7 + C)`, `rng`; 
 `gt_boxes_seq` (list over t of (G_t, 7 + C)) and `gt_boxes_with_velocity` (bool: columns 7:9 of
 every box array are the ground velocity (vx, vy), OpenPCDet's TRAIN_WITH_SPEED layout; they are
 rotated, mirrored and scaled with the world, never translated); modifies `points` (xyz),
-`gt_boxes` and every `gt_boxes_seq[t]` (centre, size, heading, velocity; other extra columns such
-as object ids are kept); adds or modifies `aug_matrix (4, 4) float64` (the accumulated A,
-identity before the first step).
+`gt_boxes` and every `gt_boxes_seq[t]` (centre, size, heading, velocity; any other extra column
+is kept); adds or modifies `aug_matrix (4, 4) float64` (the accumulated A, identity before the
+first step). No step drops, adds or reorders box rows, so the row-aligned `gt_names`,
+`gt_obj_ids (G,)` and every `gt_names_seq[t]`, `gt_obj_ids_seq[t] (G_t,)` stay valid untouched
+(a step that drops rows, such as GT sampling would, must drop the same rows of those keys).
 """
 
 from __future__ import annotations

@@ -41,20 +41,20 @@ ValueError naming the file. An empty disparity (or LiDAR) point file is valid.
 
 from __future__ import annotations
 
-import logging
 import os
 import warnings
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
 from ...registry import DATASET
 from ...utils.calibration import Calibration
-from ..dataset_config import Section, check_dataset_cfg
-from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset, _load_npy, read_png
+from ..dataset_config import Section
+from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset
 from ..events import Events, cumulative_windows, read_dsec3dod_events
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest
+from ..sensor_io import load_npy, read_png
 from .dsec_io import (
     DSEC_EVENT_HEIGHT,
     DSEC_EVENT_WIDTH,
@@ -111,16 +111,15 @@ class DSEC3DODDataset(EvWaymoDataset):
         "EVENT_SCALE": "float > 0, default 0.5: event grid resize factor (nearest)",
     }
 
-    def __init__(
-        self,
-        dataset_cfg: Mapping,
-        class_names: Sequence[str],
-        training: bool = True,
-        root_path: Optional[Path] = None,
-        logger: Optional[logging.Logger] = None,
-    ) -> None:
-        check_dataset_cfg(type(self), dataset_cfg)  # before the keys are read below
-        # Read before super().__init__, which already loads the infos through the hooks.
+    def _configure(self, dataset_cfg: Mapping) -> None:
+        """EvWaymoDataset's keys, then DSEC-3DOD's (runs before any info is read, so the
+        split and info hooks below can use every attribute set here)."""
+        super()._configure(dataset_cfg)
+        if len(self.src_features) != 4:
+            raise ValueError(
+                "POINT_FEATURE_ENCODING.src_feature_list: DSEC-3DOD points have 4 features "
+                f"[x, y, z, intensity (= source flag)], got {self.src_features}"
+            )
         self.split_pattern = str(dataset_cfg.get("SPLIT_FILE", "detection_{split}_sample_new.txt"))
         self.info_suffix = str(dataset_cfg.get("INFO_SUFFIX", "_interpolate_lidar_check.pkl"))
         self.pcd_source = str(dataset_cfg.get("PCD_SOURCE", "both"))
@@ -139,14 +138,9 @@ class DSEC3DODDataset(EvWaymoDataset):
         rect = ev_cfg.get("RECTIFY_MAP_PATH", None)
         self.rectify_pattern = None if rect in (None, "") else str(rect)
         self.h5_time_offset_us = int(ev_cfg.get("H5_TIME_OFFSET_US", 0))
+        # per-sequence caches: an h5 file and its rectify map are opened once per worker
         self._slicers: Dict[str, DSECEventSlicer] = {}
         self._rectify_maps: Dict[str, np.ndarray] = {}
-        super().__init__(dataset_cfg, class_names, training, root_path, logger)
-        if len(self.src_features) != 4:
-            raise ValueError(
-                "POINT_FEATURE_ENCODING.src_feature_list: DSEC-3DOD points have 4 features "
-                f"[x, y, z, intensity (= source flag)], got {self.src_features}"
-            )
 
     # ------------------------------------------------------------------------------ hooks
     def split_file(self, split: str) -> Path:
@@ -166,7 +160,7 @@ class DSEC3DODDataset(EvWaymoDataset):
 
     @staticmethod
     def _xyz_with_flag(path: Path, what: str, flag: float) -> np.ndarray:
-        pts = _load_npy(path, what)
+        pts = load_npy(path, what)
         if pts.size == 0:
             return np.zeros((0, 4), np.float32)
         if pts.ndim != 2 or pts.shape[1] < 3 or pts.dtype.kind not in "iuf":

@@ -21,18 +21,20 @@ Sample (before prepare_data; after it see DatasetTemplate): points (N, F) float3
 is all zero; EVENTS.OUTPUT `voxels`, the default), events (E, 4) float32 [x, y, t, p] (t in us
 since the window start t0, p +-1; the raw events of the widest window, sorted) and event_counts
 (T,) int64 (blind time k has events[:event_counts[k]]; EVENTS.OUTPUT `events`, raw sources
-only; EVENTS.OUTPUT [] reads no events, for the active-time detector), gt_boxes (G, 8)
-[x, y, z, dx, dy, dz, heading, obj_id] at t = 0, gt_boxes_seq / gt_names_seq per blind time,
-frame_id, metadata {sequence_name, sample_idx, time_stamp, label_indices}. Object ids are
-remapped per sample to 1, 2, ... (0 is collate padding), the same object keeping one id at
-every t. Velocity columns are dropped unless TRAIN_WITH_SPEED (then
-every box keeps (vx, vy) after the 7 box values, as OpenPCDet: gt_boxes (G, 10)
-[box 7, vx, vy, obj_id], and the augmentor rotates them). After prepare_data (what
-`__getitem__` returns): gt_boxes (G, 8) [box 7, class], gt_obj_ids (G,) int64, every
-gt_boxes_seq[t] (G_t, 9) [box 7, obj_id, class]; with TRAIN_WITH_SPEED (G, 10)
-[box 7, vx, vy, class] and (G_t, 11) [box 7, vx, vy, obj_id, class] (the official Ev-3DOD
-layout). `calib_K (3, 3)` and `T_cam_lidar (4, 4)` float32 are the sample's calibration after
-augmentation (collated to (B, 3, 3) / (B, 4, 4) for the RoI heads).
+only; EVENTS.OUTPUT [] reads no events, for the active-time detector), gt_boxes (G, 7)
+[x, y, z, dx, dy, dz, heading] float32, gt_names (G,) str and gt_obj_ids (G,) int64 at t = 0,
+gt_boxes_seq / gt_names_seq / gt_obj_ids_seq the same per blind time, frame_id, metadata
+{sequence_name, sample_idx, time_stamp, label_indices}. Object ids are remapped per sample to
+1, 2, ... (0 is collate padding), the same object keeping one id at every t; they are arrays
+of their own, row-aligned with the boxes (the official Ev-3DOD code stores them as a box
+column, whose index then moves with the velocity columns). Velocity columns are dropped
+unless TRAIN_WITH_SPEED (then every box keeps (vx, vy) after the 7 box values, as OpenPCDet:
+gt_boxes (G, 9), and the augmentor rotates them). After prepare_data (what `__getitem__`
+returns): gt_boxes (G, 8) [box 7, class] and every gt_boxes_seq[t] (G_t, 8) alike; with
+TRAIN_WITH_SPEED (G, 10) / (G_t, 10) [box 7, vx, vy, class]; gt_obj_ids (G,) and every
+gt_obj_ids_seq[t] (G_t,) int64 with the rows their boxes kept. `calib_K (3, 3)` and
+`T_cam_lidar (4, 4)` float32 are the sample's calibration after augmentation (collated to
+(B, 3, 3) / (B, 4, 4) for the RoI heads).
 
 Config (DATA_CONFIG): BLIND_TIMES {train, test}: `all` (every label time), an int k (a seeded
 random subset of k label times per sample, sorted) or a list of times; EVENTS.SOURCE `raw`
@@ -80,6 +82,7 @@ from ..events import (
 )
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest, scaled_shape
 from ..processor import mode_value
+from ..sensor_io import load_npy, read_png
 from ..validation import (
     check_anno,
     check_info_list,
@@ -88,48 +91,22 @@ from ..validation import (
     read_split_file,
 )
 
+# read_png lives in sensor_io; it stays importable from here for existing callers.
 __all__ = ["EvWaymoDataset", "read_png"]
 
 INFO_SUFFIX = "_interpolate_fov_bbox_lidar_check.pkl"
 
 
-def read_png(path: Path) -> np.ndarray:
-    """An image file -> (3, H, W) float32 RGB in [0, 1] (Pillow; FileNotFoundError / ValueError
-    naming the file)."""
-    try:
-        from PIL import Image
-    except ImportError as err:  # pragma: no cover - Pillow ships with matplotlib
-        raise ImportError("reading image_0/*.png needs Pillow: pip install pillow") from err
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: image not found")
-    try:
-        with Image.open(path) as img:
-            if img.mode in ("I;16", "I;16B", "I;16L", "I"):
-                # 16-bit grey: Pillow's convert("RGB") would clip it to 8 bits (0..255 -> white)
-                grey = np.asarray(img, dtype=np.float32) / np.float32(65535.0)
-                if grey.size and (grey.min() < 0 or grey.max() > 1):
-                    raise ValueError(f"mode {img.mode}: values outside 16 bits")
-                return np.ascontiguousarray(np.broadcast_to(grey, (3,) + grey.shape))
-            if img.mode not in ("1", "L", "LA", "P", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"):
-                raise ValueError(f"image mode {img.mode!r} is not an 8/16-bit RGB or grey image")
-            arr = np.asarray(img.convert("RGB"))
-    except (OSError, ValueError, SyntaxError) as err:
-        raise ValueError(f"{path}: cannot read the image (truncated or corrupt?): {err}") from None
-    return np.ascontiguousarray(arr.transpose(2, 0, 1), dtype=np.float32) / np.float32(255.0)
-
-
-def _load_npy(path: Path, what: str) -> np.ndarray:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: {what} not found")
-    try:
-        return np.load(path, allow_pickle=False)
-    except NPY_LOAD_ERRORS as err:
-        raise ValueError(f"{path}: cannot read {what} (truncated or corrupt?): {err}") from None
-
-
 @DATASET.register
 class EvWaymoDataset(DatasetTemplate):
     """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring).
+
+    Construction is a template method, so no subclass sets state before `super().__init__`:
+    DatasetTemplate stores the config, paths and processing; then `_configure(dataset_cfg)`
+    reads this class's DATA_CONFIG keys into attributes; only then are the infos read (the
+    split file and every info pkl, through the hooks below). A subclass that reads its own
+    keys overrides `_configure`, calls `super()._configure(dataset_cfg)` first and may use
+    every attribute set there; it does not override `__init__`.
 
     Subclasses for other layouts (DSEC3DODDataset) override the hooks `split_file`,
     `info_path`, `_sample_points`, `_image_and_calib`, `_window_events`, `_voxel_file`,
@@ -173,15 +150,32 @@ class EvWaymoDataset(DatasetTemplate):
 
     def __init__(
         self,
+        *,
         dataset_cfg: Mapping,
         class_names: Sequence[str],
         training: bool = True,
         root_path: Optional[Path] = None,
         logger: Optional[logging.Logger] = None,
-        *,
         include_infos: bool = True,
     ) -> None:
-        super().__init__(dataset_cfg, class_names, training, root_path, logger)
+        super().__init__(
+            dataset_cfg=dataset_cfg,
+            class_names=class_names,
+            training=training,
+            root_path=root_path,
+            logger=logger,
+        )
+        self._configure(dataset_cfg)
+        self.infos: List[Dict[str, Any]] = []
+        self.sequences: List[str] = []
+        # include_infos False builds the processing only (no files read): the streaming
+        # detector feeds samples it was pushed through the same pipeline.
+        if include_infos:
+            self.include_data(self.split)
+
+    def _configure(self, dataset_cfg: Mapping) -> None:
+        """Reads this class's DATA_CONFIG keys into attributes (hook: runs after
+        DatasetTemplate.__init__, before any info is read; a subclass calls super() first)."""
         self.split = mode_value(
             dataset_cfg.get("DATA_SPLIT", {"train": "train", "test": "val"}), self.training
         )
@@ -224,12 +218,6 @@ class EvWaymoDataset(DatasetTemplate):
             dataset_cfg.get("IMAGE_SCALE", self.DEFAULT_IMAGE_SCALE), "IMAGE_SCALE"
         )
         self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
-        self.infos: List[Dict[str, Any]] = []
-        self.sequences: List[str] = []
-        # include_infos False builds the processing only (no files read): the streaming
-        # detector feeds samples it was pushed through the same pipeline.
-        if include_infos:
-            self.include_data(self.split)
 
     # ------------------------------------------------------------------------------ infos
     def split_file(self, split: str) -> Path:
@@ -307,7 +295,7 @@ class EvWaymoDataset(DatasetTemplate):
         return default
 
     def _points(self, path: Path) -> np.ndarray:
-        pts = _load_npy(path, "LiDAR points")
+        pts = load_npy(path, "LiDAR points")
         f = len(self.src_features)
         if pts.size == 0:
             warnings.warn(f"{path}: empty LiDAR frame (the sample has no points)", stacklevel=4)
@@ -435,6 +423,9 @@ class EvWaymoDataset(DatasetTemplate):
             ) from None
 
     def _labels(self, anno: Mapping, ids: Dict[Any, int], where: str) -> tuple:
+        """One label time -> (boxes (G, 7) float32, or (G, 9) [box 7, vx, vy] with
+        TRAIN_WITH_SPEED; names (G,) str; object ids (G,) int64). `ids` maps the dataset's
+        object ids to the sample's 1, 2, ... and grows, so an object keeps its id at every t."""
         boxes = np.asarray(anno["gt_boxes_lidar"], dtype=np.float64)
         names = np.asarray(anno["name"]).astype(str)
         obj = np.asarray(anno["obj_ids"])
@@ -452,12 +443,11 @@ class EvWaymoDataset(DatasetTemplate):
                 f"{where}: expected gt_boxes_lidar (G, >= {width}){need} with G names and "
                 f"obj_ids, got {boxes.shape}, {len(names)} names, {len(obj)} ids"
             )
-        col = np.array(
+        obj_ids = np.array(
             [ids.setdefault(o.item() if hasattr(o, "item") else o, len(ids) + 1) for o in obj],
-            dtype=np.float32,
+            dtype=np.int64,
         )
-        out = np.concatenate([boxes[:, :width].astype(np.float32), col[:, None]], axis=1)
-        return out, names
+        return boxes[:, :width].astype(np.float32), names, obj_ids
 
     def _sample_points(self, info: Mapping, seq_dir: Path, idx: int) -> np.ndarray:
         """(N, len(src_feature_list)) float32 points of the active frame (hook)."""
@@ -510,7 +500,7 @@ class EvWaymoDataset(DatasetTemplate):
         image, calib = self._image_and_calib(info, seq_dir, idx, where)
         h, w = image.shape[1:]
         ids: Dict[Any, int] = {}
-        gt_boxes, gt_names = self._labels(annos[0], ids, where)
+        gt_boxes, gt_names, gt_obj_ids = self._labels(annos[0], ids, where)
         seq = [self._labels(annos[int(k)], ids, where) for k in label_idx]
         return {
             "points": self._sample_points(info, seq_dir, idx),
@@ -521,9 +511,11 @@ class EvWaymoDataset(DatasetTemplate):
             **self._event_data(info, seq_dir, idx, times, (h, w)),
             "gt_boxes": gt_boxes,
             "gt_names": gt_names,
-            "gt_boxes_seq": [b for b, _ in seq],
+            "gt_obj_ids": gt_obj_ids,
+            "gt_boxes_seq": [b for b, _, _ in seq],
             "gt_boxes_with_velocity": self.train_with_speed,
-            "gt_names_seq": [n for _, n in seq],
+            "gt_names_seq": [n for _, n, _ in seq],
+            "gt_obj_ids_seq": [o for _, _, o in seq],
             "image_shape": np.array([h, w], dtype=np.int64),
             "metadata": {
                 "sequence_name": info.get("sequence_name", seq_dir.name),
@@ -559,30 +551,20 @@ class EvWaymoDataset(DatasetTemplate):
                 f"image_0 {tuple(data['image_shape'])}"
             )
         ids: Dict[Any, int] = {}
-        data["gt_boxes"], data["gt_names"] = self._labels(info["annos"][j], ids, where)
-        for key in ("gt_boxes_seq", "gt_names_seq", "event_voxels", "events", "event_counts"):
+        labels = self._labels(info["annos"][j], ids, where)
+        data["gt_boxes"], data["gt_names"], data["gt_obj_ids"] = labels
+        seq_keys = ("gt_boxes_seq", "gt_names_seq", "gt_obj_ids_seq")
+        for key in seq_keys + ("event_voxels", "events", "event_counts"):
             data.pop(key, None)
         data["blind_times"] = np.zeros(0, np.float32)
-        data = self.prepare_data(data)
-        data.pop("gt_boxes_with_velocity", None)
-        id_col = data["gt_boxes"].shape[1] - 2
-        data["gt_boxes"] = np.ascontiguousarray(np.delete(data["gt_boxes"], id_col, axis=1))
-        data["calib_K"] = data["calib"].K.astype(np.float32)
-        data["T_cam_lidar"] = data["calib"].T_cam_lidar.astype(np.float32)
-        return data
+        return self.to_model_sample(self.prepare_data(data))
 
     @staticmethod
     def to_model_sample(data: Dict[str, Any]) -> Dict[str, Any]:
-        """A prepared sample -> the model's: object ids out of the box columns, the (augmented)
-        calibration as arrays `calib_K (3, 3)`, `T_cam_lidar (4, 4)` so a batch carries tensors."""
-        with_velocity = data.pop("gt_boxes_with_velocity", False)
-        if "gt_boxes" in data:
-            # gt_boxes keeps OpenPCDet's (G, 8) layout for the dense head; the ids travel
-            # beside it (and inside every gt_boxes_seq[t]).
-            boxes = data["gt_boxes"]
-            id_col = 9 if with_velocity else 7
-            data["gt_obj_ids"] = boxes[:, id_col].astype(np.int64)
-            data["gt_boxes"] = np.ascontiguousarray(np.delete(boxes, id_col, axis=1))
+        """A prepared sample -> the model's: the layout flag `gt_boxes_with_velocity` dropped
+        (collate has no rule for it), the (augmented) calibration as arrays `calib_K (3, 3)`,
+        `T_cam_lidar (4, 4)` float32 so a batch carries tensors."""
+        data.pop("gt_boxes_with_velocity", None)
         calib = data.get("calib")
         if calib is not None:
             data["calib_K"] = calib.K.astype(np.float32)

@@ -7,9 +7,10 @@ step (a partial), which the queue then runs in config order. Mode-dependent valu
 Steps and their keys:
 - `mask_points_and_boxes_outside_range`: requires `points (N, 3 + C)`; modifies `points` (rows
   with x, y outside POINT_CLOUD_RANGE dropped, OpenPCDet checks x and y only) and, with
-  REMOVE_OUTSIDE_BOXES (training only, as OpenPCDet), `gt_boxes (G, 7 + C)` / `gt_names (G,)`
-  and every `gt_boxes_seq[t] (G_t, 7 + C)` / `gt_names_seq[t]` (boxes whose centre leaves the
-  range are dropped).
+  REMOVE_OUTSIDE_BOXES (training only, as OpenPCDet), `gt_boxes (G, 7 + C)` / `gt_names (G,)` /
+  `gt_obj_ids (G,)` and every `gt_boxes_seq[t] (G_t, 7 + C)` / `gt_names_seq[t]` /
+  `gt_obj_ids_seq[t]` (boxes whose centre leaves the range are dropped, with their names and
+  ids).
 - `shuffle_points`: modifies `points` (row order; uses `data_dict["rng"]` when present).
 - `pad_image` (TARGET_SHAPE [W, H], the official loaders' step): zero-pads `images` (3, H, W)
   and `event_voxels` (T, bins, H, W) at the bottom and right to (H_t, W_t), so pixel
@@ -124,13 +125,15 @@ class DataProcessor:
                     data_dict["gt_boxes"], pcr, min_corners, use_center
                 )
                 data_dict["gt_boxes"] = data_dict["gt_boxes"][keep]
-                if "gt_names" in data_dict:
-                    data_dict["gt_names"] = data_dict["gt_names"][keep]
+                for key in ("gt_names", "gt_obj_ids"):  # row-aligned with gt_boxes
+                    if key in data_dict:
+                        data_dict[key] = np.asarray(data_dict[key])[keep]
             for t, boxes in enumerate(data_dict.get("gt_boxes_seq", [])):
                 keep = mask_boxes_outside_range_numpy(boxes, pcr, min_corners, use_center)
                 data_dict["gt_boxes_seq"][t] = boxes[keep]
-                if "gt_names_seq" in data_dict:
-                    data_dict["gt_names_seq"][t] = data_dict["gt_names_seq"][t][keep]
+                for key in ("gt_names_seq", "gt_obj_ids_seq"):
+                    if key in data_dict:
+                        data_dict[key][t] = np.asarray(data_dict[key][t])[keep]
         return data_dict
 
     def shuffle_points(

@@ -72,6 +72,10 @@ class BaseBEVBackbone(nn.Module):
         cumulative layer stride s and upsample stride u of each level (equal over levels).
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("spatial_features",)
+    BATCH_WRITES = ("spatial_features_2d",)
+
     CONFIG_KEYS = {
         "LAYER_NUMS": "list of int, required: extra 3x3 convs per level after its first conv",
         "LAYER_STRIDES": "list of int, required: stride of each level's first conv, relative to "

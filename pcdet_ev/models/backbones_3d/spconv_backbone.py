@@ -189,6 +189,15 @@ def sparse_shape_from_grid(grid_size: Sequence[int]) -> List[int]:
 class _SparseBackbone8xBase(nn.Module):
     """Shared forward of the stride-8 backbones (the submodules are built by the subclasses)."""
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("batch_size", "voxel_coords", "voxel_features")
+    BATCH_WRITES = (
+        "encoded_spconv_tensor",
+        "encoded_spconv_tensor_stride",
+        "multi_scale_3d_features",
+        "multi_scale_3d_strides",
+    )
+
     conv_input: SparseSequential
     conv1: SparseSequential
     conv2: SparseSequential

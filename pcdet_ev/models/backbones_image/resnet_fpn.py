@@ -128,6 +128,10 @@ class ResNetFPN(nn.Module):
     Attributes: ``num_image_features`` (= OUT_CHANNELS), ``feature_stride`` (4).
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("images",)
+    BATCH_WRITES = ("image_features", "image_features_stride")
+
     CONFIG_KEYS = {
         "STEM_CHANNELS": "int, default 16: width of the stride-4 stem (two 3x3 stride-2 convs)",
         "LAYER_NUMS": "list of int, default [1, 1, 1, 1]: BasicBlocks per stage; 1 to 4 stages "

@@ -362,6 +362,17 @@ class CenterHead(nn.Module):
 
     CONFIG_KEYS = CONFIG_KEYS
     UNSUPPORTED_KEYS = UNSUPPORTED_KEYS
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md): gt_boxes in
+    # training; rois ... with a RoI head after it, final_box_dicts without one
+    BATCH_READS = ("spatial_features_2d", "gt_boxes")
+    BATCH_WRITES = ("rois", "roi_scores", "roi_labels", "has_class_labels", "final_box_dicts")
+
+    @classmethod
+    def check_config(cls, model_cfg: Mapping[str, Any], context: Mapping[str, Any]) -> None:
+        """Load-time check (models.module_config.check_model_keys): every nested key, against
+        the config's CLASS_NAMES when it has them."""
+        if context.get("class_names") is not None:
+            parse_center_head_cfg(model_cfg, list(context["class_names"]))
 
     def __init__(
         self,

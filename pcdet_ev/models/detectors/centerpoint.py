@@ -22,6 +22,21 @@ class CenterPoint(Detector3DTemplate):
     {pred_boxes (K, 7), pred_scores (K,), pred_labels (K,) 1-based} (OpenPCDet's format).
     """
 
+    # the batch_dict keys the detector itself reads (its modules declare their own; the
+    # post-processing reads the head outputs and gt_boxes for the recall)
+    BATCH_READS = (
+        "batch_size",
+        "final_box_dicts",
+        "rois",
+        "roi_scores",
+        "roi_labels",
+        "batch_box_preds",
+        "batch_cls_preds",
+        "cls_preds_normalized",
+        "gt_boxes",
+    )
+    BATCH_WRITES = ()
+
     def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
         self.module_list = self.build_networks()

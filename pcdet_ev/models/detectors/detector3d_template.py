@@ -43,7 +43,13 @@ from ...registry import (
 from ...utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..module_config import check_module_cfg
 
-__all__ = ["Detector3DTemplate", "MODEL_KEYS", "POST_PROCESSING_KEYS", "model_info_from_dataset"]
+__all__ = [
+    "Detector3DTemplate",
+    "MODEL_KEYS",
+    "POST_PROCESSING_KEYS",
+    "check_post_processing_cfg",
+    "model_info_from_dataset",
+]
 
 # topology entry -> (MODEL section, registry)
 MODULE_TOPOLOGY: Tuple[Tuple[str, str, Registry], ...] = (
@@ -112,6 +118,13 @@ def _check_section(cfg: Mapping, allowed: Sequence[str], where: str) -> None:
             )
 
 
+def check_post_processing_cfg(post: Optional[Mapping]) -> None:
+    """MODEL.POST_PROCESSING's keys and its NMS_CONFIG's; ConfigError naming the key."""
+    post = post or {}
+    _check_section(post, list(POST_PROCESSING_KEYS), "MODEL.POST_PROCESSING")
+    _check_section(post.get("NMS_CONFIG", None) or {}, NMS_KEYS, "MODEL.POST_PROCESSING.NMS_CONFIG")
+
+
 def _build_kwargs(cls: Any, candidates: Mapping[str, Any], where: str) -> Dict[str, Any]:
     """`accepted_kwargs`, and a ConfigError when the constructor needs an argument that no
     earlier module or the dataset provides."""
@@ -142,6 +155,8 @@ class Detector3DTemplate(nn.Module):
 
     CONFIG_KEYS = MODEL_KEYS
     UNSUPPORTED_KEYS = UNSUPPORTED_MODEL_KEYS
+    # MODEL section -> the registry its NAME is looked up in (config checks at load use it)
+    MODULE_SECTIONS: Dict[str, Registry] = {section: reg for _, section, reg in MODULE_TOPOLOGY}
 
     def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
         super().__init__()
@@ -151,11 +166,7 @@ class Detector3DTemplate(nn.Module):
         self.dataset = dataset
         self.class_names = list(dataset.class_names)
         self.register_buffer("global_step", torch.zeros(1, dtype=torch.long))
-        post = model_cfg.get("POST_PROCESSING", None) or {}
-        _check_section(post, list(POST_PROCESSING_KEYS), "MODEL.POST_PROCESSING")
-        _check_section(
-            post.get("NMS_CONFIG", None) or {}, NMS_KEYS, "MODEL.POST_PROCESSING.NMS_CONFIG"
-        )
+        check_post_processing_cfg(model_cfg.get("POST_PROCESSING", None))
         self.model_info_dict = model_info_from_dataset(dataset)
 
     @property

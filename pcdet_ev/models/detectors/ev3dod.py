@@ -44,6 +44,25 @@ class Ev3DOD(CenterPoint):
         "EventSmallConv)",
         "EVENT_ROI_HEAD": "mapping: the blind-time head (ROI_HEAD registry: V3DEFHead)",
     }
+    MODULE_SECTIONS = {
+        **CenterPoint.MODULE_SECTIONS,
+        "EVENT_BACKBONE": EVENT_BACKBONE,
+        "EVENT_ROI_HEAD": ROI_HEAD,
+    }
+    # the batch_dict keys the detector itself reads and adds (docs/BATCH_DICT.md, stage 2)
+    BATCH_READS = (
+        *(k for k in CenterPoint.BATCH_READS if k != "final_box_dicts"),  # it has a RoI head
+        "blind_times",
+        "event_voxels",
+        "gt_obj_ids",
+        "gt_boxes_seq",
+        "gt_obj_ids_seq",
+        "calib_K",
+        "T_cam_lidar",
+        "image_shape",
+        "active_recall",
+    )
+    BATCH_WRITES = ("active_recall",)
 
     def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
@@ -144,6 +163,7 @@ class Ev3DOD(CenterPoint):
             sampled["roi_obj_ids"],
             codes,
             batch_dict["gt_boxes_seq"],
+            batch_dict["gt_obj_ids_seq"],
             batch_dict["gt_boxes"],
             batch_dict["gt_obj_ids"],
         )

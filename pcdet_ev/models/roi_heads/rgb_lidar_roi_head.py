@@ -111,6 +111,39 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         "{rcnn_cls_weight, rcnn_reg_weight, rcnn_corner_weight, code_weights (7)}",
     }
     GRID_POOL_DEFAULTS = GRID_POOL_DEFAULTS
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md). Training
+    # replaces rois / roi_scores / roi_labels with the sampled ones; without rois (no dense head
+    # giving them) the proposal layer makes them from batch_box_preds / batch_cls_preds.
+    BATCH_READS = (
+        "batch_size",
+        "rois",
+        "roi_scores",
+        "roi_labels",
+        "gt_boxes",
+        "points",
+        "multi_scale_3d_features",
+        "multi_scale_3d_strides",
+        "voxel_centroids",
+        "image_features",
+        "image_features_stride",
+        "image_shape",
+        "calib_K",
+        "T_cam_lidar",
+        "batch_box_preds",
+        "batch_cls_preds",
+        "batch_index",
+    )
+    BATCH_WRITES = (
+        "rois",
+        "roi_scores",
+        "roi_labels",
+        "has_class_labels",
+        "voxel_centroids",
+        "batch_box_preds",
+        "batch_cls_preds",
+        "cls_preds_normalized",
+        "batch_index",
+    )
 
     def __init__(
         self,
@@ -126,38 +159,7 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         """model_cfg: MODEL.ROI_HEAD; input_channels: the backbone's num_point_features (unused:
         the pooled widths come from backbone_channels); backbone_channels {x_conv1..4: C};
         point_cloud_range (6,), voxel_size (3,); image_channels: Ci of image_features, 0 = none."""
-        check_module_cfg(type(self), model_cfg, _PATH)
-        cfg = resolve_section(
-            {k: v for k, v in model_cfg.items() if k != "NAME"},
-            {
-                **HEAD_DEFAULTS,
-                "ROI_GRID_POOL": None,
-                "IMAGE_FUSION": None,
-                "NMS_CONFIG": None,
-                "TARGET_CONFIG": None,
-                "LOSS_CONFIG": None,
-            },
-            _PATH,
-        )
-        cfg.update(resolve_template_cfg(model_cfg, _PATH))
-        cfg["ROI_GRID_POOL"] = self._resolve_grid_pool(model_cfg.get("ROI_GRID_POOL", None))
-        cfg["IMAGE_FUSION"] = self._resolve_image(
-            model_cfg.get("IMAGE_FUSION", None), int(image_channels)
-        )
-        check(
-            bool(cfg["CLASS_AGNOSTIC"]) and int(num_class) == 1,
-            f"{_PATH}.CLASS_AGNOSTIC",
-            f"not supported: per-class heads (CLASS_AGNOSTIC False, num_class {num_class})",
-        )
-        for key in ("SHARED_FC", "CLS_FC", "REG_FC"):
-            value = cfg[key]
-            check(
-                isinstance(value, list) and all(isinstance(w, int) and w > 0 for w in value),
-                f"{_PATH}.{key}",
-                f"expected a list of positive ints, got {value!r}",
-            )
-        dp_ok = isinstance(cfg["DP_RATIO"], (int, float)) and 0 <= cfg["DP_RATIO"] < 1
-        check(dp_ok, f"{_PATH}.DP_RATIO", f"expected a number in [0, 1), got {cfg['DP_RATIO']!r}")
+        cfg = self.resolve_config(model_cfg, num_class=num_class, image_channels=image_channels)
         super().__init__(model_cfg=cfg, num_class=1)
         self.point_cloud_range = np.asarray(point_cloud_range, dtype=np.float32).reshape(6)
         self.voxel_size = np.asarray(voxel_size, dtype=np.float32).reshape(3)
@@ -206,9 +208,56 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         self.init_weights()
 
     # ------------------------------------------------------------------------------ config
-    def _resolve_grid_pool(self, raw: Any) -> Dict[str, Any]:
+    @classmethod
+    def resolve_config(
+        cls, model_cfg: Mapping[str, Any], *, num_class: int = 1, image_channels: int = 0
+    ) -> Dict[str, Any]:
+        """MODEL.ROI_HEAD with defaults filled in, every nested key checked (ConfigError); no
+        tensors built, so a tool checks a config with it before building anything."""
+        check_module_cfg(cls, model_cfg, _PATH)
+        cfg = resolve_section(
+            {k: v for k, v in model_cfg.items() if k != "NAME"},
+            {
+                **HEAD_DEFAULTS,
+                "ROI_GRID_POOL": None,
+                "IMAGE_FUSION": None,
+                "NMS_CONFIG": None,
+                "TARGET_CONFIG": None,
+                "LOSS_CONFIG": None,
+            },
+            _PATH,
+        )
+        cfg.update(resolve_template_cfg(model_cfg, _PATH))
+        cfg["ROI_GRID_POOL"] = cls._resolve_grid_pool(model_cfg.get("ROI_GRID_POOL", None))
+        cfg["IMAGE_FUSION"] = cls._resolve_image(
+            model_cfg.get("IMAGE_FUSION", None), int(image_channels)
+        )
+        check(
+            bool(cfg["CLASS_AGNOSTIC"]) and int(num_class) == 1,
+            f"{_PATH}.CLASS_AGNOSTIC",
+            f"not supported: per-class heads (CLASS_AGNOSTIC False, num_class {num_class})",
+        )
+        for key in ("SHARED_FC", "CLS_FC", "REG_FC"):
+            value = cfg[key]
+            check(
+                isinstance(value, list) and all(isinstance(w, int) and w > 0 for w in value),
+                f"{_PATH}.{key}",
+                f"expected a list of positive ints, got {value!r}",
+            )
+        dp_ok = isinstance(cfg["DP_RATIO"], (int, float)) and 0 <= cfg["DP_RATIO"] < 1
+        check(dp_ok, f"{_PATH}.DP_RATIO", f"expected a number in [0, 1), got {cfg['DP_RATIO']!r}")
+        return cfg
+
+    @classmethod
+    def check_config(cls, model_cfg: Mapping[str, Any], context: Mapping[str, Any]) -> None:
+        """Load-time check (models.module_config.check_model_keys): `context` says whether the
+        model has an image backbone."""
+        cls.resolve_config(model_cfg, image_channels=int(bool(context.get("has_image_backbone"))))
+
+    @classmethod
+    def _resolve_grid_pool(cls, raw: Any) -> Dict[str, Any]:
         path = f"{_PATH}.ROI_GRID_POOL"
-        cfg = resolve_section(raw, self.GRID_POOL_DEFAULTS, path)
+        cfg = resolve_section(raw, cls.GRID_POOL_DEFAULTS, path)
         sources = cfg["FEATURES_SOURCE"]
         check(
             isinstance(sources, list) and len(sources) > 0,

@@ -64,6 +64,7 @@ GRID_DEFAULTS: Dict[str, Any] = {
     },
     "EVENT_MLPS": [32],
 }
+LAYER_KEYS = {"MLPS": None, "POOL_RADIUS": None, "NSAMPLE": None}
 TARGET_DEFAULTS: Dict[str, Any] = {
     "ROI_PER_IMAGE": 96,
     "REG_TARGET": "motion",
@@ -81,15 +82,19 @@ LOSS_DEFAULTS: Dict[str, Any] = {
 }
 
 
-def _section(cfg: Mapping[str, Any], key: str, defaults: Mapping[str, Any]) -> Dict[str, Any]:
+def _section(
+    cfg: Mapping[str, Any], key: str, defaults: Mapping[str, Any], parent: str = ""
+) -> Dict[str, Any]:
+    """cfg[key] over `defaults`; ConfigError naming MODEL.EVENT_ROI_HEAD.<parent><key> for a
+    key `defaults` does not have."""
     raw = cfg.get(key, None) or {}
+    path = f"MODEL.EVENT_ROI_HEAD.{parent}{key}"
     if not isinstance(raw, Mapping):
-        raise ConfigError(f"MODEL.EVENT_ROI_HEAD.{key}: expected a mapping, got {raw!r}")
+        raise ConfigError(f"{path}: expected a mapping, got {raw!r}")
     unknown = sorted(set(raw) - set(defaults))
     if unknown:
         raise ConfigError(
-            f"MODEL.EVENT_ROI_HEAD.{key}: unknown key {unknown[0]!r} "
-            f"(allowed: {', '.join(sorted(defaults))})"
+            f"{path}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(defaults))})"
         )
     return {**defaults, **raw}
 
@@ -147,6 +152,10 @@ def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tenso
 class V3DEFHead(nn.Module):
     """Virtual 3D event fusion -> motion (dx, dy, dz, dalpha) and motion confidence per box."""
 
+    # the batch_dict keys `prepare` reads (docs/BATCH_DICT.md); `blind` takes tensors
+    BATCH_READS = ("voxel_centroids", "multi_scale_3d_features")
+    BATCH_WRITES = ()
+
     CONFIG_KEYS = {
         "FUSION": "after (ours: pool V0 and events separately, concat after) | before | "
         "lidar_only | event_only",
@@ -181,41 +190,17 @@ class V3DEFHead(nn.Module):
     ) -> None:
         super().__init__()
         self.model_cfg = model_cfg
-        cfg = {**DEFAULTS, **{k: v for k, v in model_cfg.items() if k in DEFAULTS}}
+        parsed = self.resolve_config(model_cfg)
+        cfg = parsed["head"]
         self.fusion = str(cfg["FUSION"])
-        if self.fusion not in FUSION_MODES:
-            raise ConfigError(
-                f"MODEL.EVENT_ROI_HEAD.FUSION: expected one of {FUSION_MODES}, got {self.fusion!r}"
-            )
         self.score_fusion = str(cfg["SCORE_FUSION"])
-        if self.score_fusion not in SCORE_FUSIONS:
-            raise ConfigError(
-                f"MODEL.EVENT_ROI_HEAD.SCORE_FUSION: expected one of {SCORE_FUSIONS}, got "
-                f"{self.score_fusion!r}"
-            )
         self.nonempty_mask = bool(cfg["NONEMPTY_MASK"])
         self.motion_confidence = bool(cfg["MOTION_CONFIDENCE"])
         self.use_lidar = self.fusion in ("after", "before", "lidar_only")
         self.use_events = self.fusion in ("after", "before", "event_only")
-        if self.fusion == "before" and not self.nonempty_mask:
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
-                "are fused at the voxel centroids)"
-            )
-        self.pool_cfg = _section(model_cfg, "ROI_GRID_POOL", GRID_DEFAULTS)
-        self.target_cfg = _section(model_cfg, "TARGET_CONFIG", TARGET_DEFAULTS)
+        self.pool_cfg, self.target_cfg = parsed["ROI_GRID_POOL"], parsed["TARGET_CONFIG"]
+        self.loss_cfg = parsed["LOSS_CONFIG"]
         self.jitter_cfg = {**TARGET_DEFAULTS["GT_JITTER"], **(self.target_cfg["GT_JITTER"] or {})}
-        self.loss_cfg = _section(model_cfg, "LOSS_CONFIG", LOSS_DEFAULTS)
-        if self.target_cfg["REG_TARGET"] not in ("motion", "box"):
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.REG_TARGET: expected motion or box, got "
-                f"{self.target_cfg['REG_TARGET']!r}"
-            )
-        if not 0 <= self.target_cfg["CONF_IOU_LOW"] < self.target_cfg["CONF_IOU_HIGH"] <= 1:
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
-                f"<= 1, got {self.target_cfg['CONF_IOU_LOW']}, {self.target_cfg['CONF_IOU_HIGH']}"
-            )
         self.grid_size = int(self.pool_cfg["GRID_SIZE"])
         self.sources = list(self.pool_cfg["FEATURES_SOURCE"])
         self.event_channels = int(event_channels)
@@ -285,6 +270,57 @@ class V3DEFHead(nn.Module):
         self.cls_pred = nn.Linear(cls_width, 1)
         self.init_weights()
         self.forward_ret_dict: Dict[str, torch.Tensor] = {}
+
+    @classmethod
+    def resolve_config(cls, model_cfg: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
+        """MODEL.EVENT_ROI_HEAD checked (ConfigError) with defaults filled in: {head: the
+        top-level keys, ROI_GRID_POOL, TARGET_CONFIG, LOSS_CONFIG}; builds nothing."""
+        cfg = {**DEFAULTS, **{k: v for k, v in model_cfg.items() if k in DEFAULTS}}
+        if cfg["FUSION"] not in FUSION_MODES:
+            raise ConfigError(
+                f"MODEL.EVENT_ROI_HEAD.FUSION: expected one of {FUSION_MODES}, got "
+                f"{cfg['FUSION']!r}"
+            )
+        if cfg["SCORE_FUSION"] not in SCORE_FUSIONS:
+            raise ConfigError(
+                f"MODEL.EVENT_ROI_HEAD.SCORE_FUSION: expected one of {SCORE_FUSIONS}, got "
+                f"{cfg['SCORE_FUSION']!r}"
+            )
+        if cfg["FUSION"] == "before" and not cfg["NONEMPTY_MASK"]:
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
+                "are fused at the voxel centroids)"
+            )
+        target = _section(model_cfg, "TARGET_CONFIG", TARGET_DEFAULTS)
+        if target["REG_TARGET"] not in ("motion", "box"):
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.REG_TARGET: expected motion or box, got "
+                f"{target['REG_TARGET']!r}"
+            )
+        if not 0 <= target["CONF_IOU_LOW"] < target["CONF_IOU_HIGH"] <= 1:
+            raise ConfigError(
+                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
+                f"<= 1, got {target['CONF_IOU_LOW']}, {target['CONF_IOU_HIGH']}"
+            )
+        _section(target, "GT_JITTER", TARGET_DEFAULTS["GT_JITTER"], "TARGET_CONFIG.")
+        pool = _section(model_cfg, "ROI_GRID_POOL", GRID_DEFAULTS)
+        layers = pool["POOL_LAYERS"]
+        if not isinstance(layers, Mapping):
+            path = "MODEL.EVENT_ROI_HEAD.ROI_GRID_POOL.POOL_LAYERS"
+            raise ConfigError(f"{path}: expected a mapping, got {layers!r}")
+        for src in layers:
+            _section(layers, src, LAYER_KEYS, "ROI_GRID_POOL.POOL_LAYERS.")
+        return {
+            "head": cfg,
+            "ROI_GRID_POOL": pool,
+            "TARGET_CONFIG": target,
+            "LOSS_CONFIG": _section(model_cfg, "LOSS_CONFIG", LOSS_DEFAULTS),
+        }
+
+    @classmethod
+    def check_config(cls, model_cfg: Mapping[str, Any], context: Mapping[str, Any]) -> None:
+        """Load-time check (models.module_config.check_model_keys)."""
+        cls.resolve_config(model_cfg)
 
     def init_weights(self) -> None:
         """Xavier FC layers; the motion output N(0, 0.001) (start at 'no motion')."""
@@ -449,10 +485,10 @@ class V3DEFHead(nn.Module):
         labels = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
         obj_ids = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
         for b in range(batch_size):
-            valid = gt_boxes[b, :, 7] > 0
-            gt, gt_cls, gt_ids = gt_boxes[b, valid, :7], gt_boxes[b, valid, 7].long(), gt_obj_ids[
-                b, valid
-            ]  # fmt: skip
+            # the class is the last column, also after TRAIN_WITH_SPEED's (vx, vy)
+            valid = gt_boxes[b, :, -1] > 0
+            gt, gt_cls = gt_boxes[b, valid, :7], gt_boxes[b, valid, -1].long()
+            gt_ids = gt_obj_ids[b, valid]
             parts, part_labels = [], []
             for _ in range(int(jit["COPIES"])):
                 if len(gt) == 0:
@@ -488,15 +524,18 @@ class V3DEFHead(nn.Module):
         roi_obj_ids: torch.Tensor,
         codes: torch.Tensor,
         gt_boxes_seq: Sequence[torch.Tensor],
+        gt_obj_ids_seq: Sequence[torch.Tensor],
         gt_boxes: Optional[torch.Tensor] = None,
         gt_obj_ids: Optional[torch.Tensor] = None,
     ) -> Dict[str, torch.Tensor]:
         """Targets at each blind time: rois (B, R, 7), roi_obj_ids (B, R), codes (B, T, R, 4)
-        predicted, gt_boxes_seq T of (B, G_t, 9) [box 7, obj_id, class]; gt_boxes (B, G, 8) and
-        gt_obj_ids (B, G) at t = 0 (REG_TARGET motion). Returns gt_of_rois (B, T, R, 7) (the
-        regression target box), reg_valid (B, T, R) (the RoI's object exists at t), conf_target
-        (B, T, R) (the IoU ramp of the moved box against its object's GT at t; for background
-        RoIs against any GT at t), valid (B, T, R) (not padding).
+        predicted, gt_boxes_seq T of (B, G_t, 8) [box 7, class] (or (B, G_t, 10) with
+        velocity: the class is the last column), gt_obj_ids_seq T of (B, G_t) int64 (0 =
+        padding); gt_boxes (B, G, 8) and gt_obj_ids (B, G) at t = 0 (REG_TARGET motion).
+        Returns gt_of_rois (B, T, R, 7) (the regression target box), reg_valid (B, T, R) (the
+        RoI's object exists at t), conf_target (B, T, R) (the IoU ramp of the moved box against
+        its object's GT at t; for background RoIs against any GT at t), valid (B, T, R) (not
+        padding).
 
         REG_TARGET ``motion``: the RoI moved rigidly with its object from 0 to t (the object's
         rotation about its centre and its translation), so the motion at t -> 0 is zero whatever
@@ -523,13 +562,13 @@ class V3DEFHead(nn.Module):
                     match0 = (ids[:, None] > 0) & (ids[:, None] == gt_obj_ids[b][None, :])
                     start = gt_boxes[b, match0.float().argmax(dim=1), :7]
                 for k in range(num_t):
-                    gt = gt_boxes_seq[k][b]
-                    gt = gt[gt[:, 8] > 0] if gt.shape[-1] > 8 else gt[:0]
+                    real = gt_boxes_seq[k][b][:, -1] > 0  # padding rows have class 0
+                    gt, gt_ids = gt_boxes_seq[k][b][real], gt_obj_ids_seq[k][b][real]
                     moved = decode_motion(codes[b, k, :n].detach(), rois[b, :n])
                     if len(gt) == 0:
                         continue
                     # ids are 1-based per sample; a RoI's object present at t is an id match.
-                    match = (ids[:, None] > 0) & (ids[:, None] == gt[None, :, 7].long())
+                    match = (ids[:, None] > 0) & (ids[:, None] == gt_ids[None, :])
                     has = match.any(dim=1)
                     j = match.float().argmax(dim=1)
                     target = gt[j, :7]

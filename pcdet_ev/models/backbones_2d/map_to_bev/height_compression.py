@@ -24,6 +24,10 @@ class HeightCompression(nn.Module):
         ``spatial_features_stride`` int (= encoded_spconv_tensor_stride).
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("encoded_spconv_tensor", "encoded_spconv_tensor_stride")
+    BATCH_WRITES = ("spatial_features", "spatial_features_stride")
+
     CONFIG_KEYS = {
         "NUM_BEV_FEATURES": "int, required: BEV channels = the 3D backbone's output channels x "
         "its output depth (e.g. 128 * 2 = 256); checked at the first forward",

@@ -28,6 +28,10 @@ class PointPillarScatter(nn.Module):
         ``spatial_features_stride`` 1.
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("batch_size", "pillar_features", "voxel_coords")
+    BATCH_WRITES = ("spatial_features", "spatial_features_stride")
+
     CONFIG_KEYS = {
         "NUM_BEV_FEATURES": "int, required: channels of pillar_features and of the canvas "
         "(= the VFE's last NUM_FILTERS)",

@@ -24,6 +24,10 @@ class MeanVFE(nn.Module):
     voxel with 0 points gets a zero feature (the count is clamped to 1, as in OpenPCDet).
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("voxels", "voxel_num_points")
+    BATCH_WRITES = ("voxel_features",)
+
     # MeanVFE reads no key besides NAME (explicitly empty: any other key is an error).
     CONFIG_KEYS: dict = {}
 

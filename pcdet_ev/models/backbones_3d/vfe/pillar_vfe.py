@@ -79,6 +79,10 @@ class PillarVFE(nn.Module):
         tensor, for modules that read OpenPCDet's generic VFE output key).
     """
 
+    # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
+    BATCH_READS = ("voxels", "voxel_num_points", "voxel_coords")
+    BATCH_WRITES = ("voxel_features", "pillar_features")
+
     CONFIG_KEYS = {
         "WITH_DISTANCE": "bool, default false: append each point's distance ||xyz|| to the origin",
         "USE_ABSLOTE_XYZ": "bool, default true (OpenPCDet's spelling): keep the raw xyz as "
