@@ -73,13 +73,13 @@ def test_frame_helpers_are_one_implementation():
         assert getattr(blind_time, name) is getattr(frames, name), name
 
 
-def test_datasets_import_no_private_name_from_another_module():
-    """A leading underscore means "this module only": shared dataset helpers (sensor_io,
-    events, image_resize, ...) are imported by their public names."""
+def test_no_module_imports_a_private_name_from_another_module():
+    """A leading underscore means "this module only": shared helpers (datasets.sensor_io,
+    models.model_utils.cfg_values, ...) are imported by their public names, in every package."""
     import ast
 
     leaks = []
-    for path in sorted((ROOT / "pcdet_ev" / "datasets").rglob("*.py")):
+    for path in sorted((ROOT / "pcdet_ev").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.ImportFrom) and node.module != "__future__":
                 for alias in node.names:

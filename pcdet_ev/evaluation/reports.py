@@ -21,8 +21,8 @@ LEVELS = ("LEVEL_1", "LEVEL_2")
 _SHORT_LEVEL = {"LEVEL_1": "L1", "LEVEL_2": "L2"}
 
 PathLike = Union[str, os.PathLike]
-_LINESTYLES = ("-", "--", "-.", ":")
-_MARKERS = ("o", "s", "^", "v", "D", "x")
+LINESTYLES = ("-", "--", "-.", ":")
+MARKERS = ("o", "s", "^", "v", "D", "x")
 
 
 def metric_key(class_name: str, level: str = "LEVEL_2", kind: str = "AP") -> str:
@@ -263,8 +263,8 @@ def plot_ap_vs_time(
             ax.plot(
                 xs,
                 ys,
-                linestyle=_LINESTYLES[m % len(_LINESTYLES)],
-                marker=_MARKERS[m % len(_MARKERS)],
+                linestyle=LINESTYLES[m % len(LINESTYLES)],
+                marker=MARKERS[m % len(MARKERS)],
                 markersize=4,
                 label=str(method),
             )

@@ -17,10 +17,10 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..evaluation.reports import _LINESTYLES, _MARKERS, mean_key
+from ..evaluation.reports import LINESTYLES, MARKERS, mean_key
 from ..utils.box_utils import boxes_to_corners_3d
 from ..utils.calibration import Calibration
-from .sample_plots import _boxes7, _figure, project_box_edges
+from .sample_plots import boxes7, new_figure, project_box_edges
 
 __all__ = [
     "GT_COLOR",
@@ -68,7 +68,7 @@ def _record(item: Any, allowed: Sequence[str], name: str) -> Dict[str, Any]:
 
 def _boxes(boxes: Any, name: str) -> np.ndarray:
     """Boxes (G, 7 + C) or None -> (G, 7) float64."""
-    return np.zeros((0, 7)) if boxes is None else _boxes7(boxes, name)
+    return np.zeros((0, 7)) if boxes is None else boxes7(boxes, name)
 
 
 def _out(path: PathLike) -> Path:
@@ -160,7 +160,7 @@ def snapshot_strip(
     head_px, pad_px = 16, 4
     heights = [round(col_width_px * im.shape[0] / im.shape[1]) for im in images]
     total_w, total_h = 2 * col_width_px + pad_px, sum(heights) + len(rows) * head_px
-    fig, canvas = _figure(total_w, total_h)
+    fig, canvas = new_figure(total_w, total_h)
     fig.patch.set_facecolor("white")
     top = total_h
     for p, img, row_h in zip(rows, images, heights):
@@ -264,7 +264,7 @@ def bev_plot(
     gts = [_boxes(r.get("gt_boxes"), f"frames[{i}].gt_boxes") for i, r in enumerate(recs)]
     pts = _points2(points)
     x0, x1, y0, y1 = _bev_range(point_cloud_range, preds + gts, pts)
-    fig, canvas = _figure(size_px, int(size_px * 0.9))
+    fig, canvas = new_figure(size_px, int(size_px * 0.9))
     ax = fig.add_axes((0.09, 0.08, 0.72, 0.86))
     cax = fig.add_axes((0.84, 0.08, 0.03, 0.86))
     if len(pts):
@@ -435,7 +435,7 @@ def ap_vs_time_plot(
     """Writes a PNG: one line per method of {name: (times_ms (T,), values (T,))}, values times
     scale (100 for fractions, 1 for %); names containing highlight (case, '-' and '_' ignored)
     are drawn bold on top."""
-    fig, canvas = _figure(720, 480, dpi=120)
+    fig, canvas = new_figure(720, 480, dpi=120)
     ax = fig.add_subplot(1, 1, 1)
     key = highlight.lower().replace("-", "").replace("_", "")
     for m, (name, (times, values)) in enumerate(curves.items()):
@@ -446,8 +446,8 @@ def ap_vs_time_plot(
         bold = bool(key) and key in str(name).lower().replace("-", "").replace("_", "")
         style = dict(lw=2.8, color="#d62728", zorder=5, markersize=6) if bold else dict(
             lw=1.3, color=f"C{m % 10 if m % 10 != 3 else 9}", alpha=0.85, markersize=4)  # fmt: skip
-        ax.plot(xs, ys, linestyle="-" if bold else _LINESTYLES[m % len(_LINESTYLES)],
-                marker=_MARKERS[m % len(_MARKERS)], label=str(name), **style)  # fmt: skip
+        ax.plot(xs, ys, linestyle="-" if bold else LINESTYLES[m % len(LINESTYLES)],
+                marker=MARKERS[m % len(MARKERS)], label=str(name), **style)  # fmt: skip
     ax.set_xlabel("elapsed blind time since the last LiDAR frame (ms)")
     ax.set_ylabel(ylabel)
     ax.set_title(title or f"{ylabel} vs elapsed blind time", fontsize=10)

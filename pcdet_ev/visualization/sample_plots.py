@@ -30,7 +30,7 @@ EVENT_COLORS = {1: (1.0, 0.0, 0.0), -1: (0.0, 0.0, 1.0)}  # positive red, negati
 BOX_COLORS = ("#00ff00", "#ffff00")  # t = 0 green, blind time yellow
 
 
-def _figure(width_px: int, height_px: int, dpi: int = 100) -> Tuple[Any, Any]:
+def new_figure(width_px: int, height_px: int, dpi: int = 100) -> Tuple[Any, Any]:
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -42,7 +42,7 @@ def _figure(width_px: int, height_px: int, dpi: int = 100) -> Tuple[Any, Any]:
     return fig, FigureCanvasAgg(fig)
 
 
-def _boxes7(boxes: Any, name: str) -> np.ndarray:
+def boxes7(boxes: Any, name: str) -> np.ndarray:
     arr = np.asarray(boxes, dtype=np.float64)
     if arr.size == 0:
         return np.zeros((0, 7))
@@ -55,7 +55,7 @@ def project_box_edges(boxes: Any, calib: Calibration) -> Tuple[np.ndarray, np.nd
     """Boxes (G, 7 + C) in the LiDAR frame -> edge segments (M, 12, 2, 2) float64 in pixels
     ((u, v) of both ends) of the M boxes whose 8 corners are all in front of the camera, and
     the (G,) bool mask of those boxes. Boxes partly behind the camera are skipped, not clipped."""
-    b = _boxes7(boxes, "boxes")
+    b = boxes7(boxes, "boxes")
     if len(b) == 0:
         return np.zeros((0, 12, 2, 2)), np.zeros(0, dtype=bool)
     corners = boxes_to_corners_3d(b)  # (G, 8, 3)
@@ -102,7 +102,7 @@ def plot_image_overlay(
     h, w = img.shape[:2]
     if scale < 1:
         raise ValueError(f"scale: expected an int >= 1, got {scale}")
-    fig, canvas = _figure(w * scale, h * scale)
+    fig, canvas = new_figure(w * scale, h * scale)
     ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
     ax.imshow(img, interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
     for k, boxes in enumerate(boxes_seq):
@@ -145,14 +145,14 @@ def plot_bev(
         pts = np.zeros((0, 3))
     if pts.ndim != 2 or pts.shape[1] < 2:
         raise ValueError(f"points: expected (N, >= 2), got shape {pts.shape}")
-    fig, canvas = _figure(size_px, size_px)
+    fig, canvas = new_figure(size_px, size_px)
     ax = fig.add_subplot(1, 1, 1)
     ax.set_facecolor("black")
     # Lateral y on the horizontal axis, flipped so +y (left of the ego) is drawn on the left.
     ax.scatter(-pts[:, 1], pts[:, 0], s=0.5, c="#b0b0b0", linewidths=0)
     extent = [pts[:, :2]] if len(pts) else []
     for k, boxes in enumerate(boxes_seq):
-        b = _boxes7(boxes, f"boxes_seq[{k}]")
+        b = boxes7(boxes, f"boxes_seq[{k}]")
         color = BOX_COLORS[k % len(BOX_COLORS)]
         label = labels[k] if k < len(labels) else None
         if len(b) == 0:

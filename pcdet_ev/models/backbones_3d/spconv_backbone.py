@@ -23,6 +23,7 @@ from torch import nn
 
 from ...ops.sparse import SparseConv3d, SparseConvTensor, SparseModule, SparseSequential, SubMConv3d
 from ...registry import BACKBONE_3D
+from ..model_utils.cfg_values import is_positive_int, positive_int
 
 __all__ = [
     "SparseBasicBlock",
@@ -154,23 +155,12 @@ def _channel_list(model_cfg: Optional[Mapping[str, Any]], default: Sequence[int]
         isinstance(value, (str, bytes))
         or not isinstance(value, Sequence)
         or len(value) != 4
-        or not all(_is_positive_int(v) for v in value)
+        or not all(is_positive_int(v) for v in value)
     ):
         raise ValueError(
             f"BACKBONE_3D.{key}: expected 4 positive ints (x_conv1..x_conv4), got {value!r}"
         )
     return [int(v) for v in value]
-
-
-def _positive_int(model_cfg: Optional[Mapping[str, Any]], key: str, default: int) -> int:
-    value = _cfg_get(model_cfg, key, default)
-    if not _is_positive_int(value):
-        raise ValueError(f"BACKBONE_3D.{key}: expected a positive int, got {value!r}")
-    return int(value)
-
-
-def _is_positive_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0
 
 
 def sparse_shape_from_grid(grid_size: Sequence[int]) -> List[int]:
@@ -211,7 +201,7 @@ class _SparseBackbone8xBase(nn.Module):
         input_channels: int,
         grid_size: Sequence[int],
     ) -> None:
-        if not _is_positive_int(input_channels):
+        if not is_positive_int(input_channels):
             raise ValueError(f"input_channels: expected a positive int, got {input_channels!r}")
         self.model_cfg = {} if model_cfg is None else model_cfg
         self.input_channels = int(input_channels)
@@ -312,7 +302,7 @@ class VoxelBackBone8x(_SparseBackbone8xBase):
         super().__init__()
         self._init_common(model_cfg, input_channels, grid_size)
         c1, c2, c3, c4 = _channel_list(model_cfg, (16, 32, 64, 64))
-        c_out = _positive_int(model_cfg, "NUM_OUT_FEATURES", 128)
+        c_out = positive_int(model_cfg, "NUM_OUT_FEATURES", 128, "BACKBONE_3D")
         last_pad = _cfg_get(model_cfg, "last_pad", 0)
         block = post_act_block
 
@@ -374,7 +364,7 @@ class VoxelResBackBone8x(_SparseBackbone8xBase):
         super().__init__()
         self._init_common(model_cfg, input_channels, grid_size)
         c1, c2, c3, c4 = _channel_list(model_cfg, (16, 32, 64, 128))
-        c_out = _positive_int(model_cfg, "NUM_OUT_FEATURES", c4)
+        c_out = positive_int(model_cfg, "NUM_OUT_FEATURES", c4, "BACKBONE_3D")
         last_pad = _cfg_get(model_cfg, "last_pad", 0)
         use_bias = _cfg_get(model_cfg, "USE_BIAS", None)
         block = post_act_block

@@ -19,7 +19,8 @@ import torch
 from torch import nn
 
 from ...registry import EVENT_BACKBONE
-from .resnet_fpn import OUTPUT_STRIDE, ResNetFPN, _int_list, _positive_int
+from ..model_utils.cfg_values import int_list, positive_int
+from .resnet_fpn import OUTPUT_STRIDE, ResNetFPN
 
 __all__ = ["EventResNetFPN", "EventSmallConv", "check_event_voxels"]
 
@@ -40,6 +41,7 @@ class EventResNetFPN(ResNetFPN):
     """ResNetFPN over the NUM_BINS event bins (no input normalisation: the voxel grid is already
     normalised over its non-zero cells). Keys as IMAGE_BACKBONE ResNetFPN's."""
 
+    SECTION = "EVENT_BACKBONE"
     CONFIG_KEYS = {
         k: v
         for k, v in ResNetFPN.CONFIG_KEYS.items()
@@ -75,13 +77,13 @@ class EventSmallConv(nn.Module):
         model_cfg = model_cfg or {}
         self.model_cfg = model_cfg
         self.input_channels = int(input_channels)
-        filters = _int_list(model_cfg, "NUM_FILTERS", [16, 32, 32], low=1)
+        filters = int_list(model_cfg, "NUM_FILTERS", [16, 32, 32], 1, "EVENT_BACKBONE")
         if len(filters) < 2:
             raise ValueError(
                 f"EVENT_BACKBONE.NUM_FILTERS: expected at least two widths (the two stride-2 "
                 f"blocks), got {filters}"
             )
-        out = _positive_int(model_cfg, "OUT_CHANNELS", 32)
+        out = positive_int(model_cfg, "OUT_CHANNELS", 32, "EVENT_BACKBONE")
         layers: List[nn.Module] = []
         c_in = self.input_channels
         for i, width in enumerate(filters):

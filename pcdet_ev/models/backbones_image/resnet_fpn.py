@@ -19,6 +19,7 @@ from torch import nn
 
 from ...config import ROOT_DIR
 from ...registry import IMAGE_BACKBONE
+from ..model_utils.cfg_values import int_list, positive_int
 
 __all__ = ["BasicBlock", "ResNetFPN"]
 
@@ -59,27 +60,6 @@ class BasicBlock(nn.Module):
         out = torch.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
         return torch.relu(out + identity)
-
-
-def _int_list(
-    model_cfg: Mapping[str, Any], key: str, default: Sequence[int], low: int
-) -> List[int]:
-    value = model_cfg.get(key, default)
-    ok = not isinstance(value, (str, bytes)) and isinstance(value, Sequence) and len(value) > 0
-    if ok:
-        ok = all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in value)
-    if not ok:
-        raise ValueError(
-            f"IMAGE_BACKBONE.{key}: expected a non-empty list of ints >= {low}, got {value!r}"
-        )
-    return [int(v) for v in value]
-
-
-def _positive_int(model_cfg: Mapping[str, Any], key: str, default: int) -> int:
-    value = model_cfg.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"IMAGE_BACKBONE.{key}: expected a positive int, got {value!r}")
-    return value
 
 
 def _float_list(
@@ -132,6 +112,7 @@ class ResNetFPN(nn.Module):
     BATCH_READS = ("images",)
     BATCH_WRITES = ("image_features", "image_features_stride")
 
+    SECTION = "IMAGE_BACKBONE"  # the MODEL section named in config errors
     CONFIG_KEYS = {
         "STEM_CHANNELS": "int, default 16: width of the stride-4 stem (two 3x3 stride-2 convs)",
         "LAYER_NUMS": "list of int, default [1, 1, 1, 1]: BasicBlocks per stage; 1 to 4 stages "
@@ -162,21 +143,21 @@ class ResNetFPN(nn.Module):
         input_channels = int(input_channels)
         self.model_cfg = model_cfg
         self.input_channels = input_channels
-        stem = _positive_int(model_cfg, "STEM_CHANNELS", 16)
-        layer_nums = _int_list(model_cfg, "LAYER_NUMS", [1, 1, 1, 1], low=1)
-        filters = _int_list(model_cfg, "NUM_FILTERS", [16, 32, 64, 128], low=1)
+        stem = positive_int(model_cfg, "STEM_CHANNELS", 16, self.SECTION)
+        layer_nums = int_list(model_cfg, "LAYER_NUMS", [1, 1, 1, 1], 1, self.SECTION)
+        filters = int_list(model_cfg, "NUM_FILTERS", [16, 32, 64, 128], 1, self.SECTION)
         if len(layer_nums) > MAX_STAGES:
             raise ValueError(
-                f"IMAGE_BACKBONE.LAYER_NUMS: at most {MAX_STAGES} stages (strides 4..32), "
+                f"{self.SECTION}.LAYER_NUMS: at most {MAX_STAGES} stages (strides 4..32), "
                 f"got {layer_nums}"
             )
         if len(filters) != len(layer_nums):
             raise ValueError(
-                f"IMAGE_BACKBONE.NUM_FILTERS: expected {len(layer_nums)} values (one per "
+                f"{self.SECTION}.NUM_FILTERS: expected {len(layer_nums)} values (one per "
                 f"LAYER_NUMS stage), got {filters}"
             )
-        fpn = _positive_int(model_cfg, "FPN_CHANNELS", 32)
-        out = _positive_int(model_cfg, "OUT_CHANNELS", 32)
+        fpn = positive_int(model_cfg, "FPN_CHANNELS", 32, self.SECTION)
+        out = positive_int(model_cfg, "OUT_CHANNELS", 32, self.SECTION)
         rgb = input_channels == 3
         mean = _float_list(
             model_cfg, "NORMALIZE_MEAN", IMAGENET_MEAN if rgb else None, input_channels
@@ -229,7 +210,7 @@ class ResNetFPN(nn.Module):
         if pretrained is not None:
             if not isinstance(pretrained, (str, Path)):
                 raise ValueError(
-                    f"IMAGE_BACKBONE.PRETRAINED: expected a path or null, got {pretrained!r}"
+                    f"{self.SECTION}.PRETRAINED: expected a path or null, got {pretrained!r}"
                 )
             self.load_pretrained(resolve_pretrained_path(str(pretrained)))
 
@@ -248,11 +229,11 @@ class ResNetFPN(nn.Module):
         """Loads a state dict saved from a ResNetFPN of the same config; FileNotFoundError if
         `path` is missing, ValueError listing missing / unexpected / mis-shaped keys."""
         if not path.is_file():
-            raise FileNotFoundError(f"IMAGE_BACKBONE.PRETRAINED: no such file: {path}")
+            raise FileNotFoundError(f"{self.SECTION}.PRETRAINED: no such file: {path}")
         state = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(state, Mapping):
             raise ValueError(
-                f"IMAGE_BACKBONE.PRETRAINED: {path} holds a {type(state).__name__}, expected a "
+                f"{self.SECTION}.PRETRAINED: {path} holds a {type(state).__name__}, expected a "
                 f"state dict (torch.save(module.state_dict(), path))"
             )
         own = self.state_dict()
@@ -274,7 +255,7 @@ class ResNetFPN(nn.Module):
                 if keys
             ]
             raise ValueError(
-                f"IMAGE_BACKBONE.PRETRAINED: {path} does not match this ResNetFPN config: "
+                f"{self.SECTION}.PRETRAINED: {path} does not match this ResNetFPN config: "
                 + "; ".join(parts)
             )
         self.load_state_dict(state, strict=True)

@@ -38,7 +38,7 @@ KACC_SUM = 2.0**-53  # polygon2d.cc AccSum kAccSum
 DBL_MIN = np.finfo(np.float64).tiny
 
 # The chase visits at most 2 * 8 edge pairs and appends at most 2 points per step.
-_MAX_INTER = 40
+MAX_INTER = 40
 
 
 @intrinsic
@@ -264,7 +264,7 @@ def intersection_area(pp, pbb, a, qq, qbb, b, buf):
     """Area of polygons pp[a] and qq[b] as Polygon2d::ComputeIntersectionArea(p, q) computes it.
 
     pp, qq: (N, 4, 2) float64 CCW corners; pbb, qbb: (N, 4) float64 [xmin, ymin, xmax, ymax];
-    buf (_MAX_INTER, 2) float64 is scratch.
+    buf (MAX_INTER, 2) float64 is scratch.
     """
     if (
         pbb[a, 0] > qbb[b, 2]
@@ -453,7 +453,7 @@ def iou3d_matrix(boxes_a, boxes_b):
     fa = box_prefilter(boxes_a, ca)
     fb = box_prefilter(boxes_b, cb)
     out = np.zeros((boxes_a.shape[0], boxes_b.shape[0]))
-    buf = np.empty((_MAX_INTER, 2))
+    buf = np.empty((MAX_INTER, 2))
     for i in range(boxes_a.shape[0]):
         for j in range(boxes_b.shape[0]):
             if may_overlap(fa, i, fb, j):

@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .box_iou import _MAX_INTER, box_corners, box_prefilter, corner_bboxes, iou3d_pair, may_overlap
+from .box_iou import MAX_INTER, box_corners, box_prefilter, corner_bboxes, iou3d_pair, may_overlap
 from .hungarian import hungarian_into
 
 KMAX_IOU = np.float32(1000000.0)  # iou.cc kMaxIoU
@@ -86,7 +86,7 @@ def match_weights(pd_boxes, gt_boxes, thr):
     bg = corner_bboxes(cg)
     fp = box_prefilter(pd_boxes, cp)
     fg = box_prefilter(gt_boxes, cg)
-    buf = np.empty((_MAX_INTER, 2))
+    buf = np.empty((MAX_INTER, 2))
     for i in range(n_pd):
         for j in range(n_gt):
             if not may_overlap(fp, i, fg, j):
