@@ -7,7 +7,8 @@ chain; each module reads and writes only what it declares, and over all runs eve
 is used. Every key a loader produces and every declared key is a row of the BATCH_DICT.md
 table. The training steps backpropagate into every trainable parameter: these runs are the
 input recipe of the DENSE_HEAD, ROI_HEAD, DETECTOR and DATASET registry kinds
-(helpers.WHOLE_BATCH_KINDS; test_backbones_3d covers the other kinds module by module).
+(helpers.WHOLE_BATCH_KINDS; test_backbones_3d covers the other kinds module by module, the
+event encoders included: they map a tensor to a tensor and declare no batch keys).
 """
 
 from __future__ import annotations
@@ -110,14 +111,17 @@ def _cases(synth_root, dsec_root):
     }
     rcnn = _synth_cfg("stage1_rcnn.yaml", synth_root, **voxel_rcnn)
     rcnn.MODEL.BACKBONE_3D.NUM_OUT_FEATURES = 64  # HeightCompression's 128 = 64 x depth 2
+    dsec = dsec_model_cfg(DSEC / "ev3dod_small.yaml", dsec_root)
+    # The paper's 10 training blind times x 128 RoIs cost 30 s here; the keys are the same.
+    dsec.DATA_CONFIG.BLIND_TIMES.train = 2
+    dsec.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
     return {
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
         "synth/stage1_rcnn": (_synth_cfg("stage1_rcnn.yaml", synth_root), both),
         "synth/voxel_rcnn": (rcnn, train),
-        "synth/ev3dod": (_synth_cfg("ev3dod.yaml", synth_root), train),
         "synth/ev3dod_small": (_synth_cfg("ev3dod_small.yaml", synth_root), both),
-        "dsec/ev3dod_small": (dsec_model_cfg(DSEC / "ev3dod_small.yaml", dsec_root), both),
+        "dsec/ev3dod_small": (dsec, both),
     }
 
 
@@ -256,7 +260,7 @@ def test_every_registered_batch_module_detector_and_dataset_ran(runs):
         for kind, classes in run["built"].items():
             ran[kind] |= classes
     kinds = WHOLE_BATCH_KINDS | {"VFE", "BACKBONE_3D", "MAP_TO_BEV", "BACKBONE_2D"}
-    for kind in sorted(kinds | {"IMAGE_BACKBONE", "EVENT_BACKBONE"}):
+    for kind in sorted(kinds | {"IMAGE_BACKBONE"}):
         missing = sorted(n for n, cls in REGISTRIES[kind].items() if cls not in ran[kind])
         assert not missing, f"{kind}: no contract run builds {missing}; add a case"
 

@@ -150,7 +150,7 @@ def test_training_step_trains_events_not_stage1(name, tiny_synth_root):
     assert not any(id(p) in trainable for m in model.module_list for p in m.parameters())
     ret, tb_dict, _ = model(batch)
     assert model.active_calls == 2  # once per sample, for its 3 blind times
-    assert tb_dict["ev_num_fg"] > 0 and math.isfinite(float(ret["loss"]))
+    assert tb_dict["ev_num_fg"] > 0 and math.isfinite(ret["loss"].detach().item())
     ret["loss"].backward()
     grads = [p.grad for p in model.event_backbone.parameters()]
     assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0
