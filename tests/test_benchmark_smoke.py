@@ -28,3 +28,34 @@ def test_data_benchmark_quick(capsys):
     out = capsys.readouterr().out
     assert "[generation]" in out and "[loading]" in out
     assert "10 blind times" in out and "training batch: median" in out
+
+
+def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding():
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location(
+        "motion_recovery", BENCH.parent / "motion_recovery.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rng = np.random.default_rng(0)
+    boxes0 = np.concatenate([rng.uniform(5, 40, (4, 2)), np.ones((4, 5))], axis=1)
+    velocity = rng.normal(0, 5, (4, 2))
+    annos, right, held = [], [], []
+    for k in range(10):
+        moved = boxes0.copy()
+        moved[:, :2] += velocity * k * 0.01
+        annos.append({"gt_boxes_lidar": moved, "name": np.array(["Vehicle"] * 4),
+                      "obj_ids": np.arange(1, 5)})  # fmt: skip
+        common = {"frame_id": "seq_000", "time_index": k, "score": np.ones(4),
+                  "name": np.array(["Vehicle"] * 4)}  # fmt: skip
+        right.append({**common, "boxes_lidar": moved})
+        held.append({**common, "boxes_lidar": boxes0})
+    labels = {"seq_000": annos}
+    for preds, slope in ((right, 1.0), (held, 0.0)):
+        acc = module.motion_recovery(preds, labels, score=0.3)
+        for k in range(1, 10):
+            a = acc[("Vehicle", k)]
+            true, pred = np.array(a["true"]), np.array(a["pred"])
+            assert len(true) == 4
+            assert abs((pred * true).sum() / (true * true).sum() - slope) < 1e-9
