@@ -38,10 +38,11 @@ from ...registry import ROI_HEAD
 from ...utils import box_utils, loss_utils
 from ...utils.common_utils import limit_period
 from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
-from .roi_head_template import make_fc_layers
+from .roi_head_template import make_fc_layers, resolve_section
 
 __all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion", "rigid_follow"]
 
+_PATH = "MODEL.EVENT_ROI_HEAD"
 FUSION_MODES = ("after", "before", "lidar_only", "event_only")
 SCORE_FUSIONS = ("product", "sqrt", "none")
 
@@ -80,23 +81,6 @@ LOSS_DEFAULTS: Dict[str, Any] = {
     "SCORE_WEIGHT": 1.0,
     "CODE_WEIGHTS": [1.0, 1.0, 1.0, 1.0],
 }
-
-
-def _section(
-    cfg: Mapping[str, Any], key: str, defaults: Mapping[str, Any], parent: str = ""
-) -> Dict[str, Any]:
-    """cfg[key] over `defaults`; ConfigError naming MODEL.EVENT_ROI_HEAD.<parent><key> for a
-    key `defaults` does not have."""
-    raw = cfg.get(key, None) or {}
-    path = f"MODEL.EVENT_ROI_HEAD.{parent}{key}"
-    if not isinstance(raw, Mapping):
-        raise ConfigError(f"{path}: expected a mapping, got {raw!r}")
-    unknown = sorted(set(raw) - set(defaults))
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(defaults))})"
-        )
-    return {**defaults, **raw}
 
 
 # ---------------------------------------------------------------------------------- coding
@@ -200,7 +184,7 @@ class V3DEFHead(nn.Module):
         self.use_events = self.fusion in ("after", "before", "event_only")
         self.pool_cfg, self.target_cfg = parsed["ROI_GRID_POOL"], parsed["TARGET_CONFIG"]
         self.loss_cfg = parsed["LOSS_CONFIG"]
-        self.jitter_cfg = {**TARGET_DEFAULTS["GT_JITTER"], **(self.target_cfg["GT_JITTER"] or {})}
+        self.jitter_cfg = self.target_cfg["GT_JITTER"]  # defaults filled in by resolve_config
         self.grid_size = int(self.pool_cfg["GRID_SIZE"])
         self.sources = list(self.pool_cfg["FEATURES_SOURCE"])
         self.event_channels = int(event_channels)
@@ -291,7 +275,12 @@ class V3DEFHead(nn.Module):
                 "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
                 "are fused at the voxel centroids)"
             )
-        target = _section(model_cfg, "TARGET_CONFIG", TARGET_DEFAULTS)
+        target = resolve_section(
+            model_cfg.get("TARGET_CONFIG"),
+            TARGET_DEFAULTS,
+            f"{_PATH}.TARGET_CONFIG",
+            nested=("GT_JITTER",),
+        )
         if target["REG_TARGET"] not in ("motion", "box"):
             raise ConfigError(
                 "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.REG_TARGET: expected motion or box, got "
@@ -302,19 +291,23 @@ class V3DEFHead(nn.Module):
                 "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
                 f"<= 1, got {target['CONF_IOU_LOW']}, {target['CONF_IOU_HIGH']}"
             )
-        _section(target, "GT_JITTER", TARGET_DEFAULTS["GT_JITTER"], "TARGET_CONFIG.")
-        pool = _section(model_cfg, "ROI_GRID_POOL", GRID_DEFAULTS)
+        pool = resolve_section(
+            model_cfg.get("ROI_GRID_POOL"), GRID_DEFAULTS, f"{_PATH}.ROI_GRID_POOL"
+        )
         layers = pool["POOL_LAYERS"]
         if not isinstance(layers, Mapping):
-            path = "MODEL.EVENT_ROI_HEAD.ROI_GRID_POOL.POOL_LAYERS"
-            raise ConfigError(f"{path}: expected a mapping, got {layers!r}")
-        for src in layers:
-            _section(layers, src, LAYER_KEYS, "ROI_GRID_POOL.POOL_LAYERS.")
+            raise ConfigError(
+                f"{_PATH}.ROI_GRID_POOL.POOL_LAYERS: expected a mapping, got {layers!r}"
+            )
+        for src, layer in layers.items():
+            resolve_section(layer, LAYER_KEYS, f"{_PATH}.ROI_GRID_POOL.POOL_LAYERS.{src}")
         return {
             "head": cfg,
             "ROI_GRID_POOL": pool,
             "TARGET_CONFIG": target,
-            "LOSS_CONFIG": _section(model_cfg, "LOSS_CONFIG", LOSS_DEFAULTS),
+            "LOSS_CONFIG": resolve_section(
+                model_cfg.get("LOSS_CONFIG"), LOSS_DEFAULTS, f"{_PATH}.LOSS_CONFIG"
+            ),
         }
 
     @classmethod
