@@ -75,7 +75,7 @@ def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: tor
             grid = events_to_voxel_grid(ev[:, 1].astype(np.int64), ev[:, 2].astype(np.int64),
                                         ev[:, 3], ev[:, 4], bins, h, w, True, 0.0, t1)  # fmt: skip
             voxels = torch.from_numpy(grid).to(device)[None, None]
-            model.blind_step(state, voxels, 1)
+            model.blind_step(state, voxels, args.t)
 
         act = timed(active, 2, args.iters)
         bl = timed(blind, 3, args.iters * 3)

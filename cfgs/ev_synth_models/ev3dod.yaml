@@ -30,6 +30,10 @@ MODEL:
     # paper's product p0 * p_{0->t} (SCORE_FUSION product; sqrt: the official sqrt(p0 * p))
     # measured 3.3 mAPH L2 lower on the synthetic val (docs/MODEL_ZOO.md, Stage 2).
     SCORE_FUSION: none
+    # Not in the paper (docs/MODEL_ZOO.md, Stage 2): TIME_INPUT True tells the head the window
+    # length t; MOTION_PARAM rate has it predict a motion per period, scaled by t.
+    TIME_INPUT: False
+    MOTION_PARAM: window
     # The official FC widths are 128; 64 keeps the shipped checkpoint (frozen stage 1 + stage 2,
     # float16) under 20 MB: the first shared layer alone is 2 x (216 x 96) x width weights.
     SHARED_FC: [64, 64]

@@ -263,7 +263,8 @@ class StreamingDetector:
             grid = self.event_grid(t_us)
             mid = time.perf_counter()
             voxels = torch.from_numpy(grid).to(self.device)[None, None]
-            pred = self.model.blind_step(self.state, voxels, 1)[0][0]
+            elapsed = (t_us - t0) / self.period_us
+            pred = self.model.blind_step(self.state, voxels, elapsed)[0][0]
             answer = self._answer(pred, t_us)
             self.timings = {"grid_ms": 1e3 * (mid - start),
                             "model_ms": 1e3 * (time.perf_counter() - mid)}  # fmt: skip

@@ -137,7 +137,7 @@ class Ev3DOD(CenterPoint):
             # t = 0 is stage 1's own answer: only the t > 0 slots run the event path.
             slots = torch.nonzero((times > 0).any(dim=0), as_tuple=True)[0]
             voxels = batch_dict["event_voxels"][:, slots] if "event_voxels" in batch_dict else None
-            blind = self.blind_step(state, voxels, slots.numel())
+            blind = self.blind_step(state, voxels, times[:, slots])
             outputs = []
             for b, pred0 in enumerate(state["preds0"]):
                 per_slot = iter(blind[b])
@@ -156,7 +156,7 @@ class Ev3DOD(CenterPoint):
         ctx = head.prepare(batch_dict, rois)
         context = {"ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}
         voxels = batch_dict["event_voxels"] if head.use_events else None
-        codes, logits = self._codes(context, voxels, times.shape[1])
+        codes, logits = self._codes(context, voxels, times)
         targets = head.assign_targets(
             rois,
             labels,
@@ -167,7 +167,8 @@ class Ev3DOD(CenterPoint):
             batch_dict["gt_boxes"],
             batch_dict["gt_obj_ids"],
         )
-        head.forward_ret_dict = {"codes": codes, "logits": logits, "rois": rois, **targets}
+        head.forward_ret_dict = {"codes": codes, "logits": logits, "rois": rois, "times": times,
+                                 **targets}  # fmt: skip
         loss, tb_dict = head.get_loss()
         return {"loss": loss}, tb_dict, {}
 
@@ -183,15 +184,19 @@ class Ev3DOD(CenterPoint):
 
     @torch.no_grad()
     def blind_step(
-        self, state: Mapping[str, Any], event_voxels: Any, num_times: int
+        self, state: Mapping[str, Any], event_voxels: Any, times: Any
     ) -> List[List[dict]]:
-        """Eval: the boxes of each sample at `num_times` blind times from their event voxel
-        grids event_voxels (B, S, bins, H, W) (None without an event path) -> per sample a list
-        of S pred_dicts {pred_boxes B_t, pred_scores p_t = p0 * p_{0->t}, pred_labels}."""
+        """Eval: the boxes of each sample at S blind times times (B, S) (fractions of the
+        period; a float is one time for every sample) from their event voxel grids
+        event_voxels (B, S, bins, H, W) of [0, t) (None without an event path) -> per sample a
+        list of S pred_dicts {pred_boxes B_t, pred_scores p_t = p0 * p_{0->t}, pred_labels}."""
         rois, labels = state["rois"], state["labels"]
+        if not isinstance(times, torch.Tensor):
+            times = torch.full((len(state["preds0"]), 1), float(times), device=rois.device)
+        num_times = times.shape[1]
         codes = logits = None
         if state["ctx"] is not None and num_times > 0:
-            codes, logits = self._codes(state, event_voxels, num_times)
+            codes, logits = self._codes(state, event_voxels, times)
         head = self.event_roi_head
         outputs = []
         for b, pred0 in enumerate(state["preds0"]):
@@ -212,10 +217,10 @@ class Ev3DOD(CenterPoint):
         return outputs
 
     def _codes(
-        self, state: Mapping[str, Any], event_voxels: Any, num_times: int
+        self, state: Mapping[str, Any], event_voxels: Any, times: torch.Tensor
     ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Motion codes (B, S, R, 4) and confidence logits (B, S, R) of the S = num_times
-        windows: all of them run as one batch through the event encoder and the head."""
+        """Motion codes (B, S, R, 4) and confidence logits (B, S, R) of the S windows [0, t),
+        times (B, S): all of them run as one batch through the event encoder and the head."""
         head = self.event_roi_head
         features, stride = None, 4.0
         if head.use_events:
@@ -223,12 +228,8 @@ class Ev3DOD(CenterPoint):
             feats = self.event_backbone(event_voxels.flatten(0, 1))
             features = feats.view(b, s, *feats.shape[1:])
             stride = float(self.event_backbone.feature_stride)
-        codes, logits = head.blind(state["ctx"], features, stride, state["calib_K"],
-                                   state["T_cam_lidar"], state["image_shape"])  # fmt: skip
-        if features is None:  # no event path: one motion for every t
-            codes = codes.expand(-1, num_times, -1, -1)
-            logits = logits.expand(-1, num_times, -1)
-        return codes, logits
+        return head.blind(state["ctx"], features, stride, state["calib_K"], state["T_cam_lidar"],
+                          state["image_shape"], times.to(state["calib_K"].device))  # fmt: skip
 
 
 _CAMERA_KEYS = ("calib_K", "T_cam_lidar", "image_shape")

@@ -45,12 +45,15 @@ __all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion", "
 _PATH = "MODEL.EVENT_ROI_HEAD"
 FUSION_MODES = ("after", "before", "lidar_only", "event_only")
 SCORE_FUSIONS = ("product", "sqrt", "none")
+MOTION_PARAMS = ("window", "rate")
 
 DEFAULTS: Dict[str, Any] = {
     "FUSION": "after",
     "NONEMPTY_MASK": True,
     "MOTION_CONFIDENCE": True,
     "SCORE_FUSION": "product",
+    "TIME_INPUT": False,
+    "MOTION_PARAM": "window",
     "SHARED_FC": [128, 128],
     "REG_FC": [128, 128],
     "CLS_FC": [128, 128],
@@ -148,6 +151,12 @@ class V3DEFHead(nn.Module):
         "MOTION_CONFIDENCE": "bool, default True: p_t = p0 * p_{0->t} (False: p_t = p0)",
         "SCORE_FUSION": "product (the paper: p0 * p) | sqrt (the official: sqrt(p0 * p)) | none "
         "(p_t = p0: the confidence head trains but does not rescore)",
+        "TIME_INPUT": "bool, default False (the paper): add a learned term of the window length t "
+        "to the first shared FC layer (the voxel grid normalises time over [0, t), so the "
+        "events alone do not say how long the window is)",
+        "MOTION_PARAM": "window (default, the paper: the head predicts the motion of [0, t)) | "
+        "rate (it predicts a motion per period, scaled by t: M = t * rate, zero at t = 0; the "
+        "regression loss is on the rate, one target for every t of a constant-velocity object)",
         "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
         "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
         "(NONEMPTY_MASK False: per grid point)",
@@ -180,6 +189,8 @@ class V3DEFHead(nn.Module):
         self.score_fusion = str(cfg["SCORE_FUSION"])
         self.nonempty_mask = bool(cfg["NONEMPTY_MASK"])
         self.motion_confidence = bool(cfg["MOTION_CONFIDENCE"])
+        self.time_input = bool(cfg["TIME_INPUT"])
+        self.motion_param = str(cfg["MOTION_PARAM"])
         self.use_lidar = self.fusion in ("after", "before", "lidar_only")
         self.use_events = self.fusion in ("after", "before", "event_only")
         self.pool_cfg, self.target_cfg = parsed["ROI_GRID_POOL"], parsed["TARGET_CONFIG"]
@@ -242,6 +253,7 @@ class V3DEFHead(nn.Module):
             raise ConfigError("MODEL.EVENT_ROI_HEAD.SHARED_FC: expected at least one width")
         self.lidar_fc0 = nn.Linear(g3 * lidar_width, shared[0], bias=False) if lidar_width else None
         self.event_fc0 = nn.Linear(g3 * event_width, shared[0], bias=False) if event_width else None
+        self.time_fc = nn.Linear(1, shared[0], bias=False) if self.time_input else None
         dp = float(cfg["DP_RATIO"])
         rest, width = make_fc_layers(shared[0], shared[1:], dp)
         self.shared_fc_rest = nn.Sequential(
@@ -269,6 +281,11 @@ class V3DEFHead(nn.Module):
             raise ConfigError(
                 f"MODEL.EVENT_ROI_HEAD.SCORE_FUSION: expected one of {SCORE_FUSIONS}, got "
                 f"{cfg['SCORE_FUSION']!r}"
+            )
+        if cfg["MOTION_PARAM"] not in MOTION_PARAMS:
+            raise ConfigError(
+                f"MODEL.EVENT_ROI_HEAD.MOTION_PARAM: expected one of {MOTION_PARAMS}, got "
+                f"{cfg['MOTION_PARAM']!r}"
             )
         if cfg["FUSION"] == "before" and not cfg["NONEMPTY_MASK"]:
             raise ConfigError(
@@ -386,11 +403,18 @@ class V3DEFHead(nn.Module):
         calib_K: torch.Tensor,
         T_cam_lidar: torch.Tensor,
         image_shape: torch.Tensor,
+        times: torch.Tensor,
     ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """event_features (B, T, C, Hf, Wf) of the windows [0, t) (None without an event path;
-        T then 1) -> motion codes (B, T, R, 4) and confidence logits (B, T, R)."""
+        """event_features (B, T, C, Hf, Wf) of the windows [0, t) (None without an event path)
+        and their times (B, T) (fractions of the period) -> motion codes (B, T, R, 4) and
+        confidence logits (B, T, R)."""
         batch_size, num_rois = ctx["batch_size"], ctx["num_rois"]
-        num_t = 1 if event_features is None else event_features.shape[1]
+        num_t = times.shape[1]
+        if event_features is not None and event_features.shape[1] != num_t:
+            raise ValueError(
+                f"V3D-EF head: {event_features.shape[1]} event windows for {num_t} blind times"
+            )
+        times = times.to(ctx["query_xyz"].dtype)
         hidden = 0
         if ctx["lidar_fc"] is not None:
             hidden = ctx["lidar_fc"].view(batch_size, 1, num_rois, -1)
@@ -399,9 +423,13 @@ class V3DEFHead(nn.Module):
             event = self._pooled_events(ctx, event_features, event_stride, calib_K, T_cam_lidar,
                                         image_shape)  # fmt: skip
             hidden = hidden + self.event_fc0(event).view(batch_size, num_t, num_rois, -1)
+        if self.time_fc is not None:
+            hidden = hidden + self.time_fc(times[..., None])[:, :, None, :]
         hidden = hidden.expand(batch_size, num_t, num_rois, hidden.shape[-1])
         shared = self.shared_fc_rest(hidden.reshape(batch_size * num_t * num_rois, -1))
         codes = self.reg_pred(self.reg_fc(shared)).view(batch_size, num_t, num_rois, 4)
+        if self.motion_param == "rate":
+            codes = codes * times[:, :, None, None]
         logits = self.cls_pred(self.cls_fc(shared)).view(batch_size, num_t, num_rois)
         return codes, logits
 
@@ -593,6 +621,11 @@ class V3DEFHead(nn.Module):
         if fg.any():
             target = encode_motion(ret["gt_of_rois"][fg], rois[fg])
             diff = codes[fg] - target
+            if self.motion_param == "rate":
+                # the loss is on the rate the head predicts (codes / t); at t = 0 the motion is
+                # zero by construction and nothing is left to learn
+                t = ret["times"][:, :, None].expand_as(fg)[fg]
+                diff = torch.where(t[:, None] > 0, diff / t.clamp(min=1e-6)[:, None], 0.0)
             reg = (loss_utils.WeightedSmoothL1Loss.smooth_l1_loss(diff, 1.0 / 9.0) * weights).sum()
             reg = reg / num_fg
             moved = decode_motion(codes[fg], rois[fg])
