@@ -9,6 +9,12 @@ predicted centre displacement from t = 0 with the true one. Per class and t it p
 true displacement, the least-squares slope of predicted on true displacement (1: the motion is
 right; 0: the box is held), and the median centre error of the method against holding the
 t = 0 box. The predictions must keep the t = 0 order at every t (Ev3DOD moves B0's boxes).
+
+--ceiling also scores (Waymo mAPH L2, pooled and per t) what a perfect motion head would give:
+every matched t = 0 box moved rigidly with its object's true motion (rotated about the object's
+centre by its heading change, translated with it; size and score kept), the others held, beside
+the method and online_hold. It is the ceiling of any method that moves the t = 0 boxes and
+keeps their scores.
 """
 
 from __future__ import annotations
@@ -20,18 +26,66 @@ from typing import Dict, List
 
 import numpy as np
 
+from pcdet_ev.evaluation.blind_time import evaluate_blind_time
 from pcdet_ev.utils.frames import frame_id_of
 from pcdet_ev.utils.safe_pickle import load_pickle
 
 
-def load_label_infos(data: Path, split: str) -> Dict[str, List[dict]]:
-    """frame id -> annos at the 10 label times, from the 100 FPS info pickles of `split`."""
+def load_infos(data: Path, split: str) -> Dict[str, dict]:
+    """frame id -> 100 FPS info (annos at the 10 label times) of the sequences of `split`."""
     names = (data / "ImageSets" / f"{split}_sample.txt").read_text().split()
     out = {}
     for seq in names:
         path = data / seq / f"{seq}_interpolate_fov_bbox_lidar_check.pkl"
         for info in load_pickle(path):
-            out[frame_id_of(info)] = info["annos"]
+            out[frame_id_of(info)] = info
+    return out
+
+
+def match_to_gt0(box: np.ndarray, cls: str, gt0: dict, max_dist: float = 1.0) -> int:
+    """Row of the t = 0 GT of class cls whose BEV centre is nearest box (7,), or -1 beyond
+    max_dist metres."""
+    if len(gt0["gt_boxes_lidar"]) == 0:
+        return -1
+    dist = np.linalg.norm(gt0["gt_boxes_lidar"][:, :2] - box[:2], axis=1)
+    dist[gt0["name"] != cls] = np.inf
+    j = int(np.argmin(dist))
+    return j if dist[j] <= max_dist else -1
+
+
+def rigid_move(box: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """box (7,) moved with the rigid motion taking the object box start (7,) to end (7,): turned
+    about the object's centre by the heading change (modulo pi), translated with it."""
+    dtheta = (end[6] - start[6] + np.pi / 2) % np.pi - np.pi / 2
+    c, s = np.cos(dtheta), np.sin(dtheta)
+    off = box[:2] - start[:2]
+    out = box[:7].astype(np.float64).copy()
+    out[0:2] = end[:2] + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1]])
+    out[2] = box[2] + end[2] - start[2]
+    out[6] = box[6] + dtheta
+    return out
+
+
+def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[dict]:
+    """The t = 0 predictions of `preds` at every label time, each box matched to a t = 0 GT
+    moved with that object's true motion (held where unmatched or the object is gone)."""
+    out = []
+    for p0 in (p for p in preds if int(p["time_index"]) == 0):
+        annos = infos[p0["frame_id"]]["annos"]
+        gt0 = annos[0]
+        rows = [match_to_gt0(b, c, gt0) for b, c in zip(p0["boxes_lidar"], p0["name"])]
+        for k in range(len(annos)):
+            boxes = np.array(p0["boxes_lidar"], dtype=np.float64)[:, :7].copy()
+            for i, j in enumerate(rows):
+                if j < 0:
+                    continue
+                at_k = np.nonzero(annos[k]["obj_ids"] == gt0["obj_ids"][j])[0]
+                if len(at_k):
+                    end = annos[k]["gt_boxes_lidar"][at_k[0]]
+                    boxes[i] = rigid_move(boxes[i], gt0["gt_boxes_lidar"][j], end)
+            out.append({"frame_id": p0["frame_id"], "time_index": k, "t": k / len(annos),
+                        "name": p0["name"],
+                        "score": p0["score"], "boxes_lidar": boxes})  # fmt: skip
     return out
 
 
@@ -46,14 +100,10 @@ def motion_recovery(preds: List[dict], labels: Dict[str, List[dict]], score: flo
             continue
         annos, p0 = labels[fid], per_t[0]
         gt0 = annos[0]
-        if len(gt0["gt_boxes_lidar"]) == 0:
-            continue
         for i in np.nonzero(p0["score"] >= score)[0]:
             b0, cls = p0["boxes_lidar"][i], p0["name"][i]
-            dist = np.linalg.norm(gt0["gt_boxes_lidar"][:, :2] - b0[:2], axis=1)
-            dist[gt0["name"] != cls] = np.inf
-            j = int(np.argmin(dist))
-            if dist[j] > 1.0:
+            j = match_to_gt0(b0, cls, gt0)
+            if j < 0:
                 continue
             for k in range(1, len(annos)):
                 rows = np.nonzero(annos[k]["obj_ids"] == gt0["obj_ids"][j])[0]
@@ -75,9 +125,14 @@ def main() -> None:
     parser.add_argument("--data", default="data/ev_synth", help="dataset root")
     parser.add_argument("--split", default="val")
     parser.add_argument("--score", type=float, default=0.3, help="t = 0 score threshold")
+    parser.add_argument(
+        "--ceiling", action="store_true", help="also score the t = 0 boxes moved by the true motion"
+    )
     args = parser.parse_args()
     preds = load_pickle(args.pred)
-    acc = motion_recovery(preds, load_label_infos(Path(args.data), args.split), args.score)
+    infos = load_infos(Path(args.data), args.split)
+    labels = {fid: info["annos"] for fid, info in infos.items()}
+    acc = motion_recovery(preds, labels, args.score)
     print("| class | t | boxes | mean true motion (m) | slope | median error (m) | hold |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for cls in sorted({c for c, _ in acc}):
@@ -89,6 +144,29 @@ def main() -> None:
                 f"| {cls} | 0.{k} | {len(true)} | {np.linalg.norm(true, axis=1).mean():.3f} | "
                 f"{slope:.2f} | {np.median(a['err']):.3f} | {np.median(a['hold']):.3f} |"
             )
+
+    if args.ceiling:
+        print_ceiling(preds, infos)
+
+
+def print_ceiling(preds: List[dict], infos: Dict[str, dict]) -> None:
+    """mAPH L2 (%) pooled and per t of the method, online_hold and the true-motion ceiling."""
+    frames = {p["frame_id"] for p in preds}
+    gt = [info for fid, info in infos.items() if fid in frames]
+    hold = [{**p, "time_index": k, "t": k / len(infos[p["frame_id"]]["annos"])} for p in preds if int(p["time_index"]) == 0
+            for k in range(len(infos[p["frame_id"]]["annos"]))]  # fmt: skip
+    rows = {
+        "method": preds,
+        "online_hold": hold,
+        "true motion": true_motion_predictions(preds, infos),
+    }
+    results = {name: evaluate_blind_time(gt, p, warn=False) for name, p in rows.items()}
+    times = sorted(results["method"]["per_time"])
+    print("\n| mAPH L2 | pooled | " + " | ".join(f"t = {t:.1f}" for t in times) + " |")
+    print("|---|---:|" + "---:|" * len(times))
+    for name, res in results.items():
+        cells = [res["pooled"]["mAPH_L2"]] + [res["per_time"][t]["mAPH_L2"] for t in times]
+        print(f"| {name} | " + " | ".join(f"{100 * v:.2f}" for v in cells) + " |")
 
 
 if __name__ == "__main__":

@@ -59,3 +59,37 @@ def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding()
             true, pred = np.array(a["true"]), np.array(a["pred"])
             assert len(true) == 4
             assert abs((pred * true).sum() / (true * true).sum() - slope) < 1e-9
+
+
+def test_true_motion_ceiling_moves_matched_boxes_onto_their_objects():
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location(
+        "motion_recovery", BENCH.parent / "motion_recovery.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rng = np.random.default_rng(1)
+    gt0 = np.concatenate(
+        [rng.uniform(5, 40, (3, 3)), np.full((3, 3), 2.0), rng.uniform(-3, 3, (3, 1))], 1
+    )
+    annos = []
+    for k in range(10):
+        at_k = gt0.copy()
+        at_k[:, :2] += k * 0.1 * np.array([1.0, -0.5])
+        at_k[:, 6] += k * 0.02  # turning
+        annos.append({"gt_boxes_lidar": at_k, "name": np.array(["Vehicle"] * 3),
+                      "obj_ids": np.array([7, 8, 9])})  # fmt: skip
+    # two boxes on objects 7 and 8 (one exact, one 0.4 m off), one far from any object
+    boxes = np.stack([gt0[0], gt0[1] + np.array([0.4, 0, 0, 0, 0, 0, 0]), gt0[2] + 50.0])
+    pred0 = {"frame_id": "seq_000", "time_index": 0, "score": np.ones(3),
+             "name": np.array(["Vehicle"] * 3), "boxes_lidar": boxes}  # fmt: skip
+    out = module.true_motion_predictions([pred0], {"seq_000": {"annos": annos}})
+    assert [p["time_index"] for p in out] == list(range(10))
+    for k, p in enumerate(out):
+        assert np.allclose(p["boxes_lidar"][0], annos[k]["gt_boxes_lidar"][0])
+        # the offset box keeps its 0.4 m offset in the object's turning frame
+        dth = k * 0.02
+        off = 0.4 * np.array([np.cos(dth), np.sin(dth)])
+        assert np.allclose(p["boxes_lidar"][1][:2], annos[k]["gt_boxes_lidar"][1][:2] + off)
+        assert np.allclose(p["boxes_lidar"][2], boxes[2])  # unmatched: held
