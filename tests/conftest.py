@@ -30,3 +30,12 @@ def tiny_synth_root(tmp_path_factory) -> Path:
         progress=False,
     )
     return Path(root)
+
+
+@pytest.fixture(scope="session")
+def oracle_cache(tmp_path_factory) -> Path:
+    """One --oracle_cache folder for the session's tool tests (never the repo's output/):
+    entries are keyed by the stage-1 weights and the data, so runs evaluating the same stage 1
+    on the same data (train.py's evaluation and test.py of one checkpoint, or two Ev3DOD configs
+    on the frozen stage1_rcnn) compute oracle_sensor once, as a user's runs do."""
+    return tmp_path_factory.mktemp("oracle_cache")

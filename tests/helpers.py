@@ -6,9 +6,11 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable, Dict, NamedTuple, Optional, Tuple
 
 import numpy as np
 import pytest
@@ -515,3 +517,36 @@ def tiny_tool_args(cfg: Path, data: Path, out: Path) -> list:
 def data_path_args(data: Path) -> list:
     """--set DATA_CONFIG.DATA_PATH to data."""
     return ["--set", "DATA_CONFIG.DATA_PATH", str(data)]
+
+
+class TrainedRun(NamedTuple):
+    """One finished tools/train.py run: its experiment folder and its process."""
+
+    out: Path
+    result: subprocess.CompletedProcess
+
+
+def train_once_per_config(
+    tmp_path_factory: pytest.TempPathFactory, data: Path, train_args: list, sets: list = ()
+) -> Callable[[Path], TrainedRun]:
+    """train.py (tiny_tool_args + train_args, then --set DATA_PATH data + sets) of a config,
+    run at its first call and remembered: returned by a module-scoped fixture, it lets every
+    test of one config's trained checkpoint share a single training (each is ~20 s)."""
+    runs: Dict[Path, TrainedRun] = {}
+
+    def train(cfg: Path) -> TrainedRun:
+        if cfg not in runs:
+            out = tmp_path_factory.mktemp(f"train_{cfg.stem}") / "exp"
+            args = tiny_tool_args(cfg, data, out) + train_args + data_path_args(data) + list(sets)
+            runs[cfg] = TrainedRun(out, run_tool("train.py", args, cwd=out.parent))
+        return runs[cfg]
+
+    return train
+
+
+def oracle_cache_use(out: Path) -> Optional[Tuple[str, Path]]:
+    """('read from' | 'cached in', file) of the oracle_sensor cache as the newest test.py log
+    of the experiment out names it (eval_loop.cached_oracle_predictions); None: no cache used."""
+    log = sorted((out / "eval").glob("log_eval_*.txt"))[-1].read_text()
+    found = re.findall(r"oracle_sensor:? predictions .*(read from|cached in) (\S+)$", log, re.M)
+    return (found[-1][0], Path(found[-1][1])) if found else None

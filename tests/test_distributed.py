@@ -140,6 +140,8 @@ def test_train_py_under_torchrun_two_processes(tiny_synth_root, tmp_path):
         "--no_progress",
         "--threads",
         "1",
+        "--oracle_cache",
+        str(tmp_path / "oracle_cache"),  # not the repo's output/cache
         "--set",
         "DATA_CONFIG.DATA_PATH",
         str(tiny_synth_root),

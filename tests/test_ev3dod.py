@@ -7,11 +7,21 @@ from __future__ import annotations
 import copy
 import json
 import math
+import shutil
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
 import torch
-from helpers import data_path_args, run_tool, tiny_tool_args
+from helpers import (
+    TrainedRun,
+    data_path_args,
+    oracle_cache_use,
+    run_tool,
+    tiny_tool_args,
+    train_once_per_config,
+)
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
@@ -227,25 +237,35 @@ def test_score_fusion_none_keeps_p0_and_product_lowers_it(tiny_synth_root):
 
 
 # ---------------------------------------------------------------------------------- tools
+@pytest.fixture(scope="module")
+def ev3dod_training(tiny_synth_root, tmp_path_factory) -> Callable[[Path], TrainedRun]:
+    """One epoch (3 steps) of train.py per Ev3DOD config from the frozen stage 1, made once:
+    the tool test checks each; the ablation test reuses ev3dod_small's as its `after` variant,
+    the same run (ablate's `after` only sets FUSION to its default, on a view of this data)."""
+    return train_once_per_config(
+        tmp_path_factory,
+        tiny_synth_root,
+        ["--epochs", "1", "--pretrained_model", str(STAGE1_CKPT), "--skip_eval"],
+        ["OPTIMIZATION.PCT_START", "0.4"],  # 3 steps
+    )
+
+
 @pytest.mark.parametrize("cfg", EV3DOD_CONFIGS, ids=lambda p: p.stem)
-def test_train_then_test_each_ev3dod_config(cfg, tiny_synth_root, tmp_path):
-    out = tmp_path / "exp"
-    common = tiny_tool_args(cfg, tiny_synth_root, out)
-    res = run_tool(
-        "train.py",
-        common + ["--epochs", "1", "--pretrained_model", str(STAGE1_CKPT), "--skip_eval"]
-        + data_path_args(tiny_synth_root) + ["OPTIMIZATION.PCT_START", "0.4"],  # 3 steps
-        cwd=tmp_path,
-    )  # fmt: skip
+def test_train_then_test_each_ev3dod_config(
+    cfg, ev3dod_training, tiny_synth_root, oracle_cache, tmp_path
+):
+    out, res = ev3dod_training(cfg)
     assert res.returncode == 0, res.stderr[-3000:]
+    common = tiny_tool_args(cfg, tiny_synth_root, out)
     ckpt = out / "ckpt" / "checkpoint_epoch_1.pth"
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     ref = torch.load(STAGE1_CKPT, map_location="cpu", weights_only=False)["model_state"]
     key = "backbone_3d.conv_input.0.weight"
     assert torch.equal(state["model_state"][key], ref[key].float())  # stage 1 frozen
+    # the session's cache: both configs share the frozen stage 1, so one computes oracle_sensor
     res = run_tool(
         "test.py",
-        common + ["--ckpt", str(ckpt), "--oracle_cache", str(tmp_path / "cache")]
+        common + ["--ckpt", str(ckpt), "--oracle_cache", str(oracle_cache)]
         + data_path_args(tiny_synth_root),
         cwd=tmp_path,
     )  # fmt: skip
@@ -262,16 +282,23 @@ def test_train_then_test_each_ev3dod_config(cfg, tiny_synth_root, tmp_path):
     }
     per_t = doc["methods"]["ev3dod"]
     assert np.isfinite(per_t["pooled"]["mAPH_L2"])
-    assert list((tmp_path / "cache").glob("*.pkl"))  # oracle_sensor cached for the next run
+    # oracle_sensor cached for the next run (or read from the other config's)
+    _, cached = oracle_cache_use(out)
+    assert cached.parent == oracle_cache and cached.is_file()
 
 
-def test_ablate_tool_writes_the_table(tiny_synth_root, tmp_path):
+def test_ablate_tool_writes_the_table(ev3dod_training, tiny_synth_root, tmp_path):
+    # `after` is the tool test's ev3dod_small run: with its checkpoint in place ablate only
+    # tests it (a variant whose checkpoint exists is not retrained) and trains mce_off
+    trained = ev3dod_training(CFG_DIR / "ev3dod_small.yaml")
+    assert trained.result.returncode == 0, trained.result.stderr[-3000:]
+    shutil.copytree(trained.out / "ckpt", tmp_path / "abl" / "after" / "ckpt")
     out_md = tmp_path / "ABLATIONS.md"
     res = run_tool(
         "ablate.py",
         ["--cfg_file", str(CFG_DIR / "ev3dod_small.yaml"), "--pretrained_model",
          str(STAGE1_CKPT), "--variants", "after", "mce_off", "--train_sequences", "2",
-         "--val_sequences", "1", "--batch_size", "2", "--jobs", "1", "--data",
+         "--val_sequences", "1", "--batch_size", "2", "--jobs", "2", "--data",
          str(tiny_synth_root), "--out_dir", str(tmp_path / "abl"), "--out", str(out_md),
          "--set", "OPTIMIZATION.PCT_START", "0.4"],
         cwd=tmp_path,
@@ -281,6 +308,8 @@ def test_ablate_tool_writes_the_table(tiny_synth_root, tmp_path):
     for row in ("no fusion (= online_hold)", "fusion after pooling (ours)",
                 "motion confidence off"):  # fmt: skip
         assert f"| {row} |" in text
+    assert not list((tmp_path / "abl" / "after").glob("log_train_*.txt"))  # not retrained
+    assert list((tmp_path / "abl" / "mce_off").glob("log_train_*.txt"))
     # the view links the dataset's files; nothing is written into the dataset
     assert (tmp_path / "abl" / "data" / "ImageSets" / "train_sample.txt").read_text().count(
         "\n"

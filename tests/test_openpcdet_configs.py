@@ -4,7 +4,7 @@ on an Ev-Waymo-layout dataset and train (one iteration here), every key accepted
 The sections below are those of OpenPCDet's tools/cfgs/waymo_models/centerpoint.yaml (MeanVFE +
 VoxelResBackBone8x), centerpoint_without_resnet.yaml (VoxelBackBone8x) and
 centerpoint_pillar_1x.yaml (PillarVFE + PointPillarScatter) at open-mmlab/OpenPCDet 8cacccec,
-key for key; only the YAML layout is ours.
+key for key; only the YAML layout is ours (and the pillar case's point cloud range, below).
 """
 
 from __future__ import annotations
@@ -91,8 +91,12 @@ BACKBONE_2D:
 DENSE_HEAD:{_indent(center_head(1, "[-80, -80, -10.0, 80, 80, 10.0]"))}
 {POST}
 """
+# The official DATA_CONFIG keys of centerpoint_pillar_1x; only its POINT_CLOUD_RANGE,
+# [-74.88, -74.88, -2, 74.88, 74.88, 4.0], is cut to the synthetic data's (stage1_dataset.yaml:
+# every point lies in x 3..75 m, |y| < 19.2 m): the same 0.32 m pillars, 240 x 120 of them
+# instead of 468 x 468 (the stride-1 head convolves the whole grid: 70 s -> 10 s).
 PILLAR_DATA = """
-POINT_CLOUD_RANGE: [-74.88, -74.88, -2, 74.88, 74.88, 4.0]
+POINT_CLOUD_RANGE: [0, -19.2, -2, 76.8, 19.2, 4.0]
 DATA_PROCESSOR:
   - {NAME: mask_points_and_boxes_outside_range, REMOVE_OUTSIDE_BOXES: True}
   - {NAME: shuffle_points, SHUFFLE_ENABLED: {'train': True, 'test': True}}

@@ -6,29 +6,47 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 import subprocess
 import sys
+from pathlib import Path
+from typing import Callable
 
 import pytest
 import torch
-from helpers import data_path_args, run_tool, tiny_tool_args
+from helpers import (
+    TrainedRun,
+    data_path_args,
+    oracle_cache_use,
+    run_tool,
+    tiny_tool_args,
+    train_once_per_config,
+)
 
 from pcdet_ev.config import ROOT_DIR
 
 STAGE1_CONFIGS = sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("centerpoint*.yaml"))
 STAGE1_CONFIGS += sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("stage1*rcnn*.yaml"))
+CENTERPOINT_VOXEL = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
+
+
+@pytest.fixture(scope="module")
+def stage1_training(
+    tiny_synth_root, oracle_cache, tmp_path_factory
+) -> Callable[[Path], TrainedRun]:
+    """One epoch of train.py per stage-1 config, with its end-of-training evaluation: the
+    per-config test checks it and runs test.py on its checkpoint; the resume test continues
+    centerpoint_voxel's from a copy of its ckpt/ (one training less)."""
+    return train_once_per_config(
+        tmp_path_factory, tiny_synth_root, ["--epochs", "1", "--oracle_cache", str(oracle_cache)]
+    )
 
 
 @pytest.mark.parametrize("cfg", STAGE1_CONFIGS, ids=lambda p: p.stem)
-def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_path):
-    out = tmp_path / "exp"
-    res = run_tool(
-        "train.py",
-        tiny_tool_args(cfg, tiny_synth_root, out)
-        + ["--epochs", "1"]
-        + data_path_args(tiny_synth_root),
-        cwd=tmp_path,
-    )
+def test_train_then_test_each_shipped_stage1_config(
+    cfg, stage1_training, tiny_synth_root, oracle_cache, tmp_path
+):
+    out, res = stage1_training(cfg)
     assert res.returncode == 0, res.stderr[-3000:]
     ckpt = out / "ckpt" / "checkpoint_epoch_1.pth"
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
@@ -51,7 +69,7 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
     res = run_tool(
         "test.py",
         tiny_tool_args(cfg, tiny_synth_root, out)
-        + ["--ckpt", str(ckpt)]
+        + ["--ckpt", str(ckpt), "--oracle_cache", str(oracle_cache)]
         + data_path_args(tiny_synth_root),
         cwd=tmp_path,
     )
@@ -64,18 +82,21 @@ def test_train_then_test_each_shipped_stage1_config(cfg, tiny_synth_root, tmp_pa
         preds = pickle.load(f)
     assert len(preds) == 3 and all(p["time_index"] == 0 for p in preds)  # 1 val seq x 3 frames
     # the same weights give the same numbers in train.py's evaluation and test.py's
-    assert (
-        json.loads((eval_dir / "metrics.json").read_text())["meta"]["active_time"]
-        == doc["meta"]["active_time"]
-    )
+    test_doc = json.loads((eval_dir / "metrics.json").read_text())
+    assert test_doc["meta"]["active_time"] == doc["meta"]["active_time"]
+    # ... and the same cache key: test.py read the oracle_sensor train.py's evaluation cached
+    how, cached = oracle_cache_use(out)
+    assert how == "read from" and cached.parent == oracle_cache, (how, cached)
+    assert set(test_doc["methods"]) == set(doc["methods"])
 
 
-def test_resume_continues_where_training_stopped(tiny_synth_root, tmp_path):
-    cfg = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
+def test_resume_continues_where_training_stopped(stage1_training, tiny_synth_root, tmp_path):
+    first = stage1_training(CENTERPOINT_VOXEL)  # epoch 1, as train.py left it
+    assert first.result.returncode == 0, first.result.stderr[-3000:]
     out = tmp_path / "exp"
-    base = tiny_tool_args(cfg, tiny_synth_root, out) + ["--skip_eval", "--fix_random_seed"]
-    res = run_tool("train.py", base + ["--epochs", "1"] + data_path_args(tiny_synth_root), tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
+    shutil.copytree(first.out / "ckpt", out / "ckpt")
+    base = tiny_tool_args(CENTERPOINT_VOXEL, tiny_synth_root, out)
+    base += ["--skip_eval", "--fix_random_seed"]
     res = run_tool("train.py", base + ["--epochs", "2"] + data_path_args(tiny_synth_root), tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     log = sorted(out.glob("log_train_*.txt"))[-1].read_text()
@@ -150,11 +171,10 @@ def test_killed_run_resumes_from_its_last_checkpoint(tiny_synth_root, tmp_path):
     import signal
     import time
 
-    cfg = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
     out = tmp_path / "exp"
     args = [
         "--cfg_file",
-        str(cfg),
+        str(CENTERPOINT_VOXEL),
         "--batch_size",
         "1",
         "--workers",

@@ -14,9 +14,11 @@ at the non-empty voxels), ``mce_off`` (no motion confidence: p_t = p0). "No fusi
 1 on the same subset (the first ``--train_sequences`` of the train split, the first
 ``--val_sequences`` of val: a view of the dataset under ``<out_dir>/data`` made of links, so the
 dataset itself is never written), runs as its own ``tools/train.py`` / ``tools/test.py``
-processes (``--jobs`` at a time) and writes into ``<out_dir>/<variant>/``. A bad argument, or a
-user error reported by one of those processes, prints one `error: ...` line and exits with code
-2 (--debug or PCDET_EV_DEBUG=1: with the traceback).
+processes (``--jobs`` at a time) and writes into ``<out_dir>/<variant>/``; a variant whose
+``ckpt/checkpoint_epoch_<epochs>.pth`` is already there is only tested, not trained again (a
+rerun after a failure trains only what is missing). A bad argument, or a user error reported by
+one of those processes, prints one `error: ...` line and exits with code 2 (--debug or
+PCDET_EV_DEBUG=1: with the traceback).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ from typing import Optional
 
 import torch
 
-from pcdet_ev.config import ROOT_DIR, add_set_argument, log_config_to_file
+from pcdet_ev.config import add_set_argument, log_config_to_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network
 from pcdet_ev.training.checkpoint import list_epoch_checkpoints, read_checkpoint
@@ -28,10 +28,12 @@ from pcdet_ev.training.distributed import model_device
 from pcdet_ev.training.eval_loop import eval_one_epoch
 from pcdet_ev.training.tool_utils import (
     add_common_arguments,
+    add_oracle_cache_argument,
     epoch_of_checkpoint,
     experiment_dir,
     load_tool_config,
     log_file_name,
+    oracle_cache_dir,
     run_tool,
     setup_distributed,
 )
@@ -47,12 +49,7 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
         default=None,
         help="--eval_all: folder of checkpoint_epoch_N.pth (default the experiment's ckpt/)",
     )
-    parser.add_argument(
-        "--oracle_cache",
-        default=str(ROOT_DIR / "output" / "cache" / "oracle_sensor"),
-        help="folder of cached oracle_sensor predictions, keyed by the stage-1 weights and "
-        "the data ('none': always recompute)",
-    )
+    add_oracle_cache_argument(parser)
     parser.add_argument("--eval_all", action="store_true", help="evaluate every epoch checkpoint")
     parser.add_argument("--eval_tag", type=str, default="default", help="evaluation sub-folder")
     parser.add_argument(
@@ -119,7 +116,7 @@ def main(argv: Optional[list] = None) -> None:
             logger=logger,
             save_to_file=args.save_to_file,
             show_progress=not args.no_progress,
-            oracle_cache_dir=None if args.oracle_cache == "none" else Path(args.oracle_cache),
+            oracle_cache_dir=oracle_cache_dir(args),
         )
         if scores is not None:
             active = scores["active_time"]["pooled"]

@@ -7,7 +7,8 @@
 Output: output/<cfg path below cfgs/>/<extra_tag>/{ckpt/checkpoint_epoch_N.pth,
 ckpt/latest_model.pth (mid-epoch), log_train_*.txt, tensorboard/, <cfg>.yaml, eval/}. A
 restarted run resumes from the newest readable checkpoint in ckpt/ (at the batch it stopped
-after); after training the last weights are evaluated on the test split unless --skip_eval.
+after); after training the last weights are evaluated on the test split unless --skip_eval
+(oracle_sensor cached in --oracle_cache, as test.py does: testing the same checkpoint reuses it).
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ from pcdet_ev.training.optimization import build_optimizer, build_scheduler, ste
 from pcdet_ev.training.scalar_log import ScalarLog
 from pcdet_ev.training.tool_utils import (
     add_common_arguments,
+    add_oracle_cache_argument,
     experiment_dir,
     load_tool_config,
     log_file_name,
+    oracle_cache_dir,
     run_tool,
     setup_distributed,
 )
@@ -68,6 +71,7 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
     )
     parser.add_argument("--merge_all_iters_to_one_epoch", action="store_true")
     parser.add_argument("--skip_eval", action="store_true", help="no evaluation after training")
+    add_oracle_cache_argument(parser)
     add_set_argument(parser)
     return parser.parse_args(argv)
 
@@ -223,6 +227,7 @@ def main(argv: Optional[list] = None) -> None:
         device,
         logger=logger,
         show_progress=not args.no_progress,
+        oracle_cache_dir=oracle_cache_dir(args),
     )
 
 

@@ -20,9 +20,11 @@ from ..utils.cli import add_debug_argument, run_cli
 
 __all__ = [
     "add_common_arguments",
+    "add_oracle_cache_argument",
     "check_loaded_config",
     "experiment_dir",
     "load_tool_config",
+    "oracle_cache_dir",
     "run_tool",
     "setup_distributed",
 ]
@@ -71,6 +73,22 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bars")
     add_debug_argument(parser)
+
+
+def add_oracle_cache_argument(parser: argparse.ArgumentParser) -> None:
+    """--oracle_cache: train.py's end-of-training evaluation and test.py read and write the same
+    cache, so testing the checkpoint train.py just evaluated does not rerun oracle_sensor."""
+    parser.add_argument(
+        "--oracle_cache",
+        default=str(ROOT_DIR / "output" / "cache" / "oracle_sensor"),
+        help="folder of cached oracle_sensor predictions, keyed by the stage-1 weights and "
+        "the data ('none': always recompute)",
+    )
+
+
+def oracle_cache_dir(args: argparse.Namespace) -> Optional[Path]:
+    """The --oracle_cache folder, None for 'none' (eval_one_epoch's oracle_cache_dir)."""
+    return None if args.oracle_cache == "none" else Path(args.oracle_cache)
 
 
 def check_loaded_config(cfg: Any, where: str = "") -> None:
