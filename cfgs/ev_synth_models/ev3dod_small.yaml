@@ -1,5 +1,8 @@
-# Ev-3DOD-Small: ev3dod.yaml with the small event encoder (EventSmallConv: two stride-2 3x3
-# blocks and one at stride 4, 32 channels); the same frozen stage 1 and V3D-EF head.
+# Ev-3DOD-Small, as the paper's supplement describes it: ev3dod.yaml with a small event encoder
+# (EventSmallConv: two stride-2 3x3 blocks and one at stride 4, 32 channels), fewer pooling
+# layers (one level, x_conv4, one radius) and a coarser RoI grid (4 x 4 x 4 instead of 6 x 6 x
+# 6); the same frozen stage 1. Its V3D-EF head is told t (TIME_INPUT) and predicts a rate
+# (MOTION_PARAM rate).
 _BASE_CONFIG_: cfgs/ev_synth_models/ev3dod.yaml
 
 MODEL:
@@ -7,3 +10,14 @@ MODEL:
     NAME: EventSmallConv
     NUM_FILTERS: [16, 32, 32]
     OUT_CHANNELS: 32
+
+  EVENT_ROI_HEAD:
+    # not in the paper (docs/MODEL_ZOO.md, Stage 2): the head is told the window length t and
+    # predicts a motion per period, scaled by t
+    TIME_INPUT: True
+    MOTION_PARAM: rate
+    ROI_GRID_POOL:
+      FEATURES_SOURCE: [x_conv4]
+      GRID_SIZE: 4
+      POOL_LAYERS:
+        x_conv4: {MLPS: [[32, 32]], POOL_RADIUS: [1.2], NSAMPLE: [16]}
