@@ -153,8 +153,10 @@ def print_ceiling(preds: List[dict], infos: Dict[str, dict]) -> None:
     """mAPH L2 (%) pooled and per t of the method, online_hold and the true-motion ceiling."""
     frames = {p["frame_id"] for p in preds}
     gt = [info for fid, info in infos.items() if fid in frames]
-    hold = [{**p, "time_index": k, "t": k / len(infos[p["frame_id"]]["annos"])} for p in preds if int(p["time_index"]) == 0
-            for k in range(len(infos[p["frame_id"]]["annos"]))]  # fmt: skip
+    hold = []
+    for p in (p for p in preds if int(p["time_index"]) == 0):
+        steps = len(infos[p["frame_id"]]["annos"])
+        hold += [{**p, "time_index": k, "t": k / steps} for k in range(steps)]
     rows = {
         "method": preds,
         "online_hold": hold,
