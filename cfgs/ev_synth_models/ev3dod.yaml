@@ -32,8 +32,8 @@ MODEL:
     SCORE_FUSION: none
     # Not in the paper (docs/MODEL_ZOO.md, Stage 2): TIME_INPUT True tells the head the window
     # length t; MOTION_PARAM rate has it predict a motion per period, scaled by t.
-    TIME_INPUT: False
-    MOTION_PARAM: window
+    TIME_INPUT: True
+    MOTION_PARAM: rate
     # The official FC widths are 128; 64 keeps the shipped checkpoint (frozen stage 1 + stage 2,
     # float16) under 20 MB: the first shared layer alone is 2 x (216 x 96) x width weights.
     SHARED_FC: [64, 64]
