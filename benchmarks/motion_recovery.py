@@ -25,8 +25,10 @@ from pathlib import Path
 from typing import Dict, List
 
 import numpy as np
+import torch
 
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time
+from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
 from pcdet_ev.utils.frames import frame_id_of
 from pcdet_ev.utils.safe_pickle import load_pickle
 
@@ -53,19 +55,6 @@ def match_to_gt0(box: np.ndarray, cls: str, gt0: dict, max_dist: float = 1.0) ->
     return j if dist[j] <= max_dist else -1
 
 
-def rigid_move(box: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """box (7,) moved with the rigid motion taking the object box start (7,) to end (7,): turned
-    about the object's centre by the heading change (modulo pi), translated with it."""
-    dtheta = (end[6] - start[6] + np.pi / 2) % np.pi - np.pi / 2
-    c, s = np.cos(dtheta), np.sin(dtheta)
-    off = box[:2] - start[:2]
-    out = box[:7].astype(np.float64).copy()
-    out[0:2] = end[:2] + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1]])
-    out[2] = box[2] + end[2] - start[2]
-    out[6] = box[6] + dtheta
-    return out
-
-
 def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[dict]:
     """The t = 0 predictions of `preds` at every label time, each box matched to a t = 0 GT
     moved with that object's true motion (held where unmatched or the object is gone)."""
@@ -82,7 +71,13 @@ def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[d
                 at_k = np.nonzero(annos[k]["obj_ids"] == gt0["obj_ids"][j])[0]
                 if len(at_k):
                     end = annos[k]["gt_boxes_lidar"][at_k[0]]
-                    boxes[i] = rigid_move(boxes[i], gt0["gt_boxes_lidar"][j], end)
+                    moved = rigid_follow(
+                        *(
+                            torch.from_numpy(np.asarray(b, np.float64)[None, :7])
+                            for b in (boxes[i], gt0["gt_boxes_lidar"][j], end)
+                        )
+                    )
+                    boxes[i] = moved[0].numpy()
             out.append({"frame_id": p0["frame_id"], "time_index": k, "t": k / len(annos),
                         "name": p0["name"],
                         "score": p0["score"], "boxes_lidar": boxes})  # fmt: skip

@@ -30,14 +30,20 @@ def test_data_benchmark_quick(capsys):
     assert "10 blind times" in out and "training batch: median" in out
 
 
-def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding():
-    import numpy as np
-
+def _motion_recovery():
+    """benchmarks/motion_recovery.py as a module (benchmarks/ is not a package)."""
     spec = importlib.util.spec_from_file_location(
         "motion_recovery", BENCH.parent / "motion_recovery.py"
     )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding():
+    import numpy as np
+
+    module = _motion_recovery()
     rng = np.random.default_rng(0)
     boxes0 = np.concatenate([rng.uniform(5, 40, (4, 2)), np.ones((4, 5))], axis=1)
     velocity = rng.normal(0, 5, (4, 2))
@@ -64,11 +70,7 @@ def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding()
 def test_true_motion_ceiling_moves_matched_boxes_onto_their_objects():
     import numpy as np
 
-    spec = importlib.util.spec_from_file_location(
-        "motion_recovery", BENCH.parent / "motion_recovery.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _motion_recovery()
     rng = np.random.default_rng(1)
     gt0 = np.concatenate(
         [rng.uniform(5, 40, (3, 3)), np.full((3, 3), 2.0), rng.uniform(-3, 3, (3, 1))], 1
