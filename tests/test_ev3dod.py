@@ -199,6 +199,8 @@ def test_ablation_variants_build_and_step(fusion, tiny_synth_root):
     torch.manual_seed(0)
     cfg = _tiny_cfg("ev3dod_small.yaml", tiny_synth_root)
     cfg.MODEL.EVENT_ROI_HEAD.FUSION = fusion
+    if fusion == "lidar_only":  # the scene context is an event path too
+        cfg.MODEL.EVENT_ROI_HEAD.SCENE_CONTEXT = []
     ds, batch = _batch(cfg, training=True, batch_size=1)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).train()
     ret, _, _ = model(batch)

@@ -45,7 +45,11 @@ HEAD = "MODEL.EVENT_ROI_HEAD"
 VARIANTS: Dict[str, Dict[str, str]] = {
     "after": {"label": "fusion after pooling (ours)", "set": f"{HEAD}.FUSION after"},
     "before": {"label": "fusion before pooling", "set": f"{HEAD}.FUSION before"},
-    "lidar_only": {"label": "LiDAR (V0) only", "set": f"{HEAD}.FUSION lidar_only"},
+    # the scene context is an event path too
+    "lidar_only": {
+        "label": "LiDAR (V0) only",
+        "set": f"{HEAD}.FUSION lidar_only {HEAD}.SCENE_CONTEXT []",
+    },
     "event_only": {"label": "events only", "set": f"{HEAD}.FUSION event_only"},
     "mask_off": {"label": "non-empty mask off", "set": f"{HEAD}.NONEMPTY_MASK False"},
     "mce_off": {"label": "motion confidence off", "set": f"{HEAD}.MOTION_CONFIDENCE False"},

@@ -54,6 +54,8 @@ DEFAULTS: Dict[str, Any] = {
     "SCORE_FUSION": "product",
     "TIME_INPUT": False,
     "MOTION_PARAM": "window",
+    "ROI_GEOMETRY_INPUT": False,
+    "SCENE_CONTEXT": None,
     "SHARED_FC": [128, 128],
     "REG_FC": [128, 128],
     "CLS_FC": [128, 128],
@@ -129,6 +131,18 @@ def rigid_follow(rois: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> 
     return out
 
 
+ROI_GEOMETRY_WIDTH = 8
+
+
+def roi_geometry_features(rois: torch.Tensor) -> torch.Tensor:
+    """The RoI head's view of where a box is: rois (N, 7) -> (N, 8) [x / 50, y / 50, z / 5,
+    log dx, log dy, log dz, cos heading, sin heading] (metres scaled to about unit range)."""
+    size = torch.log(rois[:, 3:6].clamp(min=0.05))
+    scale = rois.new_tensor([50.0, 50.0, 5.0])
+    heading = rois[:, 6:7]
+    return torch.cat((rois[:, 0:3] / scale, size, torch.cos(heading), torch.sin(heading)), -1)
+
+
 def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tensor:
     """The paper's IoU ramp (Eq. 6): 0 below theta_L, 1 at or above theta_H, linear between."""
     return ((iou - low) / (high - low)).clamp(0.0, 1.0)
@@ -157,6 +171,14 @@ class V3DEFHead(nn.Module):
         "MOTION_PARAM": "window (default, the paper: the head predicts the motion of [0, t)) | "
         "rate (it predicts a motion per period, scaled by t: M = t * rate, zero at t = 0; the "
         "regression loss is on the rate, one target for every t of a constant-velocity object)",
+        "ROI_GEOMETRY_INPUT": "bool, default False (the paper): add a learned term of the RoI's "
+        "own box (position, size, heading) to the first shared FC layer (the pooled features are "
+        "box-local, so the head cannot tell where the box is, and the image motion of an object "
+        "depends on its depth, bearing and heading)",
+        "SCENE_CONTEXT": "null or [] (default, the paper) | [rows, cols]: add a learned term of "
+        "the whole window's event features, average-pooled to a rows x cols grid, to the first "
+        "shared FC layer (labels at t are in the active frame, so the head must tell the ego's "
+        "motion, which moves every event, from the object's)",
         "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
         "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
         "(NONEMPTY_MASK False: per grid point)",
@@ -191,6 +213,7 @@ class V3DEFHead(nn.Module):
         self.motion_confidence = bool(cfg["MOTION_CONFIDENCE"])
         self.time_input = bool(cfg["TIME_INPUT"])
         self.motion_param = str(cfg["MOTION_PARAM"])
+        self.scene_grid = tuple(int(v) for v in cfg["SCENE_CONTEXT"] or ()) or None
         self.use_lidar = self.fusion in ("after", "before", "lidar_only")
         self.use_events = self.fusion in ("after", "before", "event_only")
         self.pool_cfg, self.target_cfg = parsed["ROI_GRID_POOL"], parsed["TARGET_CONFIG"]
@@ -254,6 +277,15 @@ class V3DEFHead(nn.Module):
         self.lidar_fc0 = nn.Linear(g3 * lidar_width, shared[0], bias=False) if lidar_width else None
         self.event_fc0 = nn.Linear(g3 * event_width, shared[0], bias=False) if event_width else None
         self.time_fc = nn.Linear(1, shared[0], bias=False) if self.time_input else None
+        self.geometry_fc = (
+            nn.Linear(ROI_GEOMETRY_WIDTH, shared[0], bias=False)
+            if cfg["ROI_GEOMETRY_INPUT"]
+            else None
+        )
+        self.scene_fc = None
+        if self.scene_grid is not None:
+            cells = self.scene_grid[0] * self.scene_grid[1]
+            self.scene_fc = nn.Linear(self.event_channels * cells, shared[0], bias=False)
         dp = float(cfg["DP_RATIO"])
         rest, width = make_fc_layers(shared[0], shared[1:], dp)
         self.shared_fc_rest = nn.Sequential(
@@ -287,6 +319,22 @@ class V3DEFHead(nn.Module):
                 f"MODEL.EVENT_ROI_HEAD.MOTION_PARAM: expected one of {MOTION_PARAMS}, got "
                 f"{cfg['MOTION_PARAM']!r}"
             )
+        scene = cfg["SCENE_CONTEXT"]
+        if scene is not None and len(scene) > 0:
+            if not (
+                isinstance(scene, Sequence)
+                and len(scene) == 2
+                and all(isinstance(v, int) and v > 0 for v in scene)
+            ):
+                raise ConfigError(
+                    f"MODEL.EVENT_ROI_HEAD.SCENE_CONTEXT: expected null, [] or [rows, cols] of "
+                    f"positive ints, got {scene!r}"
+                )
+            if cfg["FUSION"] == "lidar_only":
+                raise ConfigError(
+                    "MODEL.EVENT_ROI_HEAD.SCENE_CONTEXT: needs the event path (FUSION "
+                    "lidar_only has none; set SCENE_CONTEXT [] with it)"
+                )
         if cfg["FUSION"] == "before" and not cfg["NONEMPTY_MASK"]:
             raise ConfigError(
                 "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
@@ -392,6 +440,9 @@ class V3DEFHead(nn.Module):
         if lidar_parts:
             lidar = torch.cat(lidar_parts, dim=-1).view(batch_size * num_rois, -1)
             ctx["lidar_fc"] = self.lidar_fc0(lidar)  # (B * R, SHARED_FC[0])
+        if self.geometry_fc is not None:
+            geometry = roi_geometry_features(rois.reshape(-1, 7).detach())
+            ctx["geometry_fc"] = self.geometry_fc(geometry)  # (B * R, SHARED_FC[0])
         return ctx
 
     # -------------------------------------------------------------------------- blind time
@@ -423,6 +474,12 @@ class V3DEFHead(nn.Module):
             event = self._pooled_events(ctx, event_features, event_stride, calib_K, T_cam_lidar,
                                         image_shape)  # fmt: skip
             hidden = hidden + self.event_fc0(event).view(batch_size, num_t, num_rois, -1)
+        if ctx.get("geometry_fc") is not None:
+            hidden = hidden + ctx["geometry_fc"].view(batch_size, 1, num_rois, -1)
+        if self.scene_fc is not None:
+            assert event_features is not None
+            scene = F.adaptive_avg_pool2d(event_features.flatten(0, 1), self.scene_grid)
+            hidden = hidden + self.scene_fc(scene.flatten(1)).view(batch_size, num_t, 1, -1)
         if self.time_fc is not None:
             hidden = hidden + self.time_fc(times[..., None])[:, :, None, :]
         hidden = hidden.expand(batch_size, num_t, num_rois, hidden.shape[-1])
