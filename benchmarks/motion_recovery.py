@@ -84,8 +84,15 @@ def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[d
     return out
 
 
-def motion_recovery(preds: List[dict], labels: Dict[str, List[dict]], score: float) -> dict:
-    """(class, label index) -> lists of true / predicted displacements (2,) and centre errors."""
+MOVING_SPEED = 0.5  # m/s over the ground
+
+
+def motion_recovery(
+    preds: List[dict], labels: Dict[str, List[dict]], score: float, by_motion: bool = False
+) -> dict:
+    """(class, label index) -> lists of true / predicted displacements (2,) and centre errors;
+    by_motion: classes split into '<class> moving' (ground speed at t = 0, the labels' vx, vy,
+    >= MOVING_SPEED) and '<class> static'."""
     by_frame: Dict[str, Dict[int, dict]] = defaultdict(dict)
     for p in preds:
         by_frame[p["frame_id"]][int(p["time_index"])] = p
@@ -100,13 +107,17 @@ def motion_recovery(preds: List[dict], labels: Dict[str, List[dict]], score: flo
             j = match_to_gt0(b0, cls, gt0)
             if j < 0:
                 continue
+            key = cls
+            if by_motion:
+                speed = float(np.linalg.norm(gt0["gt_boxes_lidar"][j][7:9]))
+                key = f"{cls} {'moving' if speed >= MOVING_SPEED else 'static'}"
             for k in range(1, len(annos)):
                 rows = np.nonzero(annos[k]["obj_ids"] == gt0["obj_ids"][j])[0]
                 if len(rows) == 0 or k not in per_t:
                     continue
                 gt_k = annos[k]["gt_boxes_lidar"][rows[0]]
                 moved = per_t[k]["boxes_lidar"][i]
-                a = acc[(cls, k)]
+                a = acc[(key, k)]
                 a["true"].append(gt_k[:2] - gt0["gt_boxes_lidar"][j][:2])
                 a["pred"].append(moved[:2] - b0[:2])
                 a["err"].append(float(np.linalg.norm(moved[:2] - gt_k[:2])))
@@ -123,17 +134,23 @@ def main() -> None:
     parser.add_argument(
         "--ceiling", action="store_true", help="also score the t = 0 boxes moved by the true motion"
     )
+    parser.add_argument(
+        "--by_motion",
+        action="store_true",
+        help=f"split each class into moving (>= {MOVING_SPEED} m/s at t = 0) and static objects",
+    )
     args = parser.parse_args()
     preds = load_pickle(args.pred)
     infos = load_infos(Path(args.data), args.split)
     labels = {fid: info["annos"] for fid, info in infos.items()}
-    acc = motion_recovery(preds, labels, args.score)
+    acc = motion_recovery(preds, labels, args.score, args.by_motion)
     print("| class | t | boxes | mean true motion (m) | slope | median error (m) | hold |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for cls in sorted({c for c, _ in acc}):
         for k in sorted(k for c, k in acc if c == cls):
             a = acc[(cls, k)]
             true, pred = np.array(a["true"]), np.array(a["pred"])
+            # a static object's true motion is ~0: its slope is noise, its error is what counts
             slope = float((pred * true).sum() / max((true * true).sum(), 1e-12))
             print(
                 f"| {cls} | 0.{k} | {len(true)} | {np.linalg.norm(true, axis=1).mean():.3f} | "

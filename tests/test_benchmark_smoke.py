@@ -67,6 +67,26 @@ def test_motion_recovery_slope_is_one_for_the_true_motion_and_zero_for_holding()
             assert abs((pred * true).sum() / (true * true).sum() - slope) < 1e-9
 
 
+def test_motion_recovery_splits_moving_from_static_objects():
+    import numpy as np
+
+    module = _motion_recovery()
+    boxes0 = np.array([[10.0, 0, 0, 4, 2, 1.5, 0, 8.0, 0], [20.0, 5, 0, 4, 2, 1.5, 0, 0.0, 0]])
+    annos = []
+    for k in range(10):
+        moved = boxes0.copy()
+        moved[:, 0] += moved[:, 7] * k * 0.01
+        annos.append({"gt_boxes_lidar": moved, "name": np.array(["Vehicle"] * 2),
+                      "obj_ids": np.array([1, 2])})  # fmt: skip
+    preds = [{"frame_id": "seq_000", "time_index": k, "score": np.ones(2),
+              "name": np.array(["Vehicle"] * 2), "boxes_lidar": a["gt_boxes_lidar"][:, :7]}
+             for k, a in enumerate(annos)]  # fmt: skip
+    acc = module.motion_recovery(preds, {"seq_000": annos}, score=0.3, by_motion=True)
+    assert {key for key, _ in acc} == {"Vehicle moving", "Vehicle static"}
+    assert np.allclose(acc[("Vehicle moving", 9)]["true"], [[0.72, 0.0]])
+    assert np.allclose(acc[("Vehicle static", 9)]["true"], [[0.0, 0.0]])
+
+
 def test_true_motion_ceiling_moves_matched_boxes_onto_their_objects():
     import numpy as np
 
