@@ -123,6 +123,7 @@ COLLATE_RULES: Dict[str, Callable[[Any, str], Any]] = {
     "event_voxels": stack,
     "event_counts": stack,
     "blind_times": stack,
+    "ego_motion": stack,
     "image_shape": stack,
     "calib_K": stack,
     "T_cam_lidar": stack,

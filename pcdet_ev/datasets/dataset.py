@@ -11,10 +11,13 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
     calib         optional Calibration (LiDAR -> image_0 / event camera)
     images        optional (3, H, W) float32; event_voxels optional (T, bins, H, W) float32;
     events        optional (E, 4) float32 [x, y, t, p] with event_counts (T,) int64;
-    blind_times   optional (T,) float32; anything else is passed through.
+    blind_times   optional (T,) float32; ego_motion optional (T, 3) float32 [dx, dy, dyaw] of
+                  the LiDAR at each blind time in the t = 0 LiDAR frame (odometry);
+                  anything else is passed through.
 
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
-replaces `calib` by `calib.transformed(aug_matrix)`), heading wrap to [-pi, pi), class filter
+replaces `calib` by `calib.transformed(aug_matrix)` and `ego_motion` by its augmented
+displacement and yaw change), heading wrap to [-pi, pi), class filter
 (boxes of other classes dropped at every t) and 1-based class appended as the LAST column of
 `gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor. Every step that
 drops box rows (class filter, range mask) drops the same rows of `gt_names*` and
@@ -42,6 +45,18 @@ from .processor import DataProcessor, PointFeatureEncoder
 __all__ = ["DatasetTemplate", "REPO_ROOT"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def augmented_ego_motion(ego_motion: np.ndarray, aug_matrix: np.ndarray) -> np.ndarray:
+    """ego_motion (T, 3) [dx, dy, dyaw] of the LiDAR in the t = 0 frame -> the same motion in
+    the world augmented by aug_matrix (4, 4): the displacement takes A's xy block (rotation,
+    mirror, scale; a translation moves both ends alike), a mirror reverses the yaw change."""
+    lin = np.asarray(aug_matrix, dtype=np.float64)[:2, :2]
+    ego = np.asarray(ego_motion, dtype=np.float64)
+    out = np.empty_like(ego)
+    out[:, :2] = ego[:, :2] @ lin.T
+    out[:, 2] = ego[:, 2] * np.sign(np.linalg.det(lin))
+    return out.astype(np.float32)
 
 
 class DatasetTemplate(torch.utils.data.Dataset):
@@ -185,6 +200,10 @@ class DatasetTemplate(torch.utils.data.Dataset):
             data_dict = self.data_augmentor.forward(data_dict)
             if data_dict.get("calib") is not None:
                 data_dict["calib"] = data_dict["calib"].transformed(data_dict["aug_matrix"])
+            if "ego_motion" in data_dict:
+                data_dict["ego_motion"] = augmented_ego_motion(
+                    data_dict["ego_motion"], data_dict["aug_matrix"]
+                )
         if "gt_boxes" in data_dict:
             boxes, names, keep = self._filter_and_label(
                 data_dict["gt_boxes"], np.asarray(data_dict["gt_names"])

@@ -139,6 +139,9 @@ class EvWaymoDataset(DatasetTemplate):
         "MAX_RESAMPLE": "int, default 100: draws for a training sample with a box at t = 0",
         "INFO_PATHS": "bool, default True: file paths from the infos (else from frame ids)",
         "TRAIN_WITH_SPEED": "bool, default False: boxes carry (vx, vy) in columns 7:9",
+        "EGO_MOTION": "bool, default False: samples carry ego_motion (T, 3), the LiDAR's "
+        "odometry over [0, t) from the 100 FPS file's pose_at_t (read by a V3D-EF head with "
+        "EGO_MOTION_INPUT)",
         "LABEL_STEPS": "int >= 1, default 10: label times per 100 FPS info (checked)",
         "IMAGE_SCALE": "float > 0, default 1.0: image resize factor (K scaled)",
         "GENERATOR": Section(
@@ -210,6 +213,7 @@ class EvWaymoDataset(DatasetTemplate):
         self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
         self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
         self.train_with_speed = bool(dataset_cfg.get("TRAIN_WITH_SPEED", False))
+        self.ego_motion = bool(dataset_cfg.get("EGO_MOTION", False))
         steps = dataset_cfg.get("LABEL_STEPS", 10)
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"LABEL_STEPS: expected an int >= 1 (10 for 100 FPS), got {steps!r}")
@@ -488,6 +492,32 @@ class EvWaymoDataset(DatasetTemplate):
             calib = calib.scaled(self.image_scale)
         return image, calib
 
+    @staticmethod
+    def _ego_motion(info: Mapping, label_idx: np.ndarray, where: str) -> np.ndarray:
+        """(T, 3) float32 [dx, dy, dyaw] of the LiDAR at each selected label time in the LiDAR
+        frame of the active frame (the ego's odometry over [0, t)), from `pose` and the 100 FPS
+        file's `pose_at_t` (EGO_MOTION)."""
+        if "pose_at_t" not in info or "pose" not in info:
+            raise ValueError(
+                f"{where}: EGO_MOTION needs the info's pose and pose_at_t (the 100 FPS file's "
+                "poses at each label time)"
+            )
+        poses = np.asarray(info["pose_at_t"], dtype=np.float64)
+        pose0 = np.asarray(info["pose"], dtype=np.float64)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or pose0.shape != (4, 4):
+            raise ValueError(
+                f"{where}: expected pose (4, 4) and pose_at_t (T, 4, 4), got {pose0.shape} and "
+                f"{poses.shape}"
+            )
+        if len(label_idx) and int(np.max(label_idx)) >= len(poses):
+            raise ValueError(
+                f"{where}: pose_at_t has {len(poses)} poses, label time {int(np.max(label_idx))} "
+                "asked"
+            )
+        rel = np.linalg.inv(pose0)[None] @ poses[np.asarray(label_idx, dtype=np.int64)]
+        yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+        return np.stack((rel[:, 0, 3], rel[:, 1, 3], yaw), axis=-1).astype(np.float32)
+
     def get_raw_sample(self, index: int, rng: np.random.Generator) -> Dict[str, Any]:
         """The sample of `index` before prepare_data (keys in the module docstring)."""
         info = self.infos[index]
@@ -502,7 +532,9 @@ class EvWaymoDataset(DatasetTemplate):
         ids: Dict[Any, int] = {}
         gt_boxes, gt_names, gt_obj_ids = self._labels(annos[0], ids, where)
         seq = [self._labels(annos[int(k)], ids, where) for k in label_idx]
+        ego = self._ego_motion(info, label_idx, where) if self.ego_motion else None
         return {
+            **({"ego_motion": ego} if ego is not None else {}),
             "points": self._sample_points(info, seq_dir, idx),
             "frame_id": frame_id_of(info),
             "images": image,
@@ -554,7 +586,7 @@ class EvWaymoDataset(DatasetTemplate):
         labels = self._labels(info["annos"][j], ids, where)
         data["gt_boxes"], data["gt_names"], data["gt_obj_ids"] = labels
         seq_keys = ("gt_boxes_seq", "gt_names_seq", "gt_obj_ids_seq")
-        for key in seq_keys + ("event_voxels", "events", "event_counts"):
+        for key in seq_keys + ("event_voxels", "events", "event_counts", "ego_motion"):
             data.pop(key, None)
         data["blind_times"] = np.zeros(0, np.float32)
         return self.to_model_sample(self.prepare_data(data))

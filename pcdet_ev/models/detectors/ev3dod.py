@@ -19,7 +19,7 @@ Training: RoIs are stage 1's detections matched to the t = 0 GT plus jittered GT
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterator, List, Mapping, Tuple
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import torch
 from torch import nn
@@ -53,6 +53,7 @@ class Ev3DOD(CenterPoint):
     BATCH_READS = (
         *(k for k in CenterPoint.BATCH_READS if k != "final_box_dicts"),  # it has a RoI head
         "blind_times",
+        "ego_motion",
         "event_voxels",
         "gt_obj_ids",
         "gt_boxes_seq",
@@ -137,7 +138,10 @@ class Ev3DOD(CenterPoint):
             # t = 0 is stage 1's own answer: only the t > 0 slots run the event path.
             slots = torch.nonzero((times > 0).any(dim=0), as_tuple=True)[0]
             voxels = batch_dict["event_voxels"][:, slots] if "event_voxels" in batch_dict else None
-            blind = self.blind_step(state, voxels, times[:, slots])
+            ego = batch_dict.get("ego_motion")
+            blind = self.blind_step(
+                state, voxels, times[:, slots], None if ego is None else ego[:, slots]
+            )
             outputs = []
             for b, pred0 in enumerate(state["preds0"]):
                 per_slot = iter(blind[b])
@@ -156,7 +160,7 @@ class Ev3DOD(CenterPoint):
         ctx = head.prepare(batch_dict, rois)
         context = {"ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}
         voxels = batch_dict["event_voxels"] if head.use_events else None
-        codes, logits = self._codes(context, voxels, times)
+        codes, logits = self._codes(context, voxels, times, batch_dict.get("ego_motion"))
         targets = head.assign_targets(
             rois,
             labels,
@@ -184,19 +188,25 @@ class Ev3DOD(CenterPoint):
 
     @torch.no_grad()
     def blind_step(
-        self, state: Mapping[str, Any], event_voxels: Any, times: Any
+        self,
+        state: Mapping[str, Any],
+        event_voxels: Any,
+        times: Any,
+        ego_motion: Optional[torch.Tensor] = None,
     ) -> List[List[dict]]:
         """Eval: the boxes of each sample at S blind times times (B, S) (fractions of the
         period; a float is one time for every sample) from their event voxel grids
-        event_voxels (B, S, bins, H, W) of [0, t) (None without an event path) -> per sample a
-        list of S pred_dicts {pred_boxes B_t, pred_scores p_t = p0 * p_{0->t}, pred_labels}."""
+        event_voxels (B, S, bins, H, W) of [0, t) (None without an event path) and, for a head
+        with EGO_MOTION_INPUT, the ego's odometry ego_motion (B, S, 3) [dx, dy, dyaw] over
+        [0, t) -> per sample a list of S pred_dicts {pred_boxes B_t, pred_scores p_t = p0 *
+        p_{0->t}, pred_labels}."""
         rois, labels = state["rois"], state["labels"]
         if not isinstance(times, torch.Tensor):
             times = torch.full((len(state["preds0"]), 1), float(times), device=rois.device)
         num_times = times.shape[1]
         codes = logits = None
         if state["ctx"] is not None and num_times > 0:
-            codes, logits = self._codes(state, event_voxels, times)
+            codes, logits = self._codes(state, event_voxels, times, ego_motion)
         head = self.event_roi_head
         outputs = []
         for b, pred0 in enumerate(state["preds0"]):
@@ -217,10 +227,15 @@ class Ev3DOD(CenterPoint):
         return outputs
 
     def _codes(
-        self, state: Mapping[str, Any], event_voxels: Any, times: torch.Tensor
+        self,
+        state: Mapping[str, Any],
+        event_voxels: Any,
+        times: torch.Tensor,
+        ego_motion: Optional[torch.Tensor] = None,
     ) -> Tuple[torch.Tensor, torch.Tensor]:
         """Motion codes (B, S, R, 4) and confidence logits (B, S, R) of the S windows [0, t),
-        times (B, S): all of them run as one batch through the event encoder and the head."""
+        times (B, S), ego_motion (B, S, 3) or None: all of them run as one batch through the
+        event encoder and the head."""
         head = self.event_roi_head
         features, stride = None, 4.0
         if head.use_events:
@@ -228,8 +243,11 @@ class Ev3DOD(CenterPoint):
             feats = self.event_backbone(event_voxels.flatten(0, 1))
             features = feats.view(b, s, *feats.shape[1:])
             stride = float(self.event_backbone.feature_stride)
+        device = state["calib_K"].device
+        if ego_motion is not None:
+            ego_motion = ego_motion.to(device)
         return head.blind(state["ctx"], features, stride, state["calib_K"], state["T_cam_lidar"],
-                          state["image_shape"], times.to(state["calib_K"].device))  # fmt: skip
+                          state["image_shape"], times.to(device), ego_motion)  # fmt: skip
 
 
 _CAMERA_KEYS = ("calib_K", "T_cam_lidar", "image_shape")

@@ -40,7 +40,15 @@ from ...utils.common_utils import limit_period
 from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
 from .roi_head_template import make_fc_layers, resolve_section
 
-__all__ = ["V3DEFHead", "confidence_target", "decode_motion", "encode_motion", "rigid_follow"]
+__all__ = [
+    "V3DEFHead",
+    "confidence_target",
+    "decode_motion",
+    "ego_rate",
+    "encode_motion",
+    "rigid_follow",
+    "roi_geometry_features",
+]
 
 _PATH = "MODEL.EVENT_ROI_HEAD"
 FUSION_MODES = ("after", "before", "lidar_only", "event_only")
@@ -56,6 +64,7 @@ DEFAULTS: Dict[str, Any] = {
     "MOTION_PARAM": "window",
     "ROI_GEOMETRY_INPUT": False,
     "SCENE_CONTEXT": None,
+    "EGO_MOTION_INPUT": False,
     "SHARED_FC": [128, 128],
     "REG_FC": [128, 128],
     "CLS_FC": [128, 128],
@@ -132,6 +141,15 @@ def rigid_follow(rois: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> 
 
 
 ROI_GEOMETRY_WIDTH = 8
+EGO_YAW_SCALE = 10.0  # a turning ego yaws ~0.05 rad per period; its displacement is ~1 m
+
+
+def ego_rate(ego_motion: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """The ego's odometry ego_motion (..., 3) [dx, dy, dyaw] over windows of times (...) ->
+    per period [dx / t, dy / t, EGO_YAW_SCALE * dyaw / t] (zeros at t = 0)."""
+    scale = ego_motion.new_tensor([1.0, 1.0, EGO_YAW_SCALE])
+    rate = ego_motion / times.clamp(min=1e-6)[..., None]
+    return torch.where(times[..., None] > 0, rate * scale, torch.zeros_like(rate))
 
 
 def roi_geometry_features(rois: torch.Tensor) -> torch.Tensor:
@@ -182,6 +200,10 @@ class V3DEFHead(nn.Module):
         "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
         "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
         "(NONEMPTY_MASK False: per grid point)",
+        "EGO_MOTION_INPUT": "bool, default False (the paper): add a learned term of the ego's "
+        "odometry over [0, t) (batch_dict['ego_motion'] (B, T, 3) [dx, dy, dyaw] in the t = 0 "
+        "LiDAR frame, as a rate per period) to the first shared FC layer (the labels at t are in "
+        "the active frame, and an object's events show its motion relative to the moving ego)",
         "SHARED_FC": "list of int, default [128, 128]",
         "REG_FC": "list of int, default [128, 128]: motion branch before Linear(., 4)",
         "CLS_FC": "list of int, default [128, 128]: confidence branch before Linear(., 1)",
@@ -282,6 +304,7 @@ class V3DEFHead(nn.Module):
             if cfg["ROI_GEOMETRY_INPUT"]
             else None
         )
+        self.ego_fc = nn.Linear(3, shared[0], bias=False) if cfg["EGO_MOTION_INPUT"] else None
         self.scene_fc = None
         if self.scene_grid is not None:
             cells = self.scene_grid[0] * self.scene_grid[1]
@@ -455,10 +478,12 @@ class V3DEFHead(nn.Module):
         T_cam_lidar: torch.Tensor,
         image_shape: torch.Tensor,
         times: torch.Tensor,
+        ego_motion: Optional[torch.Tensor] = None,
     ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """event_features (B, T, C, Hf, Wf) of the windows [0, t) (None without an event path)
-        and their times (B, T) (fractions of the period) -> motion codes (B, T, R, 4) and
-        confidence logits (B, T, R)."""
+        """event_features (B, T, C, Hf, Wf) of the windows [0, t) (None without an event path),
+        their times (B, T) (fractions of the period) and the ego's odometry ego_motion (B, T, 3)
+        over them (EGO_MOTION_INPUT) -> motion codes (B, T, R, 4) and confidence logits
+        (B, T, R)."""
         batch_size, num_rois = ctx["batch_size"], ctx["num_rois"]
         num_t = times.shape[1]
         if event_features is not None and event_features.shape[1] != num_t:
@@ -480,6 +505,13 @@ class V3DEFHead(nn.Module):
             assert event_features is not None
             scene = F.adaptive_avg_pool2d(event_features.flatten(0, 1), self.scene_grid)
             hidden = hidden + self.scene_fc(scene.flatten(1)).view(batch_size, num_t, 1, -1)
+        if self.ego_fc is not None:
+            if ego_motion is None:
+                raise ValueError(
+                    "V3D-EF head: EGO_MOTION_INPUT needs the ego's odometry over [0, t) "
+                    "(batch_dict['ego_motion'], from the dataset's pose_at_t)"
+                )
+            hidden = hidden + self.ego_fc(ego_rate(ego_motion.to(times.dtype), times))[:, :, None]
         if self.time_fc is not None:
             hidden = hidden + self.time_fc(times[..., None])[:, :, None, :]
         hidden = hidden.expand(batch_size, num_t, num_rois, hidden.shape[-1])
