@@ -266,3 +266,24 @@ def test_from_config_refuses_other_models_and_checkpoints(tmp_path):
         StreamingDetector.from_config(CFG, tmp_path / "missing.pth")
     with pytest.raises(ValueError, match="late_policy"):
         StreamingDetector.from_config(CFG, CKPT, late_policy="later")
+
+
+def test_a_head_that_reads_odometry_is_refused():
+    class HeadWithOdometry(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.ego_fc = torch.nn.Linear(3, 4)
+
+    class Model(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.event_roi_head = HeadWithOdometry()
+
+        def active_step(self, batch):
+            return {}
+
+        def blind_step(self, state, voxels, times):
+            return []
+
+    with pytest.raises(ValueError, match="EGO_MOTION_INPUT"):
+        StreamingDetector(Model(), dataset=None)

@@ -114,6 +114,12 @@ class StreamingDetector:
                     f"StreamingDetector: the model ({type(model).__name__}) has no {method}: "
                     "stream an Ev3DOD config (e.g. cfgs/ev_synth_models/ev3dod.yaml)"
                 )
+        head = getattr(model, "event_roi_head", None)
+        if getattr(head, "ego_fc", None) is not None:
+            raise ValueError(
+                "StreamingDetector: this model's V3D-EF head reads the ego's odometry over [0, t) "
+                "(EGO_MOTION_INPUT), which query() does not take: stream a config without it"
+            )
         self.model = model.eval()
         self.dataset = dataset
         self.device = torch.device(device)
