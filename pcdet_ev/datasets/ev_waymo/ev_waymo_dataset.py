@@ -532,9 +532,7 @@ class EvWaymoDataset(DatasetTemplate):
         ids: Dict[Any, int] = {}
         gt_boxes, gt_names, gt_obj_ids = self._labels(annos[0], ids, where)
         seq = [self._labels(annos[int(k)], ids, where) for k in label_idx]
-        ego = self._ego_motion(info, label_idx, where) if self.ego_motion else None
-        return {
-            **({"ego_motion": ego} if ego is not None else {}),
+        sample = {
             "points": self._sample_points(info, seq_dir, idx),
             "frame_id": frame_id_of(info),
             "images": image,
@@ -557,6 +555,9 @@ class EvWaymoDataset(DatasetTemplate):
             },
             "rng": rng,
         }
+        if self.ego_motion:
+            sample["ego_motion"] = self._ego_motion(info, label_idx, where)
+        return sample
 
     # ------------------------------------------------------------------------------ oracle
     def has_oracle(self) -> bool:

@@ -197,13 +197,13 @@ class V3DEFHead(nn.Module):
         "the whole window's event features, average-pooled to a rows x cols grid, to the first "
         "shared FC layer (labels at t are in the active frame, so the head must tell the ego's "
         "motion, which moves every event, from the object's)",
-        "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
-        "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
-        "(NONEMPTY_MASK False: per grid point)",
         "EGO_MOTION_INPUT": "bool, default False (the paper): add a learned term of the ego's "
         "odometry over [0, t) (batch_dict['ego_motion'] (B, T, 3) [dx, dy, dyaw] in the t = 0 "
         "LiDAR frame, as a rate per period) to the first shared FC layer (the labels at t are in "
         "the active frame, and an object's events show its motion relative to the moving ego)",
+        "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
+        "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
+        "(NONEMPTY_MASK False: per grid point)",
         "SHARED_FC": "list of int, default [128, 128]",
         "REG_FC": "list of int, default [128, 128]: motion branch before Linear(., 4)",
         "CLS_FC": "list of int, default [128, 128]: confidence branch before Linear(., 1)",
