@@ -531,3 +531,11 @@ def test_raw_event_output_in_image_pixels(fixture_root):
         np.testing.assert_array_equal(s["events"], ref.astype(np.float32), err_msg=source)
         assert "event_voxels" not in s
     np.testing.assert_array_equal(out["raw"]["event_counts"], out["h5"]["event_counts"])
+
+
+def test_event_history_is_refused(fixture_root):
+    """EVENTS.HISTORY (previous frames' events) is read by the Ev-Waymo layout only."""
+    root, _ = fixture_root
+    cfg = dsec_fixture_cfg(root, EVENTS_HISTORY=1.0, EVENTS_SOURCE="raw")
+    with pytest.raises(ValueError, match="EVENTS.HISTORY.*DSEC-3DOD"):
+        DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)

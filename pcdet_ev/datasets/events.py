@@ -188,11 +188,14 @@ def as_timestamp_us(value: Any, name: str) -> int:
         raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}") from None
 
 
-def cumulative_windows(t_start_us: int, period_us: float, times: Sequence[float]) -> List[Window]:
-    """Half-open windows [t_start, t_start + round(t * period)) for blind times t (fractions).
+def cumulative_windows(
+    t_start_us: int, period_us: float, times: Sequence[float], history: float = 0.0
+) -> List[Window]:
+    """Half-open windows [t_start - round(history * period), t_start + round(t * period)) for
+    blind times t (fractions of the period).
 
-    t = 0 gives the empty window [t_start, t_start); rounding to whole microseconds absorbs the
-    float error of t * period (0.1 * 100000 = 10000.000000000002).
+    With no history, t = 0 gives the empty window [t_start, t_start); rounding to whole
+    microseconds absorbs the float error of t * period (0.1 * 100000 = 10000.000000000002).
     """
     t_start = as_timestamp_us(t_start_us, "t_start_us")
     if isinstance(period_us, (bool, np.bool_)) or not isinstance(
@@ -201,12 +204,19 @@ def cumulative_windows(t_start_us: int, period_us: float, times: Sequence[float]
         raise ValueError(f"period_us: expected a positive number, got {period_us!r}")
     if not (math.isfinite(period_us) and period_us > 0):
         raise ValueError(f"period_us: expected a positive finite number, got {period_us}")
+    if isinstance(history, (bool, np.bool_)) or not (
+        isinstance(history, (int, float, np.integer, np.floating))
+        and math.isfinite(history)
+        and history >= 0
+    ):
+        raise ValueError(f"history: expected a finite number of periods >= 0, got {history!r}")
+    begin = t_start - int(round(float(history) * float(period_us)))
     windows = []
     for i, t in enumerate(times):
         t = float(t)
         if not (math.isfinite(t) and t >= 0.0):
             raise ValueError(f"times[{i}]: expected a finite blind time >= 0, got {t}")
-        windows.append((t_start, t_start + int(round(t * float(period_us)))))
+        windows.append((begin, t_start + int(round(t * float(period_us)))))
     return windows
 
 

@@ -11,7 +11,9 @@ The interval of a frame pushed at t0 is [t0, t0 + PERIOD_US) (DATA_CONFIG.EVENTS
 100 ms): ``query(t)`` answers for t0 <= t < t0 + PERIOD_US from the events of [t0, t), through
 the same pipeline as the dataset loader and the batch model (at t = t0: stage 1's boxes). A t
 outside that interval, or a query before the first frame, is a ValueError. Event handling
-(late, out of order, duplicates, bounded memory) is `EventBuffer`'s; `stats` counts it.
+(late, out of order, duplicates, bounded memory) is `EventBuffer`'s; `stats` counts it. With
+DATA_CONFIG.EVENTS.HISTORY h > 0 the windows are [t0 - h * PERIOD_US, t) as the loader's: the
+detector keeps that much of the closed intervals' events when a frame arrives.
 
 Threads: every public method may be called from any thread; the calls are serialised by one
 lock (a `query` of one thread waits while another thread's `push_frame` runs the active step).
@@ -130,6 +132,9 @@ class StreamingDetector:
         EventBuffer(1, 1, **self.buffer_options)  # checks the options now, not at the 1st frame
         self.cache_size = int(cache_size)
         self.events: Optional[EventBuffer] = None
+        # EVENTS.HISTORY: the closed intervals' events of [t0 - HISTORY * PERIOD_US, t0)
+        self.history_us = int(round(float(getattr(dataset, "event_history", 0.0)) * self.period_us))
+        self._history = _empty_columns()
         self.state: Optional[Dict[str, Any]] = None
         self.frame_t_us: Optional[int] = None
         self.sensor_shape: Optional[tuple] = None
@@ -227,6 +232,7 @@ class StreamingDetector:
             self.frame_t_us = t_us
             self.frames += 1
             self._answers.clear()
+            self._keep_history(t_us)
             self.events.start_interval(t_us, t_us + self.period_us)
             return self._answer_t0()
 
@@ -280,14 +286,28 @@ class StreamingDetector:
             return dict(answer)
 
     def event_grid(self, t_us: int) -> np.ndarray:
-        """(bins, H, W) float32: the model's event voxel grid of [t0, t_us) (image size)."""
+        """(bins, H, W) float32: the model's event voxel grid of [t0 - HISTORY * PERIOD_US,
+        t_us) (image size; EVENTS.HISTORY 0: [t0, t_us))."""
         with self._lock:
             x, y, t, p = self.events.window(t_us)
+            if self.history_us:
+                old = self._history
+                x, y, t, p = (np.concatenate((old[k], v)) for k, v in zip("xytp", (x, y, t, p)))
             h, w = self.sensor_shape
             ds = self.dataset
             grid = events_to_voxel_grid(x, y, t, p, ds.num_bins, h, w, ds.normalize_events,
-                                        self.frame_t_us, t_us)  # fmt: skip
+                                        self.frame_t_us - self.history_us, t_us)  # fmt: skip
             return ds._to_image_grid(grid[None], self.image_shape)[0]
+
+    def _keep_history(self, t_us: int) -> None:
+        """Before the interval of a new frame at t_us opens: keep the events of [t_us -
+        HISTORY * PERIOD_US, t_us) from the closing interval and the history before it."""
+        if not self.history_us or self.events is None or self.frame_t_us is None:
+            return
+        x, y, t, p = self.events.window(t_us)
+        joined = {k: np.concatenate((self._history[k], v)) for k, v in zip("xytp", (x, y, t, p))}
+        keep = joined["t"] >= t_us - self.history_us
+        self._history = {k: v[keep].copy() for k, v in joined.items()}
 
     @property
     def stats(self) -> Dict[str, int]:
@@ -341,3 +361,9 @@ class StreamingDetector:
             "frame_t_us": int(self.frame_t_us),
             "elapsed": (int(t_us) - int(self.frame_t_us)) / self.period_us,
         }
+
+
+def _empty_columns() -> Dict[str, np.ndarray]:
+    """No events, as the event buffer's columns x, y (int32), t (int64), p (int8)."""
+    return {"x": np.zeros(0, np.int32), "y": np.zeros(0, np.int32), "t": np.zeros(0, np.int64),
+            "p": np.zeros(0, np.int8)}  # fmt: skip

@@ -115,6 +115,11 @@ class DSEC3DODDataset(EvWaymoDataset):
         """EvWaymoDataset's keys, then DSEC-3DOD's (runs before any info is read, so the
         split and info hooks below can use every attribute set here)."""
         super()._configure(dataset_cfg)
+        if self.event_history > 0:
+            raise ValueError(
+                f"EVENTS.HISTORY {self.event_history}: DSEC-3DOD windows start at the active "
+                "frame (HISTORY 0); only EvWaymoDataset reads the previous frames' events"
+            )
         if len(self.src_features) != 4:
             raise ValueError(
                 "POINT_FEATURE_ENCODING.src_feature_list: DSEC-3DOD points have 4 features "

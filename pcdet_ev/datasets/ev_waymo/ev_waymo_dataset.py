@@ -127,6 +127,9 @@ class EvWaymoDataset(DatasetTemplate):
         "PERIOD_US": "float, default 100000: active period (us)",
         "TIME_REFERENCE": "str, default time_stamp: time_stamp (absolute event t), interval (t "
         "from 0 per file) or auto",
+        "HISTORY": "float >= 0, default 0 (the paper: windows [0, t)): periods of events before "
+        "the active frame each window also holds, [-HISTORY, t), read from the previous frames' "
+        "files of the sequence (none before its first frame); SOURCE raw only",
     }
     CONFIG_KEYS = {
         **DatasetTemplate.CONFIG_KEYS,
@@ -171,6 +174,7 @@ class EvWaymoDataset(DatasetTemplate):
         self._configure(dataset_cfg)
         self.infos: List[Dict[str, Any]] = []
         self.sequences: List[str] = []
+        self._positions: Dict[Tuple[str, int], int] = {}  # (seq dir, sample_idx) -> infos index
         # include_infos False builds the processing only (no files read): the streaming
         # detector feeds samples it was pushed through the same pipeline.
         if include_infos:
@@ -208,6 +212,12 @@ class EvWaymoDataset(DatasetTemplate):
                 f"EVENTS.TIME_REFERENCE: expected 'time_stamp', 'interval' or 'auto', got "
                 f"{self.time_reference!r}"
             )
+        self.event_history = _history_periods(ev_cfg.get("HISTORY", 0.0))
+        if self.event_history > 0 and self.event_source != "raw":
+            raise ValueError(
+                f"EVENTS.HISTORY {self.event_history}: needs EVENTS.SOURCE raw (the event files "
+                f"of the previous frames), got {self.event_source!r}"
+            )
         self.blind_times_cfg = mode_value(dataset_cfg.get("BLIND_TIMES", "all"), self.training)
         self.drop_last_frame = bool(dataset_cfg.get("DROP_LAST_FRAME", True))
         self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
@@ -244,6 +254,7 @@ class EvWaymoDataset(DatasetTemplate):
                 info = dict(info)
                 info["_seq_dir"] = str(self.root_path / seq)
                 info["_info_path"] = str(self.info_path(seq))
+                self._positions[(info["_seq_dir"], int(info["sample_idx"]))] = len(self.infos)
                 self.infos.append(info)
         dropped = "; DROP_LAST_FRAME drops each last frame" if self.drop_last_frame else ""
         note = f" ({len(self.sequences)} sequences{dropped})"
@@ -320,11 +331,39 @@ class EvWaymoDataset(DatasetTemplate):
     ) -> Tuple[Events, List[Tuple[int, int]]]:
         """The raw events of the frame's interval (pixels of the event sensor) and the window
         [t0, t0 + t * PERIOD_US) of each blind time (hook)."""
-        h, w = self._event_sensor_shape(info, shape)
+        sensor = self._event_sensor_shape(info, shape)
+        events, t0 = self._frame_events(info, seq_dir, idx, sensor)
+        windows = cumulative_windows(t0, self.period_us, times.tolist(), self.event_history)
+        if self.event_history > 0:
+            events = Events.concatenate([*self._history_events(info, t0, sensor), events])
+        return events, windows
+
+    def _frame_events(
+        self, info: Mapping, seq_dir: Path, idx: int, sensor: Tuple[int, int]
+    ) -> Tuple[Events, int]:
+        """The raw events of frame idx's interval and its start (us, the file's clock)."""
         path = self._file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
-        events = read_ev_waymo_events(path, height=h, width=w)
-        t0 = self._window_start(info, events, path)
-        return events, cumulative_windows(t0, self.period_us, times.tolist())
+        events = read_ev_waymo_events(path, height=sensor[0], width=sensor[1])
+        return events, self._window_start(info, events, path)
+
+    def _history_events(self, info: Mapping, t0: int, sensor: Tuple[int, int]) -> List[Events]:
+        """EVENTS.HISTORY: the previous frames' events of [t0 - HISTORY * PERIOD_US, t0) on the
+        active frame's clock, oldest first; fewer (none) near the sequence's first frame."""
+        start = t0 - int(round(self.event_history * self.period_us))
+        seq_dir, idx = info["_seq_dir"], int(info["sample_idx"])
+        parts: List[Events] = []
+        for back in range(1, int(np.ceil(self.event_history - 1e-9)) + 1):
+            pos = self._positions.get((seq_dir, idx - back))
+            if pos is None:
+                break
+            prev = self.infos[pos]
+            events, prev_t0 = self._frame_events(prev, Path(seq_dir), idx - back, sensor)
+            # Its interval starts (time_stamp difference) before t0 on this frame's clock,
+            # whichever clock (absolute or per interval) its file uses.
+            shift = t0 - (int(info["time_stamp"]) - int(prev["time_stamp"])) - prev_t0
+            shifted = Events(events.x, events.y, events.t + shift, events.p)
+            parts.insert(0, shifted.slice_time(start, t0))
+        return parts
 
     def _voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
         """The pre-computed grid of window [0, j / 10) (hook; official naming)."""
@@ -614,3 +653,12 @@ class EvWaymoDataset(DatasetTemplate):
         raise RuntimeError(
             f"{type(self).__name__}: no sample with GT boxes after {self.max_resample} draws"
         )
+
+
+def _history_periods(value: Any) -> float:
+    """EVENTS.HISTORY checked: a finite number of periods >= 0, else ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"EVENTS.HISTORY: expected a number of periods >= 0, got {value!r}")
+    if not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"EVENTS.HISTORY: expected a finite number of periods >= 0, got {value}")
+    return float(value)
