@@ -171,6 +171,12 @@ class Ev3DOD(CenterPoint):
             batch_dict["gt_boxes"],
             batch_dict["gt_obj_ids"],
         )
+        if len(head.point_motion_fc):
+            targets["point_motion"] = head.point_motion_targets(
+                ctx, times, batch_dict["gt_boxes"], batch_dict["gt_obj_ids"],
+                batch_dict["gt_boxes_seq"], batch_dict["gt_obj_ids_seq"],
+            )  # fmt: skip
+            targets["ctx"] = ctx
         head.forward_ret_dict = {"codes": codes, "logits": logits, "rois": rois, "times": times,
                                  **targets}  # fmt: skip
         loss, tb_dict = head.get_loss()

@@ -34,6 +34,7 @@ from torch import nn
 
 from ...config import ConfigError
 from ...ops.iou3d_nms import boxes_iou3d
+from ...ops.points_in_boxes import points_in_boxes
 from ...registry import ROI_HEAD
 from ...utils import box_utils, loss_utils
 from ...utils.common_utils import limit_period
@@ -94,7 +95,9 @@ LOSS_DEFAULTS: Dict[str, Any] = {
     "CORNER_WEIGHT": 1.0,
     "SCORE_WEIGHT": 1.0,
     "CODE_WEIGHTS": [1.0, 1.0, 1.0, 1.0],
+    "POINT_MOTION_WEIGHT": 0.0,
 }
+POINT_MOTION_HIDDEN = 32
 
 
 # ---------------------------------------------------------------------------------- coding
@@ -215,7 +218,11 @@ class V3DEFHead(nn.Module):
         "CENTER_STD 0.1, SIZE_STD 0.05 (fractions of the size), HEADING_STD 0.05 rad}, "
         "CONF_IOU_LOW 0.25 (theta_L), CONF_IOU_HIGH 0.75 (theta_H)",
         "LOSS_CONFIG": "REG_WEIGHT 1.0 (lambda_1, smooth-L1), CORNER_WEIGHT 1.0, SCORE_WEIGHT 1.0 "
-        "(lambda_2, BCE), CODE_WEIGHTS [1, 1, 1, 1]",
+        "(lambda_2, BCE), CODE_WEIGHTS [1, 1, 1, 1], POINT_MOTION_WEIGHT 0.0 (the paper: none; > 0 "
+        "adds a dense training-only loss: a small MLP per pooled level regresses each non-empty "
+        "voxel centroid's motion per period in the active frame, from its virtual event "
+        "feature, its V0 feature and its position; the target is its GT box's rigid motion, "
+        "zero off the objects; fore- and background points weigh half each)",
     }
 
     def __init__(
@@ -319,8 +326,26 @@ class V3DEFHead(nn.Module):
         self.reg_pred = nn.Linear(reg_width, 4)
         self.cls_fc, cls_width = make_fc_layers(width, [int(w) for w in cfg["CLS_FC"]], dp)
         self.cls_pred = nn.Linear(cls_width, 1)
+        self.point_motion_weight = float(self.loss_cfg["POINT_MOTION_WEIGHT"])
+        self.point_motion_fc = nn.ModuleList()
+        if self.point_motion_weight > 0:
+            if not (self.use_events and self.nonempty_mask):
+                raise ConfigError(
+                    f"{_PATH}.LOSS_CONFIG.POINT_MOTION_WEIGHT: the point motion loss reads the "
+                    "virtual event features at the voxel centroids: it needs an event path and "
+                    "NONEMPTY_MASK True"
+                )
+            for src in self.sources:
+                width_in = self.event_channels + int(backbone_channels.get(src, 0)) + 3
+                self.point_motion_fc.append(
+                    nn.Sequential(
+                        nn.Linear(width_in, POINT_MOTION_HIDDEN),
+                        nn.ReLU(),
+                        nn.Linear(POINT_MOTION_HIDDEN, 3),
+                    )
+                )
         self.init_weights()
-        self.forward_ret_dict: Dict[str, torch.Tensor] = {}
+        self.forward_ret_dict: Dict[str, Any] = {}
 
     @classmethod
     def resolve_config(cls, model_cfg: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
@@ -548,6 +573,8 @@ class V3DEFHead(nn.Module):
         for level, block in zip(ctx["levels"], self.event_pool):
             virtual = sample_at_points(level["xyz"], level["batch"], event_features, stride,
                                        calib_K, T_cam_lidar, image_shape)  # fmt: skip
+            if self.training and len(self.point_motion_fc):
+                level["virtual_events"] = virtual  # (T, M, C), for the point motion loss
             num_src = virtual.shape[1]
             if self.fusion == "before":
                 v0 = level["v0"].to(virtual.dtype)
@@ -694,6 +721,84 @@ class V3DEFHead(nn.Module):
         return {"gt_of_rois": gt_of_rois, "reg_valid": reg_valid, "conf_target": conf,
                 "valid": valid}  # fmt: skip
 
+    @torch.no_grad()
+    def point_motion_targets(
+        self,
+        ctx: Mapping[str, Any],
+        times: torch.Tensor,
+        gt_boxes: torch.Tensor,
+        gt_obj_ids: torch.Tensor,
+        gt_boxes_seq: Sequence[torch.Tensor],
+        gt_obj_ids_seq: Sequence[torch.Tensor],
+    ) -> List[Dict[str, torch.Tensor]]:
+        """Per pooled level, the motion per period of each voxel centroid over [0, t): times
+        (B, T); gt_boxes (B, G, 8) and gt_obj_ids (B, G) at t = 0; gt_boxes_seq / gt_obj_ids_seq
+        T of (B, G_t, 8) / (B, G_t). A centroid in a GT box at t = 0 moves rigidly with it;
+        one in no box stays. Returns per level {rate (T, M, 3) metres per period, fg (T, M)
+        bool (in a box), valid (T, M) bool (t > 0 and, for fg, its object exists at t)}."""
+        out = []
+        for level in ctx["levels"]:
+            xyz, batch = level["xyz"], level["batch"]
+            num_t, num_pts = times.shape[1], xyz.shape[0]
+            rate = xyz.new_zeros(num_t, num_pts, 3)
+            fg = torch.zeros(num_t, num_pts, dtype=torch.bool, device=xyz.device)
+            valid = torch.zeros_like(fg)
+            for b in range(times.shape[0]):
+                rows = torch.nonzero(batch == b, as_tuple=True)[0]
+                real0 = gt_boxes[b, :, -1] > 0
+                boxes0, ids0 = gt_boxes[b, real0, :7], gt_obj_ids[b, real0]
+                if rows.numel() == 0:
+                    continue
+                pts = xyz[rows]
+                inside = (
+                    points_in_boxes(pts.detach().cpu(), boxes0.detach().cpu()).to(xyz.device)
+                    if len(boxes0)
+                    else torch.full((len(rows),), -1, dtype=torch.long, device=xyz.device)
+                )
+                hit = inside >= 0
+                box_of = inside.clamp(min=0)
+                for k in range(num_t):
+                    t = float(times[b, k])
+                    if t <= 0:
+                        continue
+                    real = gt_boxes_seq[k][b][:, -1] > 0
+                    boxes_t, ids_t = gt_boxes_seq[k][b][real, :7], gt_obj_ids_seq[k][b][real]
+                    match = ids0[:, None] == ids_t[None, :]  # (G, G_t), ids unique per sample
+                    present = match.any(dim=1)
+                    end = boxes_t[match.float().argmax(dim=1)] if len(boxes_t) else boxes0
+                    moved = pts.clone()
+                    if hit.any() and len(boxes_t):
+                        start_of, end_of = boxes0[box_of[hit]], end[box_of[hit]]
+                        local = box_utils.points_to_box_frame(pts[hit][:, None], start_of)
+                        moved[hit] = box_utils.points_from_box_frame(local, end_of)[:, 0]
+                    rate[k, rows] = (moved - pts) / t
+                    fg[k, rows] = hit
+                    kept = present[box_of] if len(boxes_t) else torch.zeros_like(hit)
+                    valid[k, rows] = ~hit | kept
+            out.append({"rate": rate, "fg": fg, "valid": valid})
+        return out
+
+    def point_motion_loss(self) -> torch.Tensor:
+        """Smooth-L1 between the predicted and the target centroid motion per period, the
+        fore- and background points' means weighing half each, summed over the levels."""
+        ret = self.forward_ret_dict
+        total = ret["codes"].sum() * 0.0
+        scale = ret["codes"].new_tensor([50.0, 50.0, 5.0])
+        for level, target, mlp in zip(ret["ctx"]["levels"], ret["point_motion"],
+                                      self.point_motion_fc):  # fmt: skip
+            virtual = level["virtual_events"]  # (T, M, C)
+            num_t = virtual.shape[0]
+            v0 = level["v0"].to(virtual.dtype).detach()
+            where = (level["xyz"] / scale).to(virtual.dtype)
+            inputs = torch.cat((virtual, v0.expand(num_t, -1, -1), where.expand(num_t, -1, -1)),
+                               dim=-1)  # fmt: skip
+            diff = mlp(inputs) - target["rate"]
+            err = loss_utils.WeightedSmoothL1Loss.smooth_l1_loss(diff, 1.0 / 9.0).sum(-1)
+            for part in (target["valid"] & target["fg"], target["valid"] & ~target["fg"]):
+                if part.any():
+                    total = total + 0.5 * err[part].mean()
+        return total
+
     def get_loss(
         self, tb_dict: Optional[Dict[str, float]] = None
     ) -> Tuple[torch.Tensor, Dict[str, float]]:
@@ -729,6 +834,10 @@ class V3DEFHead(nn.Module):
             + float(lw["CORNER_WEIGHT"]) * corner
             + float(lw["SCORE_WEIGHT"]) * score
         )
+        if "point_motion" in ret:
+            point = self.point_motion_loss()
+            loss = loss + self.point_motion_weight * point
+            tb_dict["ev_loss_point_motion"] = float(point.detach())
         tb_dict.update(
             ev_loss_reg=float(reg.detach()), ev_loss_corner=float(corner.detach()),
             ev_loss_score=float(score.detach()),
