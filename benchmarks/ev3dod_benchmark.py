@@ -6,8 +6,9 @@ warm-up, torch threads 1 and 2), for each config given, side by side in one run.
 
 - active step: collate + stage 1 (B0, p0, V0) + the V3D-EF head's t-independent part (RoI grid
   points, ball queries, V0 pooling): what runs once per LiDAR frame;
-- blind step: the event voxel grid of [0, t) from the raw events (numba), the event encoder and
-  the head's t-dependent part for one t, with the boxes decoded: what runs per query.
+- blind step: the event voxel grid of [0, t) ([-HISTORY, t) with DATA_CONFIG.EVENTS.HISTORY)
+  from the raw events (numba), the event encoder and the head's t-dependent part for one t,
+  with the boxes decoded: what runs per query.
 The issue's bars: blind step <= 10 % of the active step; Small >= 100 Hz blind-time steps.
 """
 
@@ -48,6 +49,8 @@ def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: tor
     samples = [test_set[i] for i in range(0, min(len(test_set), 20 * 5), 20)]
     bins = int(cfg.DATA_CONFIG.EVENTS.NUM_BINS)
     period = float(cfg.DATA_CONFIG.EVENTS.get("PERIOD_US", 100000))
+    # the events' t count from the window start, HISTORY periods before the active frame
+    history = float(cfg.DATA_CONFIG.EVENTS.get("HISTORY", 0.0))
     n_params = sum(p.numel() for p in model.parameters())
     print(f"{cfg_file}: {n_params / 1e6:.2f} M parameters, event encoder "
           f"{cfg.MODEL.EVENT_BACKBONE.NAME}")  # fmt: skip
@@ -71,7 +74,7 @@ def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: tor
             batch, state = batches[i], states[i]
             ev = batch["events"].cpu().numpy()
             h, w = batch["images"].shape[2], batch["images"].shape[3]
-            t1 = args.t * period
+            t1 = (history + args.t) * period
             grid = events_to_voxel_grid(ev[:, 1].astype(np.int64), ev[:, 2].astype(np.int64),
                                         ev[:, 3], ev[:, 4], bins, h, w, True, 0.0, t1)  # fmt: skip
             voxels = torch.from_numpy(grid).to(device)[None, None]

@@ -83,3 +83,17 @@ def test_point_motion_loss_alone_trains_the_event_encoder(tiny_synth_root):
     with torch.no_grad():
         preds, _ = model(batch)
     assert len(preds[0]) == batch["blind_times"].shape[1]
+
+
+def test_point_motion_targets_without_boxes_at_t0():
+    """No GT at t = 0 (an object enters later): every centroid is background and stays."""
+    head = _head()
+    gt0 = torch.zeros(1, 0, 8)
+    ids0 = torch.zeros(1, 0, dtype=torch.long)
+    gt_t = [torch.tensor([[[11.0, 0.5, 1.0, 4.0, 2.0, 2.0, 0.1, 1.0]]])]
+    ids_t = [torch.tensor([[1]])]
+    xyz = torch.tensor([[11.0, 0.5, 1.0], [20.0, 0.0, 1.0]])
+    ctx = {"levels": [{"xyz": xyz, "batch": torch.zeros(2, dtype=torch.long)}]}
+    out = head.point_motion_targets(ctx, torch.tensor([[0.5]]), gt0, ids0, gt_t, ids_t)[0]
+    assert not out["fg"].any() and out["valid"].all()
+    assert torch.equal(out["rate"], torch.zeros(1, 2, 3))

@@ -773,7 +773,9 @@ class V3DEFHead(nn.Module):
                         moved[hit] = box_utils.points_from_box_frame(local, end_of)[:, 0]
                     rate[k, rows] = (moved - pts) / t
                     fg[k, rows] = hit
-                    kept = present[box_of] if len(boxes_t) else torch.zeros_like(hit)
+                    kept = torch.zeros_like(hit)
+                    if hit.any():
+                        kept[hit] = present[box_of[hit]]
                     valid[k, rows] = ~hit | kept
             out.append({"rate": rate, "fg": fg, "valid": valid})
         return out
