@@ -30,6 +30,7 @@ from pcdet_ev.utils.array_utils import as_numpy
 __all__ = [
     "Events",
     "cumulative_windows",
+    "history_periods",
     "window_voxel_grids",
     "window_event_array",
     "read_ev_waymo_events",
@@ -188,6 +189,18 @@ def as_timestamp_us(value: Any, name: str) -> int:
         raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}") from None
 
 
+def history_periods(value: Any, name: str = "history") -> float:
+    """A window's history (periods before the active frame): a finite number >= 0, else
+    ValueError naming `name`."""
+    if isinstance(value, (bool, np.bool_)) or not (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and math.isfinite(value)
+        and value >= 0
+    ):
+        raise ValueError(f"{name}: expected a finite number of periods >= 0, got {value!r}")
+    return float(value)
+
+
 def cumulative_windows(
     t_start_us: int, period_us: float, times: Sequence[float], history: float = 0.0
 ) -> List[Window]:
@@ -204,13 +217,7 @@ def cumulative_windows(
         raise ValueError(f"period_us: expected a positive number, got {period_us!r}")
     if not (math.isfinite(period_us) and period_us > 0):
         raise ValueError(f"period_us: expected a positive finite number, got {period_us}")
-    if isinstance(history, (bool, np.bool_)) or not (
-        isinstance(history, (int, float, np.integer, np.floating))
-        and math.isfinite(history)
-        and history >= 0
-    ):
-        raise ValueError(f"history: expected a finite number of periods >= 0, got {history!r}")
-    begin = t_start - int(round(float(history) * float(period_us)))
+    begin = t_start - int(round(history_periods(history) * float(period_us)))
     windows = []
     for i, t in enumerate(times):
         t = float(t)

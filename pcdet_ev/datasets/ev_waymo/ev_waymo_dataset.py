@@ -76,6 +76,7 @@ from ..events import (
     NPY_LOAD_ERRORS,
     Events,
     cumulative_windows,
+    history_periods,
     read_ev_waymo_events,
     window_event_array,
     window_voxel_grids,
@@ -212,7 +213,7 @@ class EvWaymoDataset(DatasetTemplate):
                 f"EVENTS.TIME_REFERENCE: expected 'time_stamp', 'interval' or 'auto', got "
                 f"{self.time_reference!r}"
             )
-        self.event_history = _history_periods(ev_cfg.get("HISTORY", 0.0))
+        self.event_history = history_periods(ev_cfg.get("HISTORY", 0.0), "EVENTS.HISTORY")
         if self.event_history > 0 and self.event_source != "raw":
             raise ValueError(
                 f"EVENTS.HISTORY {self.event_history}: needs EVENTS.SOURCE raw (the event files "
@@ -653,12 +654,3 @@ class EvWaymoDataset(DatasetTemplate):
         raise RuntimeError(
             f"{type(self).__name__}: no sample with GT boxes after {self.max_resample} draws"
         )
-
-
-def _history_periods(value: Any) -> float:
-    """EVENTS.HISTORY checked: a finite number of periods >= 0, else ValueError."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"EVENTS.HISTORY: expected a number of periods >= 0, got {value!r}")
-    if not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"EVENTS.HISTORY: expected a finite number of periods >= 0, got {value}")
-    return float(value)
