@@ -9,6 +9,8 @@ warm-up, torch threads 1 and 2), for each config given, side by side in one run.
 - blind step: the event voxel grid of [0, t) ([-HISTORY, t) with DATA_CONFIG.EVENTS.HISTORY)
   from the raw events (numba), the event encoder and the head's t-dependent part for one t,
   with the boxes decoded: what runs per query.
+A MOTION_PRIOR head reads its track prior table (built once and cached under
+output/cache/track_prior, as tools/test.py does); the tracker's own update is timed apart.
 The issue's bars: blind step <= 10 % of the active step; Small >= 100 Hz blind-time steps.
 """
 
@@ -25,10 +27,11 @@ from typing import List
 import numpy as np
 import torch
 
-from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
+from pcdet_ev.config import ROOT_DIR, cfg_from_list, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
+from pcdet_ev.training.track_prior import attach_track_prior
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from detector_benchmark import timed  # noqa: E402  (the same warm-up + synchronised timer)
@@ -46,6 +49,8 @@ def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: tor
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), test_set).to(device).eval()
     if ckpt:
         model.load_params_from_file(ckpt, to_cpu=True)
+    attach_track_prior(model, test_set, device, cache_dir=ROOT_DIR / "output" / "cache" /
+                       "track_prior", show_progress=False)  # fmt: skip
     samples = [test_set[i] for i in range(0, min(len(test_set), 20 * 5), 20)]
     bins = int(cfg.DATA_CONFIG.EVENTS.NUM_BINS)
     period = float(cfg.DATA_CONFIG.EVENTS.get("PERIOD_US", 100000))

@@ -17,6 +17,7 @@ import re
 from collections import defaultdict
 from typing import Any, Dict, Set
 
+import numpy as np
 import pytest
 import torch
 from helpers import WHOLE_BATCH_KINDS, dsec_model_cfg, write_dsec_fixture
@@ -25,6 +26,7 @@ from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.registry import REGISTRIES
+from pcdet_ev.utils.frames import frame_id_of
 
 SYNTH = ROOT_DIR / "cfgs" / "ev_synth_models"
 DSEC = ROOT_DIR / "cfgs" / "dsec_models"
@@ -115,12 +117,15 @@ def _cases(synth_root, dsec_root):
     # The paper's 10 training blind times x 128 RoIs cost 30 s here; the keys are the same.
     dsec.DATA_CONFIG.BLIND_TIMES.train = 2
     dsec.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
+    prior = _synth_cfg("ev3dod_small.yaml", synth_root)
+    prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
     return {
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
         "synth/stage1_rcnn": (_synth_cfg("stage1_rcnn.yaml", synth_root), both),
         "synth/voxel_rcnn": (rcnn, train),
         "synth/ev3dod_small": (_synth_cfg("ev3dod_small.yaml", synth_root), both),
+        "synth/ev3dod_small_prior": (prior, train),
         "dsec/ev3dod_small": (dsec, both),
     }
 
@@ -146,6 +151,9 @@ def _run(cfg, training: bool):
     torch.manual_seed(0)
     ds, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False,
                                      workers=0, training=training, seed=0)  # fmt: skip
+    if cfg.MODEL.get("EVENT_ROI_HEAD", {}).get("MOTION_PRIOR"):
+        row = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0]], np.float32)
+        ds.track_prior = {frame_id_of(info): row for info in ds.infos}
     batch = next(iter(loader))
     load_data_to_gpu(batch, torch.device("cpu"))
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).train(training)

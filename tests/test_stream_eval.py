@@ -34,7 +34,7 @@ class FakeDetector:
         return {"boxes": np.array([[x, 0, 0, 4, 2, 1.5, 0]], np.float32),
                 "scores": np.array([0.9], np.float32), "names": np.array(["Vehicle"])}  # fmt: skip
 
-    def push_frame(self, points, image, t_us, calib):
+    def push_frame(self, points, image, t_us, calib, pose=None):
         self.clock.t += self.active_ms / 1e3
         self.t0 = t_us
         self.calls.append(("frame", t_us))

@@ -85,7 +85,7 @@ def measure(job: Dict[str, Any]) -> Dict[str, Any]:
         stream = StreamingDetector(det.model, det.dataset, device=device)
         _sync(device)
         start = time.perf_counter()
-        stream.push_frame(frame.points, frame.image, frame.t0_us, frame.calib)
+        stream.push_frame(frame.points, frame.image, frame.t0_us, frame.calib, pose=frame.pose)
         _sync(device)
         a_ms = 1e3 * (time.perf_counter() - start)
         stream.push_events(*frame.events)

@@ -36,6 +36,7 @@ from pcdet_ev.training.tool_utils import (
     oracle_cache_dir,
     run_tool,
     setup_distributed,
+    track_prior_cache_dir,
 )
 from pcdet_ev.utils.common_utils import create_logger
 
@@ -117,6 +118,7 @@ def main(argv: Optional[list] = None) -> None:
             save_to_file=args.save_to_file,
             show_progress=not args.no_progress,
             oracle_cache_dir=oracle_cache_dir(args),
+            track_prior_cache_dir=track_prior_cache_dir(args),
         )
         if scores is not None:
             active = scores["active_time"]["pooled"]

@@ -38,7 +38,9 @@ from pcdet_ev.training.tool_utils import (
     oracle_cache_dir,
     run_tool,
     setup_distributed,
+    track_prior_cache_dir,
 )
+from pcdet_ev.training.track_prior import attach_track_prior
 from pcdet_ev.training.train_loop import train_model
 from pcdet_ev.utils.common_utils import create_logger, set_random_seed
 
@@ -152,6 +154,9 @@ def main(argv: Optional[list] = None) -> None:
             iter_in_epoch,
         )
 
+    # a MOTION_PRIOR head: stage 1 (loaded above, frozen) over the training split, once, cached
+    attach_track_prior(model, train_set, device, cache_dir=track_prior_cache_dir(args),
+                       logger=logger, show_progress=not args.no_progress)  # fmt: skip
     model.train()
     if dist:
         model = torch.nn.parallel.DistributedDataParallel(
@@ -228,6 +233,7 @@ def main(argv: Optional[list] = None) -> None:
         logger=logger,
         show_progress=not args.no_progress,
         oracle_cache_dir=oracle_cache_dir(args),
+        track_prior_cache_dir=track_prior_cache_dir(args),
     )
 
 

@@ -124,6 +124,7 @@ COLLATE_RULES: Dict[str, Callable[[Any, str], Any]] = {
     "event_counts": stack,
     "blind_times": stack,
     "ego_motion": stack,
+    "track_prior": pad_boxes,
     "image_shape": stack,
     "calib_K": stack,
     "T_cam_lidar": stack,

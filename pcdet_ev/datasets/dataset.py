@@ -13,16 +13,18 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
     events        optional (E, 4) float32 [x, y, t, p] with event_counts (T,) int64;
     blind_times   optional (T,) float32; ego_motion optional (T, 3) float32 [dx, dy, dyaw] of
                   the LiDAR at each blind time in the t = 0 LiDAR frame (odometry);
-                  anything else is passed through.
+                  anything else is passed through. With a `track_prior` table set (a dict
+                  frame_id -> (K, 9) float32, pcdet_ev.training.track_prior), `prepare_data`
+                  adds the frame's rows as `track_prior`.
 
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
-replaces `calib` by `calib.transformed(aug_matrix)` and `ego_motion` by its augmented
-displacement and yaw change), heading wrap to [-pi, pi), class filter
-(boxes of other classes dropped at every t) and 1-based class appended as the LAST column of
-`gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor. Every step that
-drops box rows (class filter, range mask) drops the same rows of `gt_names*` and
-`gt_obj_ids*`, so ids stay row-aligned; no step reorders rows. With training and no GT box left
-at t = 0 it returns None and `__getitem__` should draw another index (`resample_index`).
+replaces `calib` by `calib.transformed(aug_matrix)`, `ego_motion` by its augmented displacement
+and yaw change and `track_prior` by its augmented positions and motion), heading wrap to [-pi,
+pi), class filter (boxes of other classes dropped at every t) and 1-based class appended as the
+LAST column of `gt_boxes` / every `gt_boxes_seq[t]`, point feature encoder, data processor.
+Every step that drops box rows (class filter, range mask) drops the same rows of `gt_names*`
+and `gt_obj_ids*`, so ids stay row-aligned; no step reorders rows. With training and no GT box
+left at t = 0 it returns None and `__getitem__` should draw another index (`resample_index`).
 `collate_batch` batches samples by the key -> rule table COLLATE_RULES (see its docstring).
 """
 
@@ -57,6 +59,21 @@ def augmented_ego_motion(ego_motion: np.ndarray, aug_matrix: np.ndarray) -> np.n
     out[:, :2] = ego[:, :2] @ lin.T
     out[:, 2] = ego[:, 2] * np.sign(np.linalg.det(lin))
     return out.astype(np.float32)
+
+
+def augmented_track_prior(prior: np.ndarray, aug_matrix: np.ndarray) -> np.ndarray:
+    """track_prior (K, 9) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label] in the t = 0 LiDAR
+    frame -> the same rows in the world augmented by aug_matrix (4, 4): the position takes A,
+    the velocity A's linear block, a mirror reverses the yaw rate."""
+    a = np.asarray(aug_matrix, dtype=np.float64)
+    rows = np.asarray(prior, dtype=np.float64).copy()
+    rows[:, 0:3] = rows[:, 0:3] @ a[:3, :3].T + a[:3, 3]
+    rows[:, 3:6] = rows[:, 3:6] @ a[:3, :3].T
+    rows[:, 6] *= np.sign(np.linalg.det(a[:2, :2]))
+    return rows.astype(np.float32)
+
+
+TRACK_PRIOR_WIDTH = 9
 
 
 class DatasetTemplate(torch.utils.data.Dataset):
@@ -137,6 +154,8 @@ class DatasetTemplate(torch.utils.data.Dataset):
         self.voxel_size = self.data_processor.voxel_size
         self.seed = int(dataset_cfg.get("SEED", 0))
         self.epoch = 0
+        # frame_id -> (K, 9) float32, set by pcdet_ev.training.track_prior (MOTION_PRIOR heads)
+        self.track_prior: Optional[Dict[str, np.ndarray]] = None
 
     @property
     def mode(self) -> str:
@@ -196,6 +215,8 @@ class DatasetTemplate(torch.utils.data.Dataset):
         """
         if "rng" not in data_dict:
             data_dict["rng"] = np.random.default_rng(self.seed)
+        if self.track_prior is not None:
+            data_dict["track_prior"] = self._track_prior_rows(str(data_dict["frame_id"]))
         if self.data_augmentor is not None:
             data_dict = self.data_augmentor.forward(data_dict)
             if data_dict.get("calib") is not None:
@@ -203,6 +224,10 @@ class DatasetTemplate(torch.utils.data.Dataset):
             if "ego_motion" in data_dict:
                 data_dict["ego_motion"] = augmented_ego_motion(
                     data_dict["ego_motion"], data_dict["aug_matrix"]
+                )
+            if "track_prior" in data_dict:
+                data_dict["track_prior"] = augmented_track_prior(
+                    data_dict["track_prior"], data_dict["aug_matrix"]
                 )
         if "gt_boxes" in data_dict:
             boxes, names, keep = self._filter_and_label(
@@ -235,6 +260,21 @@ class DatasetTemplate(torch.utils.data.Dataset):
         if self.training and "gt_boxes" in data_dict and len(data_dict["gt_boxes"]) == 0:
             return None
         return data_dict
+
+    def _track_prior_rows(self, frame_id: str) -> np.ndarray:
+        assert self.track_prior is not None
+        if frame_id not in self.track_prior:
+            raise ValueError(
+                f"track_prior: no rows for frame '{frame_id}' (the table was built for another "
+                "split or dataset; pcdet_ev.training.track_prior builds one per split)"
+            )
+        rows = np.asarray(self.track_prior[frame_id], dtype=np.float32)
+        if rows.ndim != 2 or rows.shape[1] != TRACK_PRIOR_WIDTH:
+            raise ValueError(
+                f"track_prior['{frame_id}']: expected (K, {TRACK_PRIOR_WIDTH}) rows [x, y, z, "
+                f"vx, vy, vz, yaw_rate, confirmed, label], got {rows.shape}"
+            )
+        return rows.copy()
 
     # ------------------------------------------------------------------------------------------
     @staticmethod

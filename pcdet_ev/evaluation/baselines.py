@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -503,6 +503,90 @@ def _track_step(
     return tracks, of_det
 
 
+class KalmanTracker:
+    """The ``online_kalman`` tracker of one sequence, fed one active frame at a time (the
+    batch baselines walk each sequence with one; ``StreamingDetector`` keeps one live)."""
+
+    def __init__(
+        self,
+        *,
+        max_distance: MaxDistance = DEFAULT_MAX_DISTANCE,
+        max_frame_gap: int = 1,
+        process_noise: Mapping[str, float] = DEFAULT_PROCESS_NOISE,
+        measurement_noise: Mapping[str, float] = DEFAULT_MEASUREMENT_NOISE,
+        max_age: int = 2,
+        min_hits: int = 2,
+    ) -> None:
+        if int(max_frame_gap) < 1:
+            raise ValueError(f"max_frame_gap: expected an int >= 1, got {max_frame_gap}")
+        if int(max_age) < 0 or int(min_hits) < 1:
+            raise ValueError(f"max_age >= 0 and min_hits >= 1 expected, got {max_age}, {min_hits}")
+        self.q = _noise_params(process_noise, DEFAULT_PROCESS_NOISE, "process_noise")
+        self.r = _noise_params(measurement_noise, DEFAULT_MEASUREMENT_NOISE, "measurement_noise")
+        self.max_distance = max_distance
+        self.max_frame_gap = int(max_frame_gap)
+        self.max_age = int(max_age)
+        self.min_hits = int(min_hits)
+        self.tracks: List[_Track] = []
+
+    def step(
+        self, det: Mapping[str, np.ndarray], pose: np.ndarray, gap: int = 1
+    ) -> List[Optional[_Track]]:
+        """Predicts the tracks `gap` periods on (a gap over max_frame_gap ends them all),
+        associates and updates them with one frame's detections det (check_detections' dict,
+        LiDAR frame) at pose (4, 4) LiDAR-to-world; returns each detection's track, None while
+        it has fewer than min_hits updates (tentative)."""
+        if gap > self.max_frame_gap:
+            self.tracks = []
+        for track in self.tracks:
+            track.predict(float(gap), self.q)
+        limits = _scaled_limits(self.max_distance, gap)
+        self.tracks, of_det = _track_step(self.tracks, det, pose, limits, self.q, self.r)
+        self.tracks = [t for t in self.tracks if t.since_update <= self.max_age]
+        return [t if t is not None and t.hits >= self.min_hits else None for t in of_det]
+
+
+def track_motion_rows(of_det: Sequence[Optional[_Track]], pose: np.ndarray) -> np.ndarray:
+    """(K, 5) float32 [vx, vy, vz, yaw_rate, confirmed] of KalmanTracker.step's tracks in the
+    LiDAR frame at pose (4, 4): metres and radians per period; all zero for a None track."""
+    rot = relative_transform(np.eye(4), pose)[:3, :3]
+    rows = np.zeros((len(of_det), 5), dtype=np.float32)
+    for i, track in enumerate(of_det):
+        if track is not None:
+            rows[i, 0:3] = rot @ track.x[3:6]
+            rows[i, 3] = track.h[1]
+            rows[i, 4] = 1.0
+    return rows
+
+
+def _kalman_walk(
+    infos: Sequence[Mapping[str, Any]],
+    detections: Detections,
+    context_infos: Sequence[Mapping[str, Any]],
+    tracker_options: Mapping[str, Any],
+    where: str,
+) -> Iterator[Tuple[str, Mapping[str, np.ndarray], np.ndarray, List[Optional[_Track]]]]:
+    """A KalmanTracker(**tracker_options) walked over every sequence in sample_idx order:
+    yields (frame_id, det, pose, KalmanTracker.step's tracks) for each frame of `infos`
+    (context frames only feed the tracks)."""
+    KalmanTracker(**tracker_options)  # bad options fail before any frame is read
+    table = _FrameTable(infos, context_infos)
+    wanted = set(table.frame_ids)
+    missing: Dict[str, None] = {}
+    for frames in _sequences(infos, table).values():
+        tracker = KalmanTracker(**tracker_options)
+        last = None
+        for idx, info in frames:
+            frame_id = frame_id_of(info)
+            det = _frame_detections(detections, frame_id, missing)
+            pose = check_pose(info.get("pose"), f"info of frame '{frame_id}': field 'pose'")
+            of_det = tracker.step(det, pose, 1 if last is None else idx - last)
+            last = idx
+            if frame_id in wanted:
+                yield frame_id, det, pose, of_det
+    _warn_missing(missing, where)
+
+
 def online_kalman(
     infos: Sequence[Mapping[str, Any]],
     detections: Detections,
@@ -528,50 +612,44 @@ def online_kalman(
     track has fewer than min_hits updates. process_noise / measurement_noise override keys of
     DEFAULT_PROCESS_NOISE / DEFAULT_MEASUREMENT_NOISE.
     """
-    if int(max_frame_gap) < 1:
-        raise ValueError(f"max_frame_gap: expected an int >= 1, got {max_frame_gap}")
-    if int(max_age) < 0 or int(min_hits) < 1:
-        raise ValueError(f"max_age >= 0 and min_hits >= 1 expected, got {max_age}, {min_hits}")
-    q = _noise_params(process_noise, DEFAULT_PROCESS_NOISE, "process_noise")
-    r = _noise_params(measurement_noise, DEFAULT_MEASUREMENT_NOISE, "measurement_noise")
-    table = _FrameTable(infos, context_infos)
     indices = _time_indices(times, num_steps)
     ts = np.array([index_to_time(k, num_steps) for k in indices], dtype=np.float64)
-    wanted = set(table.frame_ids)
-    missing: Dict[str, None] = {}
     entries: Dict[str, List[Dict[str, Any]]] = {}
-    for frames in _sequences(infos, table).values():
-        tracks: List[_Track] = []
-        last = None
-        for idx, info in frames:
-            frame_id = frame_id_of(info)
-            det = _frame_detections(detections, frame_id, missing)
-            pose = check_pose(info.get("pose"), f"info of frame '{frame_id}': field 'pose'")
-            gap = 1 if last is None else idx - last
-            if gap > int(max_frame_gap):
-                tracks = []
-            for track in tracks:
-                track.predict(float(gap), q)
-            last = idx
-            limits = _scaled_limits(max_distance, gap)
-            tracks, of_det = _track_step(tracks, det, pose, limits, q, r)
-            tracks = [t for t in tracks if t.since_update <= int(max_age)]
-            if frame_id not in wanted:
-                continue
-            boxes = np.broadcast_to(det["boxes_lidar"], (len(ts),) + det["boxes_lidar"].shape)
-            boxes = boxes.copy()
-            to_lidar = relative_transform(np.eye(4), pose)
-            world = transform_boxes(det["boxes_lidar"], pose)
-            for i, track in enumerate(of_det):
-                if track is None or track.hits < int(min_hits):
-                    continue  # tentative: held
-                heading = world[i, 6] + float(wrap_half_turn(track.h[0] - world[i, 6]))
-                boxes[:, i] = transform_boxes(track.propagate(ts, heading), to_lidar)
-            entries[frame_id] = [
-                _entry(frame_id, k, num_steps, det, boxes[j]) for j, k in enumerate(indices)
-            ]
-    _warn_missing(missing, "online_kalman")
-    return [entry for frame_id in table.frame_ids for entry in entries[frame_id]]
+    options = dict(max_distance=max_distance, max_frame_gap=max_frame_gap,
+                   process_noise=process_noise, measurement_noise=measurement_noise,
+                   max_age=max_age, min_hits=min_hits)  # fmt: skip
+    walk = _kalman_walk(infos, detections, context_infos, options, "online_kalman")
+    for frame_id, det, pose, of_det in walk:
+        boxes = np.broadcast_to(det["boxes_lidar"], (len(ts),) + det["boxes_lidar"].shape)
+        boxes = boxes.copy()
+        to_lidar = relative_transform(np.eye(4), pose)
+        world = transform_boxes(det["boxes_lidar"], pose)
+        for i, track in enumerate(of_det):
+            if track is None:
+                continue  # tentative: held
+            heading = world[i, 6] + float(wrap_half_turn(track.h[0] - world[i, 6]))
+            boxes[:, i] = transform_boxes(track.propagate(ts, heading), to_lidar)
+        entries[frame_id] = [
+            _entry(frame_id, k, num_steps, det, boxes[j]) for j, k in enumerate(indices)
+        ]
+    return [entry for frame_id in _FrameTable(infos, context_infos).frame_ids
+            for entry in entries[frame_id]]  # fmt: skip
+
+
+def kalman_motion_prior(
+    infos: Sequence[Mapping[str, Any]],
+    detections: Detections,
+    *,
+    context_infos: Sequence[Mapping[str, Any]] = (),
+    **tracker_options: Any,
+) -> Dict[str, np.ndarray]:
+    """{frame_id: (K, 5) float32 [vx, vy, vz, yaw_rate, confirmed]} per detection of each frame
+    of `infos`: the velocity (metres per period, in that frame's LiDAR frame) and yaw rate
+    (radians per period) of its ``online_kalman`` track after that frame's update; confirmed 1
+    for a track with min_hits updates, else the row is all zero (track_motion_rows). Online: the
+    past only. tracker_options: KalmanTracker's."""
+    walk = _kalman_walk(infos, detections, context_infos, tracker_options, "kalman_motion_prior")
+    return {frame_id: track_motion_rows(of_det, pose) for frame_id, _, pose, of_det in walk}
 
 
 def oracle_sensor(

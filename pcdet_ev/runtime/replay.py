@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Sequence
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -31,7 +31,8 @@ __all__ = [
 @dataclass
 class StreamFrame:
     """One active frame as delivered: points (N, F) float32, image (3, H, W) float32 at file
-    resolution, calib, t0_us, events x, y, t, p of its interval, and its info (GT, poses)."""
+    resolution, calib, t0_us, events x, y, t, p of its interval, and its info (GT, poses);
+    pose (4, 4) LiDAR-to-world, the odometry a MOTION_PRIOR model's tracker takes."""
 
     points: np.ndarray
     image: np.ndarray
@@ -39,6 +40,7 @@ class StreamFrame:
     t0_us: int
     events: tuple
     info: Mapping[str, Any]
+    pose: Optional[np.ndarray] = None
 
 
 def recorded_dataset(
@@ -80,6 +82,7 @@ def read_stream_frame(dataset: EvWaymoDataset, index: int) -> StreamFrame:
         int(info["time_stamp"]),
         (events.x, events.y, events.t, events.p),
         info,
+        None if info.get("pose") is None else np.asarray(info["pose"], dtype=np.float64),
     )
 
 
@@ -103,7 +106,9 @@ def replay_interval(
     (offset 0: the frame's own), each with `latency_ms` (the query's wall time)."""
     start = time.perf_counter()
     answers = []
-    first = detector.push_frame(frame.points, frame.image, frame.t0_us, frame.calib)
+    first = detector.push_frame(
+        frame.points, frame.image, frame.t0_us, frame.calib, pose=frame.pose
+    )
     first["latency_ms"] = 1e3 * (time.perf_counter() - start)
     pushed = frame.t0_us
     for offset in query_offsets_us:

@@ -113,7 +113,9 @@ def simulate_sequence(
         if state is None or (newest > state and (queries >= queries_per_frame or answered)):
             frame = read_frame(dataset, indices[newest])
             start = clock()
-            out = detector.push_frame(frame.points, frame.image, frame.t0_us, frame.calib)
+            out = detector.push_frame(
+                frame.points, frame.image, frame.t0_us, frame.calib, pose=frame.pose
+            )
             wall = 1e3 * (clock() - start)
             now += wall * 1e3 / speedup
             sched.active_ms.append(wall)

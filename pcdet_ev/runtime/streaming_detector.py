@@ -33,6 +33,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from functools import partial
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Union
 
@@ -42,8 +43,12 @@ import torch
 from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
 from pcdet_ev.datasets.events import as_timestamp_us
+from pcdet_ev.evaluation.association import check_pose
+from pcdet_ev.evaluation.baselines import KalmanTracker, track_motion_rows
+from pcdet_ev.evaluation.blind_time import check_detections
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
+from pcdet_ev.training.track_prior import track_prior_rows
 from pcdet_ev.utils.calibration import Calibration
 
 from .event_buffer import EventBuffer, EventStreamStats
@@ -124,6 +129,9 @@ class StreamingDetector:
             )
         self.model = model.eval()
         self.dataset = dataset
+        # MOTION_PRIOR: the Kalman tracker of the pushed frames' stage-1 boxes, as the batch
+        # tables build it (pcdet_ev.training.track_prior); it needs each frame's pose
+        self.tracker = KalmanTracker() if bool(getattr(head, "motion_prior", False)) else None
         self.device = torch.device(device)
         self.period_us = int(round(dataset.period_us))
         self.buffer_options = {"tolerance_us": int(tolerance_us), "late_policy": late_policy,
@@ -191,16 +199,29 @@ class StreamingDetector:
 
     # ------------------------------------------------------------------------------ inputs
     def push_frame(
-        self, points: Any, image: Any, t_us: int, calib: Optional[CalibLike] = None
+        self,
+        points: Any,
+        image: Any,
+        t_us: int,
+        calib: Optional[CalibLike] = None,
+        pose: Any = None,
     ) -> Dict[str, Any]:
         """A new active frame at t_us: points (N, >= F) float LiDAR (DATA_CONFIG's
         src_feature_list), image (3, H, W) float RGB in [0, 1] or (H, W, 3) uint8 RGB at the
         event sensor's resolution, calib (Calibration / {K, T_cam_lidar}; None: the previous
-        frame's). Runs the active step; opens the interval [t_us, t_us + PERIOD_US); returns
-        the answer at t_us (stage 1's boxes)."""
+        frame's), pose (4, 4) LiDAR-to-world (odometry; needed by a MOTION_PRIOR model, whose
+        tracker takes consecutive frames one period apart). Runs the active step; opens the
+        interval [t_us, t_us + PERIOD_US); returns the answer at t_us (stage 1's boxes)."""
         t_us = as_timestamp_us(t_us, "push_frame: t_us")
         pts = self._as_points(points)
         img = _as_image(image)
+        if self.tracker is not None:
+            if pose is None:
+                raise ValueError(
+                    "push_frame: pose: this model's head has MOTION_PRIOR (a tracker over the "
+                    "frames' boxes): give each frame's LiDAR-to-world pose (4, 4)"
+                )
+            pose = check_pose(pose, "push_frame: pose")
         with self._lock:
             if self.frame_t_us is not None and t_us <= self.frame_t_us:
                 raise ValueError(f"push_frame: t_us {t_us} is not after the last frame's "
@@ -222,7 +243,13 @@ class StreamingDetector:
             from pcdet_ev.models import load_data_to_gpu
 
             load_data_to_gpu(batch, self.device)
-            self.state = self.model.active_step(batch)
+            prior_fn = None
+            if self.tracker is not None:
+                gap = 1
+                if self.frame_t_us is not None:  # frames skipped by a slow consumer
+                    gap = max(1, int(round((t_us - self.frame_t_us) / self.period_us)))
+                prior_fn = partial(self._track_prior, pose=pose, gap=gap)
+            self.state = self.model.active_step(batch, prior_fn)
             self.timings = {"active_ms": 1e3 * (time.perf_counter() - start)}
             if self.events is None:
                 self.sensor_shape = shape
@@ -345,6 +372,23 @@ class StreamingDetector:
             bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
             raise ValueError(f"push_frame: points: {bad} point(s) with NaN / inf values")
         return arr
+
+    def _track_prior(
+        self, preds0: Sequence[Mapping[str, torch.Tensor]], pose: np.ndarray, gap: int
+    ) -> torch.Tensor:
+        """The live tracker updated with the frame's stage-1 boxes -> track_prior (1, K, 9)."""
+        assert self.tracker is not None
+        pred = preds0[0]
+        boxes = pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64)
+        labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
+        names = np.array([self.dataset.class_names[k - 1] for k in labels], dtype=str)
+        det = check_detections(
+            {"name": names, "score": pred["pred_scores"].cpu().numpy(), "boxes_lidar": boxes},
+            "push_frame: stage-1 boxes",
+        )
+        motion = track_motion_rows(self.tracker.step(det, pose, gap), pose)
+        rows = track_prior_rows(boxes, labels, motion)
+        return torch.from_numpy(rows)[None].to(self.device)
 
     def _answer_t0(self) -> Dict[str, Any]:
         return self._answer(self.state["preds0"][0], self.frame_t_us)

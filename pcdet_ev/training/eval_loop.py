@@ -36,6 +36,7 @@ from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_me
 from ..models.builder import load_data_to_gpu
 from ..utils.safe_pickle import load_pickle
 from .distributed import gather_objects, get_dist_info
+from .track_prior import attach_track_prior
 
 __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
 
@@ -276,6 +277,7 @@ def eval_one_epoch(
     save_to_file: bool = False,
     show_progress: bool = True,
     oracle_cache_dir: Optional[Path] = None,
+    track_prior_cache_dir: Optional[Path] = None,
 ) -> Optional[Dict[str, Any]]:
     """Predicts, gathers, scores and writes the reports; returns the scores on rank 0.
 
@@ -287,6 +289,8 @@ def eval_one_epoch(
     rank, world = get_dist_info()
     method = getattr(_unwrap(model), "BLIND_TIME_METHOD", None)
     logger.info("*************** EPOCH %s EVALUATION *****************", epoch_id)
+    attach_track_prior(model, dataset, device, cache_dir=track_prior_cache_dir, logger=logger,
+                       show_progress=show_progress)  # fmt: skip
     part = predict_dataset(model, loader, device, show_progress=show_progress, logger=logger)
     merged = _merge_ranks(gather_objects(part))
     if rank != 0:

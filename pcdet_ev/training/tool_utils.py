@@ -25,6 +25,7 @@ __all__ = [
     "experiment_dir",
     "load_tool_config",
     "oracle_cache_dir",
+    "track_prior_cache_dir",
     "run_tool",
     "setup_distributed",
 ]
@@ -89,6 +90,13 @@ def add_oracle_cache_argument(parser: argparse.ArgumentParser) -> None:
 def oracle_cache_dir(args: argparse.Namespace) -> Optional[Path]:
     """The --oracle_cache folder, None for 'none' (eval_one_epoch's oracle_cache_dir)."""
     return None if args.oracle_cache == "none" else Path(args.oracle_cache)
+
+
+def track_prior_cache_dir(args: argparse.Namespace) -> Optional[Path]:
+    """Where MOTION_PRIOR models cache their track prior tables: beside the oracle cache
+    (``<--oracle_cache>/../track_prior``), None with --oracle_cache none."""
+    cache = oracle_cache_dir(args)
+    return None if cache is None else cache.parent / "track_prior"
 
 
 def check_loaded_config(cfg: Any, where: str = "") -> None:

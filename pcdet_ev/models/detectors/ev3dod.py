@@ -19,7 +19,7 @@ Training: RoIs are stage 1's detections matched to the t = 0 GT plus jittered GT
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import torch
 from torch import nn
@@ -183,10 +183,18 @@ class Ev3DOD(CenterPoint):
         return {"loss": loss}, tb_dict, {}
 
     @torch.no_grad()
-    def active_step(self, batch_dict: Dict[str, Any]) -> Dict[str, Any]:
+    def active_step(
+        self,
+        batch_dict: Dict[str, Any],
+        track_prior_fn: Optional[Callable[[List[dict]], torch.Tensor]] = None,
+    ) -> Dict[str, Any]:
         """Eval: everything that does not depend on t, once per active frame: stage 1 (B0, p0,
-        V0) and the head's ``prepare`` on B0. Returns the state ``blind_step`` reuses."""
+        V0) and the head's ``prepare`` on B0. Returns the state ``blind_step`` reuses.
+        track_prior_fn (a live tracker, MOTION_PRIOR): stage 1's pred_dicts -> the batch's
+        ``track_prior`` (B, K, 9), set before ``prepare``."""
         preds0 = self.active_predictions(batch_dict)
+        if track_prior_fn is not None:
+            batch_dict["track_prior"] = track_prior_fn(preds0)
         rois, scores0, labels = _pad_predictions(preds0)
         ctx = self.event_roi_head.prepare(batch_dict, rois) if rois.shape[1] else None
         return {"preds0": preds0, "rois": rois, "scores0": scores0, "labels": labels,

@@ -66,6 +66,7 @@ DEFAULTS: Dict[str, Any] = {
     "ROI_GEOMETRY_INPUT": False,
     "SCENE_CONTEXT": None,
     "EGO_MOTION_INPUT": False,
+    "MOTION_PRIOR": False,
     "SHARED_FC": [128, 128],
     "REG_FC": [128, 128],
     "CLS_FC": [128, 128],
@@ -164,6 +165,38 @@ def roi_geometry_features(rois: torch.Tensor) -> torch.Tensor:
     return torch.cat((rois[:, 0:3] / scale, size, torch.cos(heading), torch.sin(heading)), -1)
 
 
+PRIOR_MATCH_DISTANCE = 2.0  # m: a jittered GT RoI lies within this of its object's detection
+PRIOR_INPUT_SCALE = (5.0, 5.0, 5.0, 10.0)  # motion codes per period are ~0.1-0.2, yaw ~0.05
+
+
+def prior_codes(rois: torch.Tensor, track_prior: torch.Tensor) -> torch.Tensor:
+    """Each RoI's tracker motion as a motion code per period: rois (B, R, 7), track_prior
+    (B, K, 9) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label] (label 0: padding) -> (B, R, 5)
+    [code (4) of the nearest row's motion in the RoI's frame (as encode_motion), confirmed];
+    all zero for a RoI with no row within PRIOR_MATCH_DISTANCE (BEV) or an unconfirmed track."""
+    batch_size, num_rois = rois.shape[0], rois.shape[1]
+    out = rois.new_zeros(batch_size, num_rois, 5)
+    if track_prior.shape[1] == 0 or num_rois == 0:
+        return out
+    prior = track_prior.to(rois.dtype)
+    dist = torch.cdist(rois[..., 0:2].contiguous(), prior[..., 0:2].contiguous())
+    dist = torch.where(prior[:, None, :, 8] > 0, dist, torch.full_like(dist, float("inf")))
+    best, j = dist.min(dim=2)
+    rows = prior.gather(1, j[..., None].expand(-1, -1, prior.shape[-1]))  # (B, R, 9)
+    confirmed = rows[..., 7] * (best < PRIOR_MATCH_DISTANCE).to(rois.dtype)
+    cos, sin = torch.cos(rois[..., 6]), torch.sin(rois[..., 6])
+    vx, vy = rows[..., 3], rows[..., 4]
+    diag = torch.sqrt(rois[..., 3] ** 2 + rois[..., 4] ** 2).clamp(min=1e-3)
+    height = rois[..., 5].clamp(min=1e-3)
+    code = torch.stack(
+        ((cos * vx + sin * vy) / diag, (cos * vy - sin * vx) / diag, rows[..., 5] / height,
+         rows[..., 6]), dim=-1,
+    )  # fmt: skip
+    out[..., 0:4] = code * confirmed[..., None]
+    out[..., 4] = confirmed
+    return out
+
+
 def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tensor:
     """The paper's IoU ramp (Eq. 6): 0 below theta_L, 1 at or above theta_H, linear between."""
     return ((iou - low) / (high - low)).clamp(0.0, 1.0)
@@ -175,7 +208,7 @@ class V3DEFHead(nn.Module):
     """Virtual 3D event fusion -> motion (dx, dy, dz, dalpha) and motion confidence per box."""
 
     # the batch_dict keys `prepare` reads (docs/BATCH_DICT.md); `blind` takes tensors
-    BATCH_READS = ("voxel_centroids", "multi_scale_3d_features")
+    BATCH_READS = ("voxel_centroids", "multi_scale_3d_features", "track_prior")
     BATCH_WRITES = ()
 
     CONFIG_KEYS = {
@@ -204,6 +237,12 @@ class V3DEFHead(nn.Module):
         "odometry over [0, t) (batch_dict['ego_motion'] (B, T, 3) [dx, dy, dyaw] in the t = 0 "
         "LiDAR frame, as a rate per period) to the first shared FC layer (the labels at t are in "
         "the active frame, and an object's events show its motion relative to the moving ego)",
+        "MOTION_PRIOR": "bool, default False (the paper): a tracker's motion as a prior. Each "
+        "RoI takes the Kalman track velocity and yaw rate of its nearest stage-1 detection "
+        "(batch_dict['track_prior'], built online from the past active frames by "
+        "pcdet_ev.training.track_prior); as a motion code per period it is added to the "
+        "first shared FC layer and to the predicted motion (the head predicts the "
+        "correction)",
         "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
         "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
         "(NONEMPTY_MASK False: per grid point)",
@@ -312,6 +351,8 @@ class V3DEFHead(nn.Module):
             else None
         )
         self.ego_fc = nn.Linear(3, shared[0], bias=False) if cfg["EGO_MOTION_INPUT"] else None
+        self.motion_prior = bool(cfg["MOTION_PRIOR"])
+        self.prior_fc = nn.Linear(5, shared[0], bias=False) if self.motion_prior else None
         self.scene_fc = None
         if self.scene_grid is not None:
             cells = self.scene_grid[0] * self.scene_grid[1]
@@ -491,6 +532,16 @@ class V3DEFHead(nn.Module):
         if self.geometry_fc is not None:
             geometry = roi_geometry_features(rois.reshape(-1, 7).detach())
             ctx["geometry_fc"] = self.geometry_fc(geometry)  # (B * R, SHARED_FC[0])
+        if self.prior_fc is not None:
+            if batch_dict.get("track_prior") is None:
+                raise ValueError(
+                    "V3D-EF head: MOTION_PRIOR needs batch_dict['track_prior'] (tools/train.py "
+                    "and tools/test.py attach the table: pcdet_ev.training.track_prior)"
+                )
+            prior = prior_codes(rois.detach(), batch_dict["track_prior"])
+            scale = prior.new_tensor(PRIOR_INPUT_SCALE + (1.0,))
+            ctx["prior_code"] = prior[..., 0:4]  # (B, R, 4)
+            ctx["prior_fc"] = self.prior_fc((prior * scale).reshape(-1, 5))
         return ctx
 
     # -------------------------------------------------------------------------- blind time
@@ -537,13 +588,19 @@ class V3DEFHead(nn.Module):
                     "(batch_dict['ego_motion'], from the dataset's pose_at_t)"
                 )
             hidden = hidden + self.ego_fc(ego_rate(ego_motion.to(times.dtype), times))[:, :, None]
+        if ctx.get("prior_fc") is not None:
+            hidden = hidden + ctx["prior_fc"].view(batch_size, 1, num_rois, -1)
         if self.time_fc is not None:
             hidden = hidden + self.time_fc(times[..., None])[:, :, None, :]
         hidden = hidden.expand(batch_size, num_t, num_rois, hidden.shape[-1])
         shared = self.shared_fc_rest(hidden.reshape(batch_size * num_t * num_rois, -1))
         codes = self.reg_pred(self.reg_fc(shared)).view(batch_size, num_t, num_rois, 4)
         if self.motion_param == "rate":
+            if ctx.get("prior_code") is not None:
+                codes = codes + ctx["prior_code"][:, None]
             codes = codes * times[:, :, None, None]
+        elif ctx.get("prior_code") is not None:
+            codes = codes + ctx["prior_code"][:, None] * times[:, :, None, None]
         logits = self.cls_pred(self.cls_fc(shared)).view(batch_size, num_t, num_rois)
         return codes, logits
 

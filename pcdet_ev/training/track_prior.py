@@ -1,0 +1,176 @@
+"""The tracker motion prior of a MOTION_PRIOR head: per active frame, every stage-1 detection's
+Kalman track motion (``evaluation.baselines.kalman_motion_prior``, online: the past frames of
+the sequence only).
+
+``track_prior_table`` runs the frozen stage 1 once over a split (test-mode processing: no
+augmentation, the frames as a user's detector sees them), walks the tracker over each sequence
+and returns ``{frame_id: (K, 9) float32 [x, y, z, vx, vy, vz, yaw_rate, confirmed, label]}``
+(the detection's centre, its track's velocity in m per period and yaw rate in rad per period in
+that frame's LiDAR frame, confirmed 1 for a track of >= 2 updates, the 1-based label). The
+table is cached under ``cache_dir/<active_fingerprint>.pkl`` (the stage-1 weights, the split's
+frames and processing), so a training and every test of the same stage 1 share it.
+``attach_track_prior`` sets it on a dataset (``DatasetTemplate.track_prior``), whose samples
+then carry ``track_prior`` (augmented with the boxes in training).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import pickle
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional
+
+import numpy as np
+import torch
+
+from ..evaluation.baselines import kalman_motion_prior
+from ..evaluation.blind_time import frame_id_of
+from ..models.builder import load_data_to_gpu
+from ..utils.safe_pickle import load_pickle
+from .distributed import get_dist_info
+
+__all__ = ["attach_track_prior", "needs_track_prior", "track_prior_rows", "track_prior_table"]
+
+
+def track_prior_rows(boxes: np.ndarray, labels: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """A frame's prior rows (K, 9) float32 from its detections boxes (K, 7 + C), labels (K,)
+    1-based and their track motion (K, 5) (baselines.track_motion_rows)."""
+    rows = np.zeros((len(labels), 9), dtype=np.float32)
+    rows[:, 0:3] = np.asarray(boxes)[:, 0:3]
+    rows[:, 3:8] = motion
+    rows[:, 8] = labels
+    return rows
+
+
+def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
+def needs_track_prior(model: torch.nn.Module) -> bool:
+    """True for a detector whose blind-time head has MOTION_PRIOR."""
+    head = getattr(_unwrap(model), "event_roi_head", None)
+    return bool(getattr(head, "motion_prior", False))
+
+
+def _stage1_loader(dataset: Any, workers: int) -> Any:
+    """A test-mode loader over `dataset`'s split and frames, carrying only t = 0."""
+    from ..datasets import build_dataloader
+
+    cfg = copy.deepcopy(dict(dataset.dataset_cfg))
+    split = getattr(dataset, "split", None)
+    if split is not None:
+        cfg["DATA_SPLIT"] = {"train": split, "test": split}
+    cfg["BLIND_TIMES"] = [0.0]
+    test_set, loader, _ = build_dataloader(
+        cfg, dataset.class_names, 1, False, root_path=dataset.root_path, workers=workers,
+        training=False,
+    )  # fmt: skip
+    ours = [frame_id_of(info) for info in getattr(dataset, "infos", [])]
+    theirs = [frame_id_of(info) for info in test_set.infos]
+    if ours and ours != theirs:
+        raise ValueError(
+            f"track_prior: the test-mode copy of split {split!r} has other frames than the "
+            "dataset (a custom dataset must expose `split` and list its frames in `infos`)"
+        )
+    return loader
+
+
+@torch.no_grad()
+def _stage1_detections(
+    model: torch.nn.Module, loader: Any, device: torch.device, show_progress: bool
+) -> Dict[str, Dict[str, np.ndarray]]:
+    """{frame_id: {name (K,), score (K,), boxes_lidar (K, 7), label (K,)}} of stage 1."""
+    from tqdm import tqdm
+
+    net = _unwrap(model)
+    was_training = net.training
+    net.eval()
+    names = list(loader.dataset.class_names)
+    out: Dict[str, Dict[str, np.ndarray]] = {}
+    try:
+        for batch in tqdm(loader, desc="track prior: stage 1", dynamic_ncols=True, leave=False,
+                          disable=not show_progress):  # fmt: skip
+            load_data_to_gpu(batch, device)
+            preds = net.active_predictions(batch)
+            for frame_id, pred in zip(batch["frame_id"], preds):
+                labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
+                out[str(frame_id)] = {
+                    "name": np.array([names[k - 1] for k in labels], dtype=str),
+                    "score": pred["pred_scores"].cpu().numpy().astype(np.float64),
+                    "boxes_lidar": pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64),
+                    "label": labels,
+                }
+    finally:
+        net.train(was_training)
+    return out
+
+
+def track_prior_table(
+    model: torch.nn.Module,
+    dataset: Any,
+    device: torch.device,
+    *,
+    cache_dir: Optional[Path] = None,
+    logger: Optional[logging.Logger] = None,
+    workers: int = 0,
+    show_progress: bool = True,
+) -> Dict[str, np.ndarray]:
+    """The prior table of `dataset`'s split (module docstring), read from / written to
+    `cache_dir` (None: no cache)."""
+    from .eval_loop import active_fingerprint
+
+    logger = logger or logging.getLogger(__name__)
+    loader = _stage1_loader(dataset, workers)
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{active_fingerprint(model, loader.dataset)}.pkl"
+        if path.is_file():
+            logger.info("track prior read from %s", path)
+            return load_pickle(path)
+    logger.info("track prior: stage 1 over %d frames, then the Kalman tracker",
+                len(loader.dataset))  # fmt: skip
+    dets = _stage1_detections(model, loader, device, show_progress)
+    prior = kalman_motion_prior(loader.dataset.infos, dets)
+    table: Dict[str, np.ndarray] = {}
+    for frame_id, det in dets.items():
+        table[frame_id] = track_prior_rows(det["boxes_lidar"], det["label"], prior[frame_id])
+    confirmed = sum(int(r[:, 7].sum()) for r in table.values())
+    total = sum(len(r) for r in table.values())
+    logger.info("track prior: %d of %d detections on a confirmed track", confirmed, total)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(table, f)
+        tmp.replace(path)
+        logger.info("track prior cached in %s", path)
+    return table
+
+
+def attach_track_prior(
+    model: torch.nn.Module,
+    dataset: Any,
+    device: torch.device,
+    *,
+    cache_dir: Optional[Path] = None,
+    logger: Optional[logging.Logger] = None,
+    show_progress: bool = True,
+) -> Optional[Mapping[str, np.ndarray]]:
+    """Sets `dataset.track_prior` when the model needs it (needs_track_prior); returns the table
+    or None. Under torch.distributed rank 0 builds (and caches) it first, then every rank reads
+    the cache (a cache_dir is needed then)."""
+    if not needs_track_prior(model):
+        return None
+    rank, world = get_dist_info()
+    if world > 1:
+        if cache_dir is None:
+            raise ValueError("track_prior: a cache folder is needed under torch.distributed")
+        if rank == 0:
+            track_prior_table(model, dataset, device, cache_dir=cache_dir, logger=logger,
+                              show_progress=show_progress)  # fmt: skip
+        torch.distributed.barrier()
+    table = track_prior_table(model, dataset, device, cache_dir=cache_dir, logger=logger,
+                              show_progress=show_progress and rank == 0)  # fmt: skip
+    dataset.track_prior = table
+    return table
