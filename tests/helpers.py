@@ -550,3 +550,26 @@ def oracle_cache_use(out: Path) -> Optional[Tuple[str, Path]]:
     log = sorted((out / "eval").glob("log_eval_*.txt"))[-1].read_text()
     found = re.findall(r"oracle_sensor:? predictions .*(read from|cached in) (\S+)$", log, re.M)
     return (found[-1][0], Path(found[-1][1])) if found else None
+
+
+def gt_track_prior(dataset, velocity=(0.5, -0.2, 0.0), yaw_rate=0.02) -> None:
+    """Gives `dataset` a track prior table (DatasetTemplate.track_prior) with one confirmed row
+    per t = 0 GT box of each frame, all moving at `velocity` (m per period) and `yaw_rate`:
+    a MOTION_PRIOR head's input without running stage 1."""
+    from pcdet_ev.utils.frames import frame_id_of
+
+    table = {}
+    for info in dataset.infos:
+        anno = info["annos"][0]
+        boxes = np.asarray(anno["gt_boxes_lidar"], dtype=np.float32).reshape(-1, 9)
+        names = list(np.asarray(anno["name"]).reshape(-1))
+        labels = [dataset.class_names.index(n) + 1 if n in dataset.class_names else 0
+                  for n in names]  # fmt: skip
+        rows = np.zeros((len(boxes), 9), np.float32)
+        rows[:, 0:3] = boxes[:, 0:3]
+        rows[:, 3:6] = velocity
+        rows[:, 6] = yaw_rate
+        rows[:, 7] = 1.0
+        rows[:, 8] = labels
+        table[frame_id_of(info)] = rows
+    dataset.track_prior = table

@@ -17,6 +17,7 @@ import torch
 from helpers import (
     TrainedRun,
     data_path_args,
+    gt_track_prior,
     oracle_cache_use,
     run_tool,
     tiny_tool_args,
@@ -141,6 +142,8 @@ def _tiny_cfg(name: str, root):
 def _batch(cfg, training: bool, batch_size: int = 2):
     ds, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=batch_size,
                                      dist=False, workers=0, training=training, seed=0)  # fmt: skip
+    if cfg.MODEL.EVENT_ROI_HEAD.get("MOTION_PRIOR"):
+        gt_track_prior(ds)  # the shipped configs' head reads a track prior
     batch = next(iter(loader))
     load_data_to_gpu(batch, torch.device("cpu"))
     return ds, batch

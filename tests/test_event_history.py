@@ -134,7 +134,7 @@ def test_streaming_detector_keeps_the_history_the_loader_reads(tiny_synth_root):
             cam["image_0_intrinsic"], cam["image_0_extrinsic"], image.shape[1:]
         )
         det.push_frame(np.load(seq / "lidar_fov" / f"{idx:04d}.npy"), image,
-                       int(info["time_stamp"]), calib)  # fmt: skip
+                       int(info["time_stamp"]), calib, pose=info["pose"])  # fmt: skip
         own = _raw(ds, info)
         det.push_events(own.x, own.y, own.t, own.p)
     sample = ds.get_raw_sample(1, np.random.default_rng(0))

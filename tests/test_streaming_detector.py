@@ -17,6 +17,7 @@ from pcdet_ev.datasets.ev_waymo.ev_waymo_dataset import read_png
 from pcdet_ev.datasets.events import read_ev_waymo_events
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.runtime import StreamingDetector
+from pcdet_ev.training.track_prior import attach_track_prior
 from pcdet_ev.utils.calibration import Calibration
 
 CFG = ROOT_DIR / "cfgs" / "ev_synth_models" / "ev3dod_small.yaml"
@@ -50,6 +51,7 @@ def frame(sequence_root):
     events = read_ev_waymo_events(seq / "raw_events" / f"{idx:04d}.npz", height=h, width=w)
     return {"cfg": cfg, "dataset": ds, "points": np.load(seq / "lidar_fov" / f"{idx:04d}.npy"),
             "image": image, "calib": calib, "t0": int(info["time_stamp"]),
+            "pose": np.asarray(info["pose"], dtype=np.float64),
             "events": (events.x, events.y, events.t, events.p)}  # fmt: skip
 
 
@@ -57,7 +59,7 @@ def frame(sequence_root):
 def streamed(frame):
     """A detector with the frame and all its events pushed in one chunk."""
     det = StreamingDetector.from_config(CFG, CKPT)
-    det.push_frame(frame["points"], frame["image"], frame["t0"], frame["calib"])
+    det.push_frame(frame["points"], frame["image"], frame["t0"], frame["calib"], pose=frame["pose"])
     det.push_events(*frame["events"])
     return det
 
@@ -66,6 +68,7 @@ def test_answers_equal_the_batch_model_at_label_times(frame, streamed):
     ds = frame["dataset"]
     model = build_network(frame["cfg"].MODEL, len(frame["cfg"].CLASS_NAMES), ds)
     model.load_params_from_file(str(CKPT))
+    attach_track_prior(model, ds, torch.device("cpu"), show_progress=False)  # MOTION_PRIOR
     batch = ds.collate_batch([ds[0]])
     load_data_to_gpu(batch, torch.device("cpu"))
     with torch.no_grad():
@@ -110,10 +113,10 @@ def test_chunked_pushes_with_interleaved_queries_equal_one_push(frame, streamed)
     order = np.argsort(ts + rng.integers(0, 2000, n), kind="stable")  # out of order by <= 2 ms
     xs, ys, ts, ps = xs[order], ys[order], ts[order], ps[order]
     one = StreamingDetector(streamed.model, streamed.dataset)
-    one.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    one.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     one.push_events(xs, ys, ts, ps)
     many = StreamingDetector(streamed.model, streamed.dataset)
-    many.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    many.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     i = 0
     while i < n:
         k = int(rng.integers(1, 200_000))
@@ -131,7 +134,7 @@ def test_chunked_pushes_with_interleaved_queries_equal_one_push(frame, streamed)
 def test_late_events_raise_or_are_counted_and_answers_refresh(frame, streamed):
     t0 = frame["t0"]
     det = StreamingDetector(streamed.model, streamed.dataset, tolerance_us=1000)
-    det.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    det.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     det.push_events([5, 6], [5, 6], [t0 + 50_000, t0 + 60_000], [1, 1])
     first = det.query(t0 + 70_000)
     with pytest.raises(ValueError, match="later than the tolerance of 1000 us"):
@@ -146,7 +149,7 @@ def test_late_events_raise_or_are_counted_and_answers_refresh(frame, streamed):
     assert first["t_us"] == again["t_us"]
     dropping = StreamingDetector(streamed.model, streamed.dataset, tolerance_us=1000,
                                  late_policy="drop")  # fmt: skip
-    dropping.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    dropping.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     dropping.push_events([1, 2, 3], [1, 2, 3], [t0 + 50_000, t0 + 10_000, t0 + 49_500], [1, 1, 1])
     assert dropping.stats["late_dropped"] == 1 and dropping.stats["accepted"] == 2
 
@@ -157,7 +160,7 @@ def test_query_outside_the_interval_and_frame_order_are_errors(frame, streamed):
         det.query(0)
     assert det.push_events([1], [1], [5], [1]) == 0 and det.stats["before_frame_dropped"] == 1
     t0 = frame["t0"] + 1_000_000
-    out0 = det.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    out0 = det.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     assert out0["t_us"] == t0 and out0["elapsed"] == 0.0 and len(out0["boxes"]) > 0
     for bad in (t0 - 1, t0 + PERIOD, t0 + 5 * PERIOD):
         with pytest.raises(ValueError, match=r"outside the current interval \["):
@@ -165,10 +168,10 @@ def test_query_outside_the_interval_and_frame_order_are_errors(frame, streamed):
     with pytest.raises(ValueError, match="t_us"):
         det.query(float(t0 + 10))
     with pytest.raises(ValueError, match="is not after the last frame"):
-        det.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+        det.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     # the next frame: calib kept, events of the old interval are gone, pending ones come in
     det.push_events([2, 3], [2, 3], [t0 + 10, t0 + PERIOD + 10], [1, 1])
-    det.push_frame(frame["points"], frame["image"], t0 + PERIOD)
+    det.push_frame(frame["points"], frame["image"], t0 + PERIOD, pose=frame["pose"])
     assert det.stats["events_held"] == 1 and det.interval == (t0 + PERIOD, t0 + 2 * PERIOD)
 
 
@@ -180,7 +183,8 @@ def test_memory_does_not_grow_over_a_long_stream(frame, streamed):
     # an empty point cloud makes the active step cheap; the event store is what could grow
     for k in range(24):
         t0 = k * PERIOD
-        det.push_frame(np.zeros((0, 4), np.float32), frame["image"], t0, frame["calib"])
+        empty = np.zeros((0, 4), np.float32)
+        det.push_frame(empty, frame["image"], t0, frame["calib"], pose=frame["pose"])
         n = int(rng.integers(50_000, 150_000))
         t = np.sort(rng.integers(t0, t0 + PERIOD + 20_000, n))
         det.push_events(rng.integers(0, w, n), rng.integers(0, h, n), t, rng.choice([0, 1], n))
@@ -194,7 +198,7 @@ def test_memory_does_not_grow_over_a_long_stream(frame, streamed):
 def test_threads_may_push_and_query_concurrently(frame, streamed):
     det = StreamingDetector(streamed.model, streamed.dataset)
     t0 = frame["t0"]
-    det.push_frame(frame["points"], frame["image"], t0, frame["calib"])
+    det.push_frame(frame["points"], frame["image"], t0, frame["calib"], pose=frame["pose"])
     x, y, t, p = frame["events"]
     errors = []
 
@@ -238,7 +242,7 @@ def test_threads_may_push_and_query_concurrently(frame, streamed):
 def test_bad_frames_are_refused_with_the_field(frame, streamed, change, match):
     det = StreamingDetector(streamed.model, streamed.dataset)
     args = {"points": frame["points"], "image": frame["image"], "t_us": frame["t0"],
-            "calib": frame["calib"], **change}  # fmt: skip
+            "calib": frame["calib"], "pose": frame["pose"], **change}  # fmt: skip
     with pytest.raises(ValueError, match=match):
         det.push_frame(**args)
     assert det.interval is None
@@ -248,7 +252,7 @@ def test_uint8_image_and_calib_mapping_give_the_same_answer(frame, streamed):
     det = StreamingDetector(streamed.model, streamed.dataset)
     img8 = np.round(frame["image"] * 255).astype(np.uint8).transpose(1, 2, 0)
     calib = {"K": frame["calib"].K, "T_cam_lidar": frame["calib"].T_cam_lidar}
-    out = det.push_frame(frame["points"], img8, frame["t0"], calib)
+    out = det.push_frame(frame["points"], img8, frame["t0"], calib, pose=frame["pose"])
     ref = streamed.query(frame["t0"])
     np.testing.assert_allclose(out["boxes"], ref["boxes"], atol=1e-5)
 
