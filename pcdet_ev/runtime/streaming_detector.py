@@ -2,7 +2,8 @@
 
     det = StreamingDetector.from_config("cfgs/ev_synth_models/ev3dod.yaml",
                                         "checkpoints/ev_synth_models/ev3dod.pth")
-    det.push_frame(points, image, t_us=frame_time, calib=calib)   # 10 Hz: the active step
+    det.push_frame(points, image, t_us=frame_time, calib=calib,   # 10 Hz: the active step
+                   pose=lidar_to_world)                         # (MOTION_PRIOR: the tracker)
     det.push_events(x, y, t, p)                                   # chunks of any size
     out = det.query(frame_time + 37_512)                          # any t in the interval
     out["boxes"]  # (K, 7) [x, y, z, dx, dy, dz, heading] in the LiDAR frame of the last frame
