@@ -117,16 +117,15 @@ def _cases(synth_root, dsec_root):
     # The paper's 10 training blind times x 128 RoIs cost 30 s here; the keys are the same.
     dsec.DATA_CONFIG.BLIND_TIMES.train = 2
     dsec.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
-    # the shipped head reads a track prior (_run gives its dataset a table); this one does not
-    no_prior = _synth_cfg("ev3dod_small.yaml", synth_root)
-    no_prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = False
+    prior = _synth_cfg("ev3dod_small.yaml", synth_root)
+    prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
     return {
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
         "synth/stage1_rcnn": (_synth_cfg("stage1_rcnn.yaml", synth_root), both),
         "synth/voxel_rcnn": (rcnn, train),
         "synth/ev3dod_small": (_synth_cfg("ev3dod_small.yaml", synth_root), both),
-        "synth/ev3dod_small_no_prior": (no_prior, both),
+        "synth/ev3dod_small_prior": (prior, train),
         "dsec/ev3dod_small": (dsec, both),
     }
 
@@ -309,7 +308,7 @@ def test_every_loader_key_and_declared_key_is_a_row_of_batch_dict_md(runs):
 
 
 def test_both_loaders_give_the_same_keys(runs):
-    for mode in ("train", "eval"):  # without a track prior table (which adds track_prior)
-        synth = runs[("synth/ev3dod_small_no_prior", mode)]["batch_keys"]
+    for mode in ("train", "eval"):
+        synth = runs[("synth/ev3dod_small", mode)]["batch_keys"]
         dsec = runs[("dsec/ev3dod_small", mode)]["batch_keys"]
         assert synth == dsec, (mode, synth ^ dsec)

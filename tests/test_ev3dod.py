@@ -282,6 +282,7 @@ def test_train_then_test_each_ev3dod_config(
         "online_hold",
         "online_const_velocity",
         "online_kalman",
+        "online_kalman_motion",
         "offline_box_interp",
         "oracle_sensor",
     }

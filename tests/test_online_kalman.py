@@ -24,6 +24,7 @@ from pcdet_ev.evaluation.baselines import (
     online_const_velocity,
     online_hold,
     online_kalman,
+    online_kalman_motion,
     turn_matrices,
 )
 from pcdet_ev.evaluation.blind_time import BLIND_TIMES
@@ -74,6 +75,27 @@ def test_straight_motion_converges_and_beats_hold():
     assert np.all(err_k < 0.1 * err_h)
     assert max_box_error(kalman, infos, {"seq_a_005"}) < 0.05
     assert max_box_error(hold, infos, {"seq_a_005"}) > 0.5
+
+
+def test_kalman_motion_keeps_the_detection_and_moves_it_with_the_track():
+    infos = make_scene_infos(MOVING_LINEAR, 6)
+    rng = np.random.default_rng(3)
+    dets = _noisy(gt_detections(infos), rng, sigma=0.05, sigma_heading=0.0)
+    moved = online_kalman_motion(infos, dets)
+    by = {(p["frame_id"], p["time_index"]): p for p in moved}
+    for k in range(10):  # the first frame's tracks are tentative: held
+        np.testing.assert_array_equal(by[("seq_a_000", k)]["boxes_lidar"],
+                                      dets["seq_a_000"]["boxes_lidar"][:, :7])  # fmt: skip
+    det = dets["seq_a_005"]["boxes_lidar"]
+    np.testing.assert_array_equal(by[("seq_a_005", 0)]["boxes_lidar"], det[:, :7])  # t = 0
+    # t = 0.9: the detection moved by the track's velocity, as the GT moved
+    last = next(i for i in infos if i["sample_idx"] == 5)
+    gt = last["annos"]
+    true = gt[9]["gt_boxes_lidar"][:, 0:2] - gt[0]["gt_boxes_lidar"][:, 0:2]
+    got = by[("seq_a_005", 9)]["boxes_lidar"][:, 0:2] - det[:, 0:2]
+    assert np.abs(got - true).max() < 0.1
+    hold = _centre_errors(online_hold(infos, dets), infos, "seq_a_005", 9)
+    assert np.all(_centre_errors(moved, infos, "seq_a_005", 9) < np.maximum(0.5 * hold, 0.15))
 
 
 def test_constant_turn_rate_beats_hold():

@@ -16,7 +16,7 @@ from pcdet_ev.config import ROOT_DIR
 SMALL = ["--cfg_file", "cfgs/ev_synth_models/ev3dod_small.yaml",
          "--ckpt", "checkpoints/ev_synth_models/ev3dod_small.pth"]  # fmt: skip
 METHODS = ("ev3dod", "online_hold", "online_const_velocity", "online_kalman",
-           "offline_box_interp", "oracle_sensor")  # fmt: skip
+           "online_kalman_motion", "offline_box_interp", "oracle_sensor")  # fmt: skip
 
 
 def tool(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:

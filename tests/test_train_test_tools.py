@@ -61,6 +61,7 @@ def test_train_then_test_each_shipped_stage1_config(
         "online_hold",
         "online_const_velocity",
         "online_kalman",
+        "online_kalman_motion",
         "offline_box_interp",
         "oracle_sensor",
     }

@@ -34,11 +34,6 @@ MODEL:
     # length t; MOTION_PARAM rate has it predict a motion per period, scaled by t.
     TIME_INPUT: True
     MOTION_PARAM: rate
-    # Not in the paper (docs/MODEL_ZOO.md, Stage 2): each box's Kalman track motion over the
-    # past active frames (what online_kalman extrapolates) is an input and the base of the
-    # predicted motion; train.py / test.py build its table from stage 1 and cache it, and the
-    # StreamingDetector keeps the tracker live (push_frame needs the frame's pose).
-    MOTION_PRIOR: True
     # The official FC widths are 128; 64 keeps the shipped checkpoint (frozen stage 1 + stage 2,
     # float16) under 20 MB: the first shared layer alone is 2 x (216 x 96) x width weights.
     SHARED_FC: [64, 64]

@@ -2,8 +2,8 @@
 # (EventSmallConv: two stride-2 3x3 blocks and one at stride 4, 32 channels), fewer pooling
 # layers (one level, x_conv4, one radius) and a coarser RoI grid (4 x 4 x 4 instead of 6 x 6 x
 # 6); the same frozen stage 1. Its V3D-EF head is told t (TIME_INPUT) and predicts a rate
-# (MOTION_PARAM rate), starts from the tracker's motion (MOTION_PRIOR, from ev3dod.yaml), and
-# its motion losses weigh 5x the confidence loss (docs/MODEL_ZOO.md, Stage 2).
+# (MOTION_PARAM rate), and its motion losses weigh 5x the confidence loss (docs/MODEL_ZOO.md,
+# Stage 2).
 _BASE_CONFIG_: cfgs/ev_synth_models/ev3dod.yaml
 
 MODEL:

@@ -14,6 +14,9 @@ score, boxes_lidar (K, 7)), so it is scored exactly like Ev-3DOD:
   world frame, constant velocity with the heading filter's turn rate; each detection's box at t
   is its track's filtered box propagated by t, or the detection held while the track is new.
   What one would deploy without an event camera; online. The paper does not report it.
+- ``online_kalman_motion``: the same tracker, but each detection keeps its own box and is moved
+  by its track's velocity and yaw rate (the filtered box lags the detections at t = 0). Online;
+  the motion a MOTION_PRIOR head starts from.
 - ``offline_box_interp``: the current and the next active frame's detections associated, centre
   and size interpolated linearly, heading by SLERP (shortest arc); unassociated boxes are held.
   It uses the future, so it is an oracle.
@@ -636,6 +639,39 @@ def online_kalman(
             for entry in entries[frame_id]]  # fmt: skip
 
 
+def online_kalman_motion(
+    infos: Sequence[Mapping[str, Any]],
+    detections: Detections,
+    times: Sequence[float] = BLIND_TIMES,
+    *,
+    num_steps: int = 10,
+    context_infos: Sequence[Mapping[str, Any]] = (),
+    **tracker_options: Any,
+) -> List[Dict[str, Any]]:
+    """Predictions for every (info, t): each detection's own box moved t periods by its
+    ``online_kalman`` track's velocity and yaw rate (kalman_motion_prior; linear, in the frame's
+    LiDAR frame), held while its track is tentative. online_kalman propagates the track's
+    filtered box instead, which lags the detections (it loses 3.6 mAPH L2 at t = 0 on the
+    synthetic val split); this keeps the detection and takes only the tracker's motion.
+    Online. tracker_options: KalmanTracker's."""
+    indices = _time_indices(times, num_steps)
+    ts = np.array([index_to_time(k, num_steps) for k in indices], dtype=np.float64)
+    entries: Dict[str, List[Dict[str, Any]]] = {}
+    walk = _kalman_walk(infos, detections, context_infos, tracker_options, "online_kalman_motion")
+    for frame_id, det, pose, of_det in walk:
+        motion = track_motion_rows(of_det, pose).astype(np.float64)
+        start = det["boxes_lidar"][:, :7].astype(np.float64)
+        rows = []
+        for j, k in enumerate(indices):
+            boxes = start.copy()
+            boxes[:, 0:3] += motion[:, 0:3] * ts[j]
+            boxes[:, 6] = wrap_angle(boxes[:, 6] + motion[:, 3] * ts[j])
+            rows.append(_entry(frame_id, k, num_steps, det, boxes))
+        entries[frame_id] = rows
+    return [entry for frame_id in _FrameTable(infos, context_infos).frame_ids
+            for entry in entries[frame_id]]  # fmt: skip
+
+
 def kalman_motion_prior(
     infos: Sequence[Mapping[str, Any]],
     detections: Detections,
@@ -733,5 +769,6 @@ BASELINES: Dict[str, Callable[..., List[Dict[str, Any]]]] = {
     "online_hold": online_hold,
     "online_const_velocity": online_const_velocity,
     "online_kalman": online_kalman,
+    "online_kalman_motion": online_kalman_motion,
     "offline_box_interp": offline_box_interp,
 }

@@ -2,7 +2,8 @@
 
 The detector runs once per active frame of the split. Its t = 0 detections are scored with the
 Waymo metric at the active time, and the blind-time baselines built from them (online_hold,
-online_const_velocity, online_kalman, offline_box_interp; docs/EVALUATION.md) are scored under
+online_const_velocity, online_kalman, online_kalman_motion, offline_box_interp;
+docs/EVALUATION.md) are scored under
 the 100 FPS protocol; a blind-time detector (Ev3DOD) is scored beside them on its own
 predictions at every t. Predictions are gathered across ranks under torch.distributed and
 de-duplicated by (frame id, time index) (the eval sampler pads ranks to equal length). Where
@@ -30,6 +31,7 @@ from ..evaluation.baselines import (
     online_const_velocity,
     online_hold,
     online_kalman,
+    online_kalman_motion,
 )
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
@@ -44,6 +46,7 @@ BASELINE_METHODS = {
     "online_hold": online_hold,
     "online_const_velocity": online_const_velocity,
     "online_kalman": online_kalman,
+    "online_kalman_motion": online_kalman_motion,
     "offline_box_interp": offline_box_interp,
 }
 
