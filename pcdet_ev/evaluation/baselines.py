@@ -635,8 +635,7 @@ def online_kalman(
         entries[frame_id] = [
             _entry(frame_id, k, num_steps, det, boxes[j]) for j, k in enumerate(indices)
         ]
-    return [entry for frame_id in _FrameTable(infos, context_infos).frame_ids
-            for entry in entries[frame_id]]  # fmt: skip
+    return [entry for info in infos for entry in entries[frame_id_of(info)]]
 
 
 def online_kalman_motion(
@@ -668,8 +667,7 @@ def online_kalman_motion(
             boxes[:, 6] = wrap_angle(boxes[:, 6] + motion[:, 3] * ts[j])
             rows.append(_entry(frame_id, k, num_steps, det, boxes))
         entries[frame_id] = rows
-    return [entry for frame_id in _FrameTable(infos, context_infos).frame_ids
-            for entry in entries[frame_id]]  # fmt: skip
+    return [entry for info in infos for entry in entries[frame_id_of(info)]]
 
 
 def kalman_motion_prior(

@@ -49,7 +49,7 @@ from pcdet_ev.evaluation.baselines import KalmanTracker, track_motion_rows
 from pcdet_ev.evaluation.blind_time import check_detections
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
-from pcdet_ev.training.track_prior import track_prior_rows
+from pcdet_ev.training.track_prior import stage1_detections, track_prior_rows
 from pcdet_ev.utils.calibration import Calibration
 
 from .event_buffer import EventBuffer, EventStreamStats
@@ -379,16 +379,9 @@ class StreamingDetector:
     ) -> torch.Tensor:
         """The live tracker updated with the frame's stage-1 boxes -> track_prior (1, K, 9)."""
         assert self.tracker is not None
-        pred = preds0[0]
-        boxes = pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64)
-        labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
-        names = np.array([self.dataset.class_names[k - 1] for k in labels], dtype=str)
-        det = check_detections(
-            {"name": names, "score": pred["pred_scores"].cpu().numpy(), "boxes_lidar": boxes},
-            "push_frame: stage-1 boxes",
-        )
-        motion = track_motion_rows(self.tracker.step(det, pose, gap), pose)
-        rows = track_prior_rows(boxes, labels, motion)
+        det = stage1_detections(preds0[0], self.dataset.class_names)
+        of_det = self.tracker.step(check_detections(det, "push_frame: stage-1 boxes"), pose, gap)
+        rows = track_prior_rows(det["boxes_lidar"], det["label"], track_motion_rows(of_det, pose))
         return torch.from_numpy(rows)[None].to(self.device)
 
     def _answer_t0(self) -> Dict[str, Any]:

@@ -20,6 +20,7 @@ import torch
 
 from ..utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..version import __version__
+from .distributed import unwrap_model
 
 __all__ = [
     "checkpoint_state",
@@ -33,10 +34,6 @@ PathLike = Union[str, "os.PathLike[str]"]
 _EPOCH_RE = re.compile(r"checkpoint_epoch_(\d+)\.pth$")
 
 
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
-    return model.module if hasattr(model, "module") else model
-
-
 def checkpoint_state(
     model: Optional[torch.nn.Module] = None,
     optimizer: Optional[torch.optim.Optimizer] = None,
@@ -47,7 +44,7 @@ def checkpoint_state(
     """The checkpoint dict; weights on the CPU and taken from `model.module` under DDP."""
     model_state = None
     if model is not None:
-        model_state = {k: v.detach().cpu() for k, v in _unwrap(model).state_dict().items()}
+        model_state = {k: v.detach().cpu() for k, v in unwrap_model(model).state_dict().items()}
     return {
         "epoch": epoch,
         "it": it,

@@ -8,7 +8,7 @@ from typing import Any, List, Optional, Tuple
 import torch
 import torch.distributed as dist
 
-__all__ = ["gather_objects", "get_dist_info", "init_dist_pytorch", "model_device"]
+__all__ = ["gather_objects", "get_dist_info", "init_dist_pytorch", "model_device", "unwrap_model"]
 
 
 def init_dist_pytorch(
@@ -58,3 +58,8 @@ def gather_objects(obj: Any) -> List[Any]:
     out: List[Any] = [None] * world
     dist.all_gather_object(out, obj)
     return out
+
+
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The model inside a DistributedDataParallel wrapper (itself otherwise)."""
+    return model.module if hasattr(model, "module") else model

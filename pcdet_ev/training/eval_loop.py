@@ -36,8 +36,8 @@ from ..evaluation.baselines import (
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
 from ..models.builder import load_data_to_gpu
-from ..utils.safe_pickle import load_pickle
-from .distributed import gather_objects, get_dist_info
+from ..utils.safe_pickle import dump_pickle_atomic, load_pickle
+from .distributed import gather_objects, get_dist_info, unwrap_model
 from .track_prior import attach_track_prior
 
 __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
@@ -157,10 +157,6 @@ def _no_detections() -> Dict[str, Any]:
     return {"name": [], "score": [], "boxes_lidar": []}
 
 
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
-    return model.module if hasattr(model, "module") else model
-
-
 def _merge_ranks(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
     seen, annos, recall = set(), [], {}
     for part in parts:
@@ -210,7 +206,7 @@ def active_fingerprint(model: torch.nn.Module, dataset: Any) -> str:
     `model.active_state_dict()` where the model has it, e.g. Ev3DOD's frozen stage 1) and the
     dataset's frames and point / image processing, so a stage-1 detector and an Ev3DOD built on
     it share their `oracle_sensor` predictions."""
-    model = _unwrap(model)
+    model = unwrap_model(model)
     state = model.active_state_dict() if hasattr(model, "active_state_dict") else model.state_dict()
     digest = hashlib.sha1()
     for key in sorted(state):
@@ -258,13 +254,11 @@ def cached_oracle_predictions(
         len(dataset.infos),
         len(BLIND_TIMES) - 1,
     )
-    oracle = oracle_predictions(_unwrap(model), dataset, device, annos, show_progress=show_progress)
+    oracle = oracle_predictions(
+        unwrap_model(model), dataset, device, annos, show_progress=show_progress
+    )
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(oracle, f)
-        tmp.replace(path)
+        dump_pickle_atomic(oracle, path)
         logger.info("oracle_sensor predictions cached in %s", path)
     return oracle
 
@@ -290,7 +284,7 @@ def eval_one_epoch(
     result_dir = Path(result_dir)
     dataset = loader.dataset
     rank, world = get_dist_info()
-    method = getattr(_unwrap(model), "BLIND_TIME_METHOD", None)
+    method = getattr(unwrap_model(model), "BLIND_TIME_METHOD", None)
     logger.info("*************** EPOCH %s EVALUATION *****************", epoch_id)
     attach_track_prior(model, dataset, device, cache_dir=track_prior_cache_dir, logger=logger,
                        show_progress=show_progress)  # fmt: skip

@@ -17,39 +17,41 @@ from __future__ import annotations
 
 import copy
 import logging
-import pickle
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
 
+from ..datasets.dataset import TRACK_PRIOR_WIDTH
 from ..evaluation.baselines import kalman_motion_prior
 from ..evaluation.blind_time import frame_id_of
 from ..models.builder import load_data_to_gpu
-from ..utils.safe_pickle import load_pickle
-from .distributed import get_dist_info
+from ..utils.safe_pickle import dump_pickle_atomic, load_pickle
+from .distributed import get_dist_info, unwrap_model
 
-__all__ = ["attach_track_prior", "needs_track_prior", "track_prior_rows", "track_prior_table"]
+__all__ = [
+    "attach_track_prior",
+    "needs_track_prior",
+    "stage1_detections",
+    "track_prior_rows",
+    "track_prior_table",
+]
 
 
 def track_prior_rows(boxes: np.ndarray, labels: np.ndarray, motion: np.ndarray) -> np.ndarray:
     """A frame's prior rows (K, 9) float32 from its detections boxes (K, 7 + C), labels (K,)
     1-based and their track motion (K, 5) (baselines.track_motion_rows)."""
-    rows = np.zeros((len(labels), 9), dtype=np.float32)
+    rows = np.zeros((len(labels), TRACK_PRIOR_WIDTH), dtype=np.float32)
     rows[:, 0:3] = np.asarray(boxes)[:, 0:3]
     rows[:, 3:8] = motion
     rows[:, 8] = labels
     return rows
 
 
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
-    return model.module if hasattr(model, "module") else model
-
-
 def needs_track_prior(model: torch.nn.Module) -> bool:
     """True for a detector whose blind-time head has MOTION_PRIOR."""
-    head = getattr(_unwrap(model), "event_roi_head", None)
+    head = getattr(unwrap_model(model), "event_roi_head", None)
     return bool(getattr(head, "motion_prior", False))
 
 
@@ -76,6 +78,20 @@ def _stage1_loader(dataset: Any, workers: int) -> Any:
     return loader
 
 
+def stage1_detections(
+    pred: Mapping[str, torch.Tensor], class_names: Sequence[str]
+) -> Dict[str, np.ndarray]:
+    """One sample's stage-1 pred_dict -> {name (K,), score (K,), boxes_lidar (K, 7) float64,
+    label (K,) int64 1-based}: the detections the tracker takes."""
+    labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
+    return {
+        "name": np.array([class_names[k - 1] for k in labels], dtype=str),
+        "score": pred["pred_scores"].cpu().numpy().astype(np.float64),
+        "boxes_lidar": pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64),
+        "label": labels,
+    }
+
+
 @torch.no_grad()
 def _stage1_detections(
     model: torch.nn.Module, loader: Any, device: torch.device, show_progress: bool
@@ -83,7 +99,7 @@ def _stage1_detections(
     """{frame_id: {name (K,), score (K,), boxes_lidar (K, 7), label (K,)}} of stage 1."""
     from tqdm import tqdm
 
-    net = _unwrap(model)
+    net = unwrap_model(model)
     was_training = net.training
     net.eval()
     names = list(loader.dataset.class_names)
@@ -94,13 +110,7 @@ def _stage1_detections(
             load_data_to_gpu(batch, device)
             preds = net.active_predictions(batch)
             for frame_id, pred in zip(batch["frame_id"], preds):
-                labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
-                out[str(frame_id)] = {
-                    "name": np.array([names[k - 1] for k in labels], dtype=str),
-                    "score": pred["pred_scores"].cpu().numpy().astype(np.float64),
-                    "boxes_lidar": pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64),
-                    "label": labels,
-                }
+                out[str(frame_id)] = stage1_detections(pred, names)
     finally:
         net.train(was_training)
     return out
@@ -139,11 +149,7 @@ def track_prior_table(
     total = sum(len(r) for r in table.values())
     logger.info("track prior: %d of %d detections on a confirmed track", confirmed, total)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(table, f)
-        tmp.replace(path)
+        dump_pickle_atomic(table, path)
         logger.info("track prior cached in %s", path)
     return table
 

@@ -20,13 +20,10 @@ from torch.nn.utils import clip_grad_norm_
 
 from ..models.builder import load_data_to_gpu
 from .checkpoint import checkpoint_state, list_epoch_checkpoints, save_checkpoint
+from .distributed import unwrap_model
 from .scalar_log import ScalarLog
 
 __all__ = ["train_model"]
-
-
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
-    return model.module if hasattr(model, "module") else model
 
 
 def _current_lr(optimizer: torch.optim.Optimizer) -> float:
@@ -84,7 +81,7 @@ def train_one_epoch(
         last_loss = float(loss.item())
         grad_norm = clip_grad_norm_(model.parameters(), clip) if clip else None
         optimizer.step()
-        _unwrap(model).update_global_step()
+        unwrap_model(model).update_global_step()
         accumulated_iter += 1
         t_iter = time.time() - t_prev
         t_prev = time.time()

@@ -46,6 +46,7 @@ import numpy as np
 __all__ = [
     "ADMITTED",
     "RefusedInputError",
+    "dump_pickle_atomic",
     "load_checkpoint_file",
     "load_pickle",
     "loads",
@@ -378,6 +379,17 @@ def safe_load(file_obj_or_path: Union[PathLike, BinaryIO], source: Optional[str]
     if source is None:
         source = str(getattr(file_obj_or_path, "name", "<pickle>"))
     return _load(file_obj_or_path, source)
+
+
+def dump_pickle_atomic(obj: Any, path: PathLike) -> None:
+    """Pickles obj to path through a .tmp file renamed into place, so a killed run never leaves
+    a truncated file where a cache reader would find it; creates the parent folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(obj, f)
+    tmp.replace(path)
 
 
 def load_pickle(path: PathLike) -> Any:
