@@ -9,8 +9,9 @@ warm-up, torch threads 1 and 2), for each config given, side by side in one run.
 - blind step: the event voxel grid of [0, t) ([-HISTORY, t) with DATA_CONFIG.EVENTS.HISTORY)
   from the raw events (numba), the event encoder and the head's t-dependent part for one t,
   with the boxes decoded: what runs per query.
-A MOTION_PRIOR head reads its track prior table (built once and cached under
-output/cache/track_prior, as tools/test.py does); the tracker's own update is timed apart.
+A MOTION_PRIOR head or a TRACK_FUSION model reads its track prior table (built once and cached
+under output/cache/track_prior, as tools/test.py does); the live tracker's own update (about
+20 ms per active frame, docs/BENCHMARKS.md) is not in these figures.
 The issue's bars: blind step <= 10 % of the active step; Small >= 100 Hz blind-time steps.
 """
 

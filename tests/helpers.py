@@ -565,11 +565,12 @@ def gt_track_prior(dataset, velocity=(0.5, -0.2, 0.0), yaw_rate=0.02) -> None:
         names = list(np.asarray(anno["name"]).reshape(-1))
         labels = [dataset.class_names.index(n) + 1 if n in dataset.class_names else 0
                   for n in names]  # fmt: skip
-        rows = np.zeros((len(boxes), 9), np.float32)
+        rows = np.zeros((len(boxes), 10), np.float32)
         rows[:, 0:3] = boxes[:, 0:3]
         rows[:, 3:6] = velocity
         rows[:, 6] = yaw_rate
         rows[:, 7] = 1.0
         rows[:, 8] = labels
+        rows[:, 9] = 5.0  # hits: a track of five updates
         table[frame_id_of(info)] = rows
     dataset.track_prior = table

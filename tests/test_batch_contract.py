@@ -152,7 +152,7 @@ def _run(cfg, training: bool):
     ds, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False,
                                      workers=0, training=training, seed=0)  # fmt: skip
     if cfg.MODEL.get("EVENT_ROI_HEAD", {}).get("MOTION_PRIOR"):
-        row = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0]], np.float32)
+        row = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 3.0]], np.float32)
         ds.track_prior = {frame_id_of(info): row for info in ds.infos}
     batch = next(iter(loader))
     load_data_to_gpu(batch, torch.device("cpu"))

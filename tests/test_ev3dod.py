@@ -293,6 +293,29 @@ def test_train_then_test_each_ev3dod_config(
     assert cached.parent == oracle_cache and cached.is_file()
 
 
+def test_track_fusion_config_tests_the_small_checkpoint(
+    ev3dod_training, tiny_synth_root, oracle_cache, tmp_path
+):
+    # ev3dod_small_track_fusion.yaml reuses ev3dod_small.yaml's checkpoint: test.py builds the
+    # val split's track table (stage 1 + the tracker) and blends the motions
+    trained = ev3dod_training(CFG_DIR / "ev3dod_small.yaml")
+    assert trained.result.returncode == 0, trained.result.stderr[-3000:]
+    out = tmp_path / "fused"
+    cfg = CFG_DIR / "ev3dod_small_track_fusion.yaml"
+    res = run_tool(
+        "test.py",
+        tiny_tool_args(cfg, tiny_synth_root, out)
+        + ["--ckpt", str(trained.out / "ckpt" / "checkpoint_epoch_1.pth"),
+           "--oracle_cache", str(oracle_cache)]
+        + data_path_args(tiny_synth_root),
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "track prior" in res.stdout + res.stderr  # built, or read from the session cache
+    doc = json.loads((out / "eval" / "epoch_1" / "val" / "metrics.json").read_text())
+    assert np.isfinite(doc["methods"]["ev3dod"]["pooled"]["mAPH_L2"])
+
+
 def test_ablate_tool_writes_the_table(ev3dod_training, tiny_synth_root, tmp_path):
     # `after` is the tool test's ev3dod_small run: with its checkpoint in place ablate only
     # tests it (a variant whose checkpoint exists is not retrained) and trains mce_off

@@ -36,9 +36,11 @@ def test_kalman_motion_prior_recovers_the_velocity_in_the_lidar_frame():
     prior = kalman_motion_prior(infos, gt_detections(infos))
     first, last = infos[0], infos[-1]
     fid = lambda info: f"{info['sequence_name']}_{info['sample_idx']:03d}"  # noqa: E731
-    assert prior[fid(first)].shape == (len(MOVING_LINEAR), 5)
+    assert prior[fid(first)].shape == (len(MOVING_LINEAR), 6)
     assert not prior[fid(first)].any()  # one update: tentative, no motion
     assert np.all(prior[fid(infos[1])][:, 4] == 1.0)
+    assert np.all(prior[fid(infos[1])][:, 5] == 2.0)  # hits: the track's updates so far
+    assert np.all(prior[fid(last)][:, 5] == len(infos))
     rows = prior[fid(last)]
     gt0 = last["annos"][0]["gt_boxes_lidar"]
     gt9 = last["annos"][9]["gt_boxes_lidar"]
@@ -73,14 +75,14 @@ def test_augmented_track_prior_moves_like_the_boxes(seed):
         "rng": np.random.default_rng(seed),
     }
     data = aug.forward(data)
-    prior = np.array([[*box0[0, 0:3], *v, vz, omega, 1.0, 1.0]], dtype=np.float32)
+    prior = np.array([[*box0[0, 0:3], *v, vz, omega, 1.0, 1.0, 3.0]], dtype=np.float32)
     moved = augmented_track_prior(prior, data["aug_matrix"])
     np.testing.assert_allclose(moved[0, 0:3], data["gt_boxes"][0, 0:3], atol=1e-4)
     np.testing.assert_allclose(moved[0, 0:3] + t * moved[0, 3:6], data["gt_boxes_seq"][0][0, 0:3],
                                atol=1e-4)  # fmt: skip
     dh = data["gt_boxes_seq"][0][0, 6] - data["gt_boxes"][0, 6]
     assert math.isclose(float(moved[0, 6]) * t, float(dh), abs_tol=1e-5)
-    np.testing.assert_array_equal(moved[0, 7:9], [1.0, 1.0])
+    np.testing.assert_array_equal(moved[0, 7:10], [1.0, 1.0, 3.0])
 
 
 def test_prior_codes_equal_the_motion_code_of_the_tracked_move():
@@ -88,11 +90,11 @@ def test_prior_codes_equal_the_motion_code_of_the_tracked_move():
                           [30.0, 30.0, 0.5, 4.0, 2.0, 1.5, -2.0],
                           [-8.0, 1.0, 0.3, 0.8, 0.6, 1.7, 0.2],
                           [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])  # fmt: skip
-    prior = torch.tensor([[[5.3, 2.1, 0.5, 0.8, -0.6, 0.02, 0.04, 1.0, 1.0],  # near RoI 0
-                           [-8.1, 1.0, 0.3, 0.3, 0.1, 0.0, 0.1, 0.0, 2.0],  # tentative
-                           [30.0, 30.0, 0.5, 9.0, 9.0, 0.0, 0.0, 1.0, 0.0]]])  # fmt: skip
+    prior = torch.tensor([[[5.3, 2.1, 0.5, 0.8, -0.6, 0.02, 0.04, 1.0, 1.0, 4.0],  # near RoI 0
+                           [-8.1, 1.0, 0.3, 0.3, 0.1, 0.0, 0.1, 0.0, 2.0, 0.0],  # tentative
+                           [30.0, 30.0, 0.5, 9.0, 9.0, 0.0, 0.0, 1.0, 0.0, 3.0]]])  # fmt: skip
     codes = prior_codes(rois, prior)  # row 2 is padding (label 0)
-    assert codes.shape == (1, 4, 5)
+    assert codes.shape == (1, 4, 6)
     moved = rois[0, 0].clone()
     moved[0] += 0.8
     moved[1] -= 0.6
@@ -100,7 +102,7 @@ def test_prior_codes_equal_the_motion_code_of_the_tracked_move():
     moved[6] += 0.04
     want = encode_motion(moved[None], rois[0, 0:1])[0]
     torch.testing.assert_close(codes[0, 0, 0:4], want, atol=1e-5, rtol=1e-5)
-    assert codes[0, 0, 4] == 1.0
+    assert codes[0, 0, 4] == 1.0 and codes[0, 0, 5] == 4.0  # confirmed, its track's hits
     assert not codes[0, 1].any()  # only the padding row is near: no prior
     assert not codes[0, 2].any()  # tentative track
     far = prior.clone()
@@ -133,14 +135,15 @@ def test_head_adds_the_prior_to_its_motion_and_needs_the_table(tiny_synth_root):
         preds0 = model.active_predictions(load_data_to_gpu(next(iter(loader)), "cpu"))
     boxes0 = preds0[0]["pred_boxes"].numpy()
     assert len(boxes0) > 0
-    rows = np.zeros((len(boxes0), 9), np.float32)
+    rows = np.zeros((len(boxes0), 10), np.float32)
     rows[:, 0:3] = boxes0[:, 0:3]
     rows[:, 3:7] = [1.0, -0.5, 0.0, 0.05]
     rows[:, 7] = 1.0
     rows[:, 8] = preds0[0]["pred_labels"].numpy()
+    rows[:, 9] = 4.0
     ds.track_prior = {frame_id_of(info): rows for info in ds.infos}
     batch = load_data_to_gpu(next(iter(loader)), torch.device("cpu"))
-    assert batch["track_prior"].shape == (1, len(rows), 9)
+    assert batch["track_prior"].shape == (1, len(rows), 10)
     with torch.no_grad():
         preds, _ = model(batch)
     t = float(batch["blind_times"][0, 5])
@@ -158,7 +161,7 @@ def test_dataset_rejects_a_table_of_other_frames(tiny_synth_root):
     cfg = _prior_cfg(tiny_synth_root)
     ds, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
                                 workers=0, training=True)  # fmt: skip
-    ds.track_prior = {"another_frame": np.zeros((0, 9), np.float32)}
+    ds.track_prior = {"another_frame": np.zeros((0, 10), np.float32)}
     with pytest.raises(ValueError, match="track_prior: no rows for frame"):
         ds[0]
 

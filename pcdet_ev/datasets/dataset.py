@@ -14,7 +14,7 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
     blind_times   optional (T,) float32; ego_motion optional (T, 3) float32 [dx, dy, dyaw] of
                   the LiDAR at each blind time in the t = 0 LiDAR frame (odometry);
                   anything else is passed through. With a `track_prior` table set (a dict
-                  frame_id -> (K, 9) float32, pcdet_ev.training.track_prior), `prepare_data`
+                  frame_id -> (K, 10) float32, pcdet_ev.training.track_prior), `prepare_data`
                   adds the frame's rows as `track_prior`.
 
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
@@ -62,9 +62,9 @@ def augmented_ego_motion(ego_motion: np.ndarray, aug_matrix: np.ndarray) -> np.n
 
 
 def augmented_track_prior(prior: np.ndarray, aug_matrix: np.ndarray) -> np.ndarray:
-    """track_prior (K, 9) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label] in the t = 0 LiDAR
-    frame -> the same rows in the world augmented by aug_matrix (4, 4): the position takes A,
-    the velocity A's linear block, a mirror reverses the yaw rate."""
+    """track_prior (K, 10) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label, hits] in the t = 0
+    LiDAR frame -> the same rows in the world augmented by aug_matrix (4, 4): the position takes
+    A, the velocity A's linear block, a mirror reverses the yaw rate."""
     a = np.asarray(aug_matrix, dtype=np.float64)
     rows = np.asarray(prior, dtype=np.float64).copy()
     rows[:, 0:3] = rows[:, 0:3] @ a[:3, :3].T + a[:3, 3]
@@ -73,7 +73,7 @@ def augmented_track_prior(prior: np.ndarray, aug_matrix: np.ndarray) -> np.ndarr
     return rows.astype(np.float32)
 
 
-TRACK_PRIOR_WIDTH = 9
+TRACK_PRIOR_WIDTH = 10
 
 
 class DatasetTemplate(torch.utils.data.Dataset):
@@ -154,7 +154,8 @@ class DatasetTemplate(torch.utils.data.Dataset):
         self.voxel_size = self.data_processor.voxel_size
         self.seed = int(dataset_cfg.get("SEED", 0))
         self.epoch = 0
-        # frame_id -> (K, 9) float32, set by pcdet_ev.training.track_prior (MOTION_PRIOR heads)
+        # frame_id -> (K, 10) float32, set by pcdet_ev.training.track_prior (MOTION_PRIOR heads and
+        # TRACK_FUSION detectors)
         self.track_prior: Optional[Dict[str, np.ndarray]] = None
 
     @property
@@ -272,7 +273,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
         if rows.ndim != 2 or rows.shape[1] != TRACK_PRIOR_WIDTH:
             raise ValueError(
                 f"track_prior['{frame_id}']: expected (K, {TRACK_PRIOR_WIDTH}) rows [x, y, z, "
-                f"vx, vy, vz, yaw_rate, confirmed, label], got {rows.shape}"
+                f"vx, vy, vz, yaw_rate, confirmed, label, hits], got {rows.shape}"
             )
         return rows.copy()
 

@@ -550,15 +550,17 @@ class KalmanTracker:
 
 
 def track_motion_rows(of_det: Sequence[Optional[_Track]], pose: np.ndarray) -> np.ndarray:
-    """(K, 5) float32 [vx, vy, vz, yaw_rate, confirmed] of KalmanTracker.step's tracks in the
-    LiDAR frame at pose (4, 4): metres and radians per period; all zero for a None track."""
+    """(K, 6) float32 [vx, vy, vz, yaw_rate, confirmed, hits] of KalmanTracker.step's tracks in
+    the LiDAR frame at pose (4, 4): metres and radians per period, and the track's number of
+    updates (its age in detections); all zero for a None track."""
     rot = relative_transform(np.eye(4), pose)[:3, :3]
-    rows = np.zeros((len(of_det), 5), dtype=np.float32)
+    rows = np.zeros((len(of_det), 6), dtype=np.float32)
     for i, track in enumerate(of_det):
         if track is not None:
             rows[i, 0:3] = rot @ track.x[3:6]
             rows[i, 3] = track.h[1]
             rows[i, 4] = 1.0
+            rows[i, 5] = track.hits
     return rows
 
 
@@ -677,11 +679,11 @@ def kalman_motion_prior(
     context_infos: Sequence[Mapping[str, Any]] = (),
     **tracker_options: Any,
 ) -> Dict[str, np.ndarray]:
-    """{frame_id: (K, 5) float32 [vx, vy, vz, yaw_rate, confirmed]} per detection of each frame
-    of `infos`: the velocity (metres per period, in that frame's LiDAR frame) and yaw rate
+    """{frame_id: (K, 6) float32 [vx, vy, vz, yaw_rate, confirmed, hits]} per detection of each
+    frame of `infos`: the velocity (metres per period, in that frame's LiDAR frame) and yaw rate
     (radians per period) of its ``online_kalman`` track after that frame's update; confirmed 1
-    for a track with min_hits updates, else the row is all zero (track_motion_rows). Online: the
-    past only. tracker_options: KalmanTracker's."""
+    for a track with min_hits updates (hits: their number), else the row is all zero
+    (track_motion_rows). Online: the past only. tracker_options: KalmanTracker's."""
     walk = _kalman_walk(infos, detections, context_infos, tracker_options, "kalman_motion_prior")
     return {frame_id: track_motion_rows(of_det, pose) for frame_id, _, pose, of_det in walk}
 

@@ -3,7 +3,7 @@
     det = StreamingDetector.from_config("cfgs/ev_synth_models/ev3dod.yaml",
                                         "checkpoints/ev_synth_models/ev3dod.pth")
     det.push_frame(points, image, t_us=frame_time, calib=calib,   # 10 Hz: the active step
-                   pose=lidar_to_world)                         # (MOTION_PRIOR: the tracker)
+                   pose=lidar_to_world)            # (MOTION_PRIOR / TRACK_FUSION: the tracker)
     det.push_events(x, y, t, p)                                   # chunks of any size
     out = det.query(frame_time + 37_512)                          # any t in the interval
     out["boxes"]  # (K, 7) [x, y, z, dx, dy, dz, heading] in the LiDAR frame of the last frame
@@ -49,7 +49,7 @@ from pcdet_ev.evaluation.baselines import KalmanTracker, track_motion_rows
 from pcdet_ev.evaluation.blind_time import check_detections
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
-from pcdet_ev.training.track_prior import stage1_detections, track_prior_rows
+from pcdet_ev.training.track_prior import needs_track_prior, stage1_detections, track_prior_rows
 from pcdet_ev.utils.calibration import Calibration
 
 from .event_buffer import EventBuffer, EventStreamStats
@@ -130,9 +130,9 @@ class StreamingDetector:
             )
         self.model = model.eval()
         self.dataset = dataset
-        # MOTION_PRIOR: the Kalman tracker of the pushed frames' stage-1 boxes, as the batch
-        # tables build it (pcdet_ev.training.track_prior); it needs each frame's pose
-        self.tracker = KalmanTracker() if bool(getattr(head, "motion_prior", False)) else None
+        # MOTION_PRIOR / TRACK_FUSION: the Kalman tracker of the pushed frames' stage-1 boxes, as
+        # the batch tables build it (pcdet_ev.training.track_prior); it needs each frame's pose
+        self.tracker = KalmanTracker() if needs_track_prior(model) else None
         self.device = torch.device(device)
         self.period_us = int(round(dataset.period_us))
         self.buffer_options = {"tolerance_us": int(tolerance_us), "late_policy": late_policy,
@@ -210,17 +210,18 @@ class StreamingDetector:
         """A new active frame at t_us: points (N, >= F) float LiDAR (DATA_CONFIG's
         src_feature_list), image (3, H, W) float RGB in [0, 1] or (H, W, 3) uint8 RGB at the
         event sensor's resolution, calib (Calibration / {K, T_cam_lidar}; None: the previous
-        frame's), pose (4, 4) LiDAR-to-world (odometry; needed by a MOTION_PRIOR model, whose
-        tracker takes consecutive frames one period apart). Runs the active step; opens the
-        interval [t_us, t_us + PERIOD_US); returns the answer at t_us (stage 1's boxes)."""
+        frame's), pose (4, 4) LiDAR-to-world (odometry; needed by a MOTION_PRIOR or
+        TRACK_FUSION model, whose tracker takes consecutive frames one period apart). Runs the
+        active step; opens the interval [t_us, t_us + PERIOD_US); returns the answer at t_us
+        (stage 1's boxes)."""
         t_us = as_timestamp_us(t_us, "push_frame: t_us")
         pts = self._as_points(points)
         img = _as_image(image)
         if self.tracker is not None:
             if pose is None:
                 raise ValueError(
-                    "push_frame: pose: this model's head has MOTION_PRIOR (a tracker over the "
-                    "frames' boxes): give each frame's LiDAR-to-world pose (4, 4)"
+                    "push_frame: pose: this model uses a tracker over the frames' boxes "
+                    "(MOTION_PRIOR / TRACK_FUSION): give each frame's LiDAR-to-world pose (4, 4)"
                 )
             pose = check_pose(pose, "push_frame: pose")
         with self._lock:
@@ -377,7 +378,7 @@ class StreamingDetector:
     def _track_prior(
         self, preds0: Sequence[Mapping[str, torch.Tensor]], pose: np.ndarray, gap: int
     ) -> torch.Tensor:
-        """The live tracker updated with the frame's stage-1 boxes -> track_prior (1, K, 9)."""
+        """The live tracker updated with the frame's stage-1 boxes -> track_prior (1, K, 10)."""
         assert self.tracker is not None
         det = stage1_detections(preds0[0], self.dataset.class_names)
         of_det = self.tracker.step(check_detections(det, "push_frame: stage-1 boxes"), pose, gap)

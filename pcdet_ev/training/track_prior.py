@@ -4,9 +4,10 @@ the sequence only).
 
 ``track_prior_table`` runs the frozen stage 1 once over a split (test-mode processing: no
 augmentation, the frames as a user's detector sees them), walks the tracker over each sequence
-and returns ``{frame_id: (K, 9) float32 [x, y, z, vx, vy, vz, yaw_rate, confirmed, label]}``
-(the detection's centre, its track's velocity in m per period and yaw rate in rad per period in
-that frame's LiDAR frame, confirmed 1 for a track of >= 2 updates, the 1-based label). The
+and returns ``{frame_id: (K, 10) float32 [x, y, z, vx, vy, vz, yaw_rate, confirmed, label,
+hits]}`` (the detection's centre, its track's velocity in m per period and yaw rate in rad per
+period in that frame's LiDAR frame, confirmed 1 for a track of >= 2 updates, the 1-based label,
+the track's number of updates; 0 for a tentative track). The
 table is cached under ``cache_dir/<active_fingerprint>.pkl`` (the stage-1 weights, the split's
 frames and processing), so a training and every test of the same stage 1 share it.
 ``attach_track_prior`` sets it on a dataset (``DatasetTemplate.track_prior``), whose samples
@@ -40,19 +41,25 @@ __all__ = [
 
 
 def track_prior_rows(boxes: np.ndarray, labels: np.ndarray, motion: np.ndarray) -> np.ndarray:
-    """A frame's prior rows (K, 9) float32 from its detections boxes (K, 7 + C), labels (K,)
-    1-based and their track motion (K, 5) (baselines.track_motion_rows)."""
+    """A frame's prior rows (K, 10) float32 from its detections boxes (K, 7 + C), labels (K,)
+    1-based and their track motion (K, 6) (baselines.track_motion_rows)."""
+    motion = np.asarray(motion)
     rows = np.zeros((len(labels), TRACK_PRIOR_WIDTH), dtype=np.float32)
     rows[:, 0:3] = np.asarray(boxes)[:, 0:3]
-    rows[:, 3:8] = motion
+    rows[:, 3:8] = motion[:, 0:5]
     rows[:, 8] = labels
+    rows[:, 9] = motion[:, 5]
     return rows
 
 
-def needs_track_prior(model: torch.nn.Module) -> bool:
-    """True for a detector whose blind-time head has MOTION_PRIOR."""
-    head = getattr(unwrap_model(model), "event_roi_head", None)
-    return bool(getattr(head, "motion_prior", False))
+def needs_track_prior(model: torch.nn.Module, training: bool = False) -> bool:
+    """True for a detector whose blind-time head has MOTION_PRIOR, or, outside training, one
+    with TRACK_FUSION (a test-time blend: its training does not read the table)."""
+    net = unwrap_model(model)
+    head = getattr(net, "event_roi_head", None)
+    if bool(getattr(head, "motion_prior", False)):
+        return True
+    return not training and getattr(net, "track_fusion", None) is not None
 
 
 def _stage1_loader(dataset: Any, workers: int) -> Any:
@@ -136,8 +143,11 @@ def track_prior_table(
     if cache_dir is not None:
         path = Path(cache_dir) / f"{active_fingerprint(model, loader.dataset)}.pkl"
         if path.is_file():
-            logger.info("track prior read from %s", path)
-            return load_pickle(path)
+            table = load_pickle(path)
+            if all(np.shape(r)[1:] == (TRACK_PRIOR_WIDTH,) for r in table.values()):
+                logger.info("track prior read from %s", path)
+                return table
+            logger.info("track prior: %s holds rows of an older layout; rebuilding it", path)
     logger.info("track prior: stage 1 over %d frames, then the Kalman tracker",
                 len(loader.dataset))  # fmt: skip
     dets = _stage1_detections(model, loader, device, show_progress)
@@ -163,10 +173,11 @@ def attach_track_prior(
     logger: Optional[logging.Logger] = None,
     show_progress: bool = True,
 ) -> Optional[Mapping[str, np.ndarray]]:
-    """Sets `dataset.track_prior` when the model needs it (needs_track_prior); returns the table
-    or None. Under torch.distributed rank 0 builds (and caches) it first, then every rank reads
-    the cache (a cache_dir is needed then)."""
-    if not needs_track_prior(model):
+    """Sets `dataset.track_prior` when the model needs it (needs_track_prior, a training-mode
+    dataset counting as training); returns the table or None. Under torch.distributed rank 0
+    builds (and caches) it first, then every rank reads the cache (a cache_dir is needed
+    then)."""
+    if not needs_track_prior(model, training=bool(getattr(dataset, "training", False))):
         return None
     rank, world = get_dist_info()
     if world > 1:

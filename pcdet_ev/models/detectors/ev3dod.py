@@ -26,7 +26,8 @@ from torch import nn
 
 from ...config import ConfigError
 from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
-from ..roi_heads.v3d_ef_head import decode_motion
+from ..model_utils.track_fusion import TrackFusion
+from ..roi_heads.v3d_ef_head import decode_motion, prior_codes
 from .centerpoint import CenterPoint
 from .detector3d_template import MODEL_KEYS
 
@@ -43,6 +44,9 @@ class Ev3DOD(CenterPoint):
         "EVENT_BACKBONE": "mapping: the event encoder (EVENT_BACKBONE registry: EventResNetFPN, "
         "EventSmallConv)",
         "EVENT_ROI_HEAD": "mapping: the blind-time head (ROI_HEAD registry: V3DEFHead)",
+        "TRACK_FUSION": "mapping, default none (the paper): at test, blend the head's motion "
+        "with each box's Kalman-track motion (batch_dict['track_prior']) per class and track "
+        "age (model_utils.track_fusion; weights from tools/fit_track_fusion.py)",
     }
     MODULE_SECTIONS = {
         **CenterPoint.MODULE_SECTIONS,
@@ -89,6 +93,16 @@ class Ev3DOD(CenterPoint):
             raise ConfigError(
                 f"MODEL.EVENT_BACKBONE: FUSION {self.event_roi_head.fusion!r} uses events, so "
                 "an event encoder is needed"
+            )
+        self.track_fusion = None
+        if self.model_cfg.get("TRACK_FUSION") is not None:
+            if self.event_roi_head.motion_prior:
+                raise ConfigError(
+                    "MODEL.TRACK_FUSION: the head has MOTION_PRIOR, which already takes the "
+                    "track motion; use one of the two"
+                )
+            self.track_fusion = TrackFusion(
+                self.model_cfg["TRACK_FUSION"], self.class_names, "MODEL.TRACK_FUSION"
             )
         for module in self.module_list:
             for p in module.parameters():
@@ -190,15 +204,25 @@ class Ev3DOD(CenterPoint):
     ) -> Dict[str, Any]:
         """Eval: everything that does not depend on t, once per active frame: stage 1 (B0, p0,
         V0) and the head's ``prepare`` on B0. Returns the state ``blind_step`` reuses.
-        track_prior_fn (a live tracker, MOTION_PRIOR): stage 1's pred_dicts -> the batch's
-        ``track_prior`` (B, K, 9), set before ``prepare``."""
+        track_prior_fn (a live tracker, MOTION_PRIOR or TRACK_FUSION): stage 1's pred_dicts ->
+        the batch's ``track_prior`` (B, K, 10), set before ``prepare``."""
         preds0 = self.active_predictions(batch_dict)
         if track_prior_fn is not None:
             batch_dict["track_prior"] = track_prior_fn(preds0)
         rois, scores0, labels = _pad_predictions(preds0)
         ctx = self.event_roi_head.prepare(batch_dict, rois) if rois.shape[1] else None
-        return {"preds0": preds0, "rois": rois, "scores0": scores0, "labels": labels,
-                "ctx": ctx, **{k: batch_dict[k] for k in _CAMERA_KEYS}}  # fmt: skip
+        fusion = None
+        if self.track_fusion is not None and rois.shape[1]:
+            if batch_dict.get("track_prior") is None:
+                raise ValueError(
+                    "Ev3DOD: TRACK_FUSION needs batch_dict['track_prior'] (tools/test.py "
+                    "attaches the table, pcdet_ev.training.track_prior; StreamingDetector "
+                    "keeps a live tracker)"
+                )
+            prior = prior_codes(rois, batch_dict["track_prior"].to(rois.device))
+            fusion = (prior, self.track_fusion.weights(labels, prior[..., 5]))
+        return {"preds0": preds0, "rois": rois, "scores0": scores0, "labels": labels, "ctx": ctx,
+                "fusion": fusion, **{k: batch_dict[k] for k in _CAMERA_KEYS}}  # fmt: skip
 
     @torch.no_grad()
     def blind_step(
@@ -221,6 +245,9 @@ class Ev3DOD(CenterPoint):
         codes = logits = None
         if state["ctx"] is not None and num_times > 0:
             codes, logits = self._codes(state, event_voxels, times, ego_motion)
+            if state.get("fusion") is not None:
+                prior, weights = state["fusion"]
+                codes = TrackFusion.fuse(codes, prior, weights, times.to(codes.device))
         head = self.event_roi_head
         outputs = []
         for b, pred0 in enumerate(state["preds0"]):

@@ -171,18 +171,19 @@ PRIOR_INPUT_SCALE = (5.0, 5.0, 5.0, 10.0)  # motion codes per period are ~0.1-0.
 
 def prior_codes(rois: torch.Tensor, track_prior: torch.Tensor) -> torch.Tensor:
     """Each RoI's tracker motion as a motion code per period: rois (B, R, 7), track_prior
-    (B, K, 9) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label] (label 0: padding) -> (B, R, 5)
-    [code (4) of the nearest row's motion in the RoI's frame (as encode_motion), confirmed];
-    all zero for a RoI with no row within PRIOR_MATCH_DISTANCE (BEV) or an unconfirmed track."""
+    (B, K, 10) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label, hits] (label 0: padding) ->
+    (B, R, 6) [code (4) of the nearest row's motion in the RoI's frame (as encode_motion),
+    confirmed, hits]; all zero for a RoI with no row within PRIOR_MATCH_DISTANCE (BEV) or an
+    unconfirmed track."""
     batch_size, num_rois = rois.shape[0], rois.shape[1]
-    out = rois.new_zeros(batch_size, num_rois, 5)
+    out = rois.new_zeros(batch_size, num_rois, 6)
     if track_prior.shape[1] == 0 or num_rois == 0:
         return out
     prior = track_prior.to(rois.dtype)
     dist = torch.cdist(rois[..., 0:2].contiguous(), prior[..., 0:2].contiguous())
     dist = torch.where(prior[:, None, :, 8] > 0, dist, torch.full_like(dist, float("inf")))
     best, j = dist.min(dim=2)
-    rows = prior.gather(1, j[..., None].expand(-1, -1, prior.shape[-1]))  # (B, R, 9)
+    rows = prior.gather(1, j[..., None].expand(-1, -1, prior.shape[-1]))  # (B, R, 10)
     confirmed = rows[..., 7] * (best < PRIOR_MATCH_DISTANCE).to(rois.dtype)
     cos, sin = torch.cos(rois[..., 6]), torch.sin(rois[..., 6])
     vx, vy = rows[..., 3], rows[..., 4]
@@ -194,6 +195,7 @@ def prior_codes(rois: torch.Tensor, track_prior: torch.Tensor) -> torch.Tensor:
     )  # fmt: skip
     out[..., 0:4] = code * confirmed[..., None]
     out[..., 4] = confirmed
+    out[..., 5] = rows[..., 9] * confirmed
     return out
 
 
@@ -541,7 +543,7 @@ class V3DEFHead(nn.Module):
             prior = prior_codes(rois.detach(), batch_dict["track_prior"])
             scale = prior.new_tensor(PRIOR_INPUT_SCALE + (1.0,))
             ctx["prior_code"] = prior[..., 0:4]  # (B, R, 4)
-            ctx["prior_fc"] = self.prior_fc((prior * scale).reshape(-1, 5))
+            ctx["prior_fc"] = self.prior_fc((prior[..., 0:5] * scale).reshape(-1, 5))
         return ctx
 
     # -------------------------------------------------------------------------- blind time

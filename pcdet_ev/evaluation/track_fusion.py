@@ -1,0 +1,185 @@
+"""Fitting TRACK_FUSION's weights (``models.model_utils.track_fusion``) from predictions.
+
+``fit_track_fusion(infos, predictions, class_names, hits_edges)`` takes an Ev3DOD model's
+blind-time predictions over a split (``tools/test.py``'s ``result.pkl``, run **without**
+TRACK_FUSION, on the *training* split so that val stays unseen) and its 100 FPS infos. It walks
+the ``online_kalman`` tracker over the predictions' t = 0 boxes (stage 1's; the same table
+tools/test.py builds), matches each t = 0 box to the GT box of its class whose BEV centre is
+nearest (within ``match_distance`` m; the others are left out) and follows that object by its id
+to every t > 0. Per class and track-age bucket it then solves, in closed form,
+
+    w = argmin sum || track + w * (events - track) - true ||^2,   clipped to [0, 1]
+
+once for the centre displacement (metres, x y z) and once for the heading change (radians,
+folded into [-pi/2, pi/2) as the head's motion code), where ``events`` is the model's motion of
+the box at t, ``track`` its track's velocity times t (zero for a tentative track) and ``true``
+the matched object's. A bucket with fewer than ``min_samples`` matched boxes keeps w = 1 (the
+event head alone).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Mapping, Sequence
+
+import numpy as np
+
+from .association import wrap_half_turn
+from .baselines import kalman_motion_prior
+from .blind_time import frame_id_of
+
+__all__ = ["fit_track_fusion", "fusion_samples", "least_squares_weight"]
+
+PARTS = ("TRANSLATION", "HEADING")
+
+
+def least_squares_weight(events: np.ndarray, track: np.ndarray, true: np.ndarray) -> float:
+    """argmin_w ||track + w (events - track) - true||^2 over all rows, clipped to [0, 1]:
+    events, track, true (N, D) float (D = 3 for a displacement, 1 for a heading change); 1.0
+    where the two estimates agree everywhere."""
+    diff = np.asarray(events, np.float64) - np.asarray(track, np.float64)
+    denom = float(np.sum(diff * diff))
+    if denom <= 1e-12:
+        return 1.0
+    num = float(np.sum((np.asarray(true, np.float64) - np.asarray(track, np.float64)) * diff))
+    return float(np.clip(num / denom, 0.0, 1.0))
+
+
+def _predictions_by_frame(predictions: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[int, Any]]:
+    out: Dict[str, Dict[int, Any]] = {}
+    for p in predictions:
+        out.setdefault(str(p["frame_id"]), {})[int(p.get("time_index", 0))] = p
+    return out
+
+
+def fusion_samples(
+    infos: Sequence[Mapping[str, Any]],
+    predictions: Sequence[Mapping[str, Any]],
+    class_names: Sequence[str],
+    hits_edges: Sequence[int],
+    match_distance: float = 1.0,
+) -> Dict[str, np.ndarray]:
+    """The matched (box, t > 0) pairs of the module docstring: {class (N,) int 0-based, bucket
+    (N,) int, time (N,) float, events / track / true (N, 3) displacements, events_heading /
+    track_heading / true_heading (N, 1)}."""
+    by_frame = _predictions_by_frame(predictions)
+    frames = [frame_id_of(info) for info in infos]
+    missing = [f for f in frames if 0 not in by_frame.get(f, {})]
+    if missing:
+        raise ValueError(
+            f"predictions: no t = 0 entry for {len(missing)} frame(s) of the infos, e.g. "
+            f"'{missing[0]}' (fit on the predictions of the same split)"
+        )
+    detections = {f: by_frame[f][0] for f in frames}
+    prior = kalman_motion_prior(infos, detections)
+    edges = np.asarray(list(hits_edges), dtype=np.float64)
+    cols: Dict[str, List[np.ndarray]] = {k: [] for k in (
+        "class", "bucket", "time", "events", "track", "true", "events_heading", "track_heading",
+        "true_heading")}  # fmt: skip
+    for info, frame_id in zip(infos, frames):
+        p0 = detections[frame_id]
+        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(-1, 7)
+        names0 = np.asarray(p0["name"]).reshape(-1)
+        motion = prior[frame_id].astype(np.float64)
+        annos = info["annos"]
+        gt0 = annos[0]
+        gt_boxes0 = np.asarray(gt0["gt_boxes_lidar"], np.float64).reshape(len(gt0["name"]), -1)
+        keep, rows = [], []
+        for i, (box, name) in enumerate(zip(boxes0, names0)):
+            if name not in class_names or len(gt_boxes0) == 0:
+                continue
+            dist = np.linalg.norm(gt_boxes0[:, 0:2] - box[0:2], axis=1)
+            dist[np.asarray(gt0["name"]) != name] = np.inf
+            j = int(np.argmin(dist))
+            if dist[j] <= match_distance:
+                keep.append(i)
+                rows.append(j)
+        if not keep:
+            continue
+        keep_a = np.asarray(keep)
+        cls = np.array([list(class_names).index(n) for n in names0[keep_a]])
+        bucket = np.searchsorted(edges, motion[keep_a, 5], side="right")
+        for k, p in sorted(by_frame[frame_id].items()):
+            if k == 0:
+                continue
+            boxes_t = np.asarray(p["boxes_lidar"], np.float64).reshape(-1, 7)
+            if len(boxes_t) != len(boxes0):
+                raise ValueError(
+                    f"predictions of frame '{frame_id}': {len(boxes_t)} boxes at time index {k} "
+                    f"but {len(boxes0)} at t = 0 (a motion model keeps B0's boxes, in order)"
+                )
+            t = float(p.get("t", k / len(annos)))
+            gt_k = annos[k]
+            ids_k = np.asarray(gt_k["obj_ids"]).reshape(-1)
+            boxes_gt_k = np.asarray(gt_k["gt_boxes_lidar"], np.float64).reshape(len(ids_k), -1)
+            for m, (i, j) in enumerate(zip(keep, rows)):
+                at_k = np.nonzero(ids_k == gt0["obj_ids"][j])[0]
+                if len(at_k) == 0:
+                    continue
+                end = boxes_gt_k[at_k[0]]
+                cols["class"].append(cls[m])
+                cols["bucket"].append(bucket[m])
+                cols["time"].append(t)
+                cols["events"].append(boxes_t[i, 0:3] - boxes0[i, 0:3])
+                cols["track"].append(motion[i, 0:3] * t)
+                cols["true"].append(end[0:3] - gt_boxes0[j, 0:3])
+                cols["events_heading"].append([wrap_half_turn(boxes_t[i, 6] - boxes0[i, 6])])
+                cols["track_heading"].append([motion[i, 3] * t])
+                cols["true_heading"].append([wrap_half_turn(end[6] - gt_boxes0[j, 6])])
+    out = {}
+    for key, values in cols.items():
+        width = 3 if key in ("events", "track", "true") else 1
+        arr = np.asarray(values, dtype=np.float64)
+        if key in ("class", "bucket"):
+            out[key] = arr.astype(np.int64).reshape(-1)
+        elif key == "time":
+            out[key] = arr.reshape(-1)
+        else:
+            out[key] = arr.reshape(-1, width)
+    return out
+
+
+def fit_track_fusion(
+    infos: Sequence[Mapping[str, Any]],
+    predictions: Sequence[Mapping[str, Any]],
+    class_names: Sequence[str],
+    hits_edges: Sequence[int] = (2, 3, 4, 6),
+    *,
+    match_distance: float = 1.0,
+    min_samples: int = 50,
+) -> Dict[str, Any]:
+    """The TRACK_FUSION section fitted on `predictions` (module docstring) and a report:
+    {"config": {HITS_EDGES, EVENT_WEIGHT}, "report": [{class, bucket, samples, translation,
+    heading, rmse_events, rmse_track, rmse_fused}]} (rmse of the displacement, metres)."""
+    samples = fusion_samples(infos, predictions, class_names, hits_edges, match_distance)
+    num_buckets = len(hits_edges) + 1
+    weights: Dict[str, Dict[str, List[float]]] = {}
+    report = []
+    for c, name in enumerate(class_names):
+        weights[name] = {part: [1.0] * num_buckets for part in PARTS}
+        for b in range(num_buckets):
+            sel = (samples["class"] == c) & (samples["bucket"] == b)
+            n = int(sel.sum())
+            row = {"class": name, "bucket": b, "samples": n}
+            if n >= min_samples:
+                ev, tr, gt = samples["events"][sel], samples["track"][sel], samples["true"][sel]
+                w = least_squares_weight(ev, tr, gt)
+                wh = least_squares_weight(samples["events_heading"][sel],
+                                          samples["track_heading"][sel],
+                                          samples["true_heading"][sel])  # fmt: skip
+                weights[name]["TRANSLATION"][b] = round(w, 4)
+                weights[name]["HEADING"][b] = round(wh, 4)
+                fused = tr + w * (ev - tr)
+                row.update(
+                    translation=w,
+                    heading=wh,
+                    rmse_events=_rmse(ev - gt),
+                    rmse_track=_rmse(tr - gt),
+                    rmse_fused=_rmse(fused - gt),
+                )
+            report.append(row)
+    config = {"HITS_EDGES": [int(e) for e in hits_edges], "EVENT_WEIGHT": weights}
+    return {"config": config, "report": report}
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))

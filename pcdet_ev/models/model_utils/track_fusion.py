@@ -1,0 +1,125 @@
+"""TRACK_FUSION: the event head's motion blended with a tracker's, per class and track age.
+
+An Ev3DOD model with ``MODEL.TRACK_FUSION`` (test time only; training is unchanged) moves each
+box B0 by a blend of two estimates of the same motion: the V3D-EF head's, from the events of
+[0, t), and the constant-velocity motion of the box's Kalman track over the past active frames
+(``batch_dict['track_prior']``, as ``online_kalman_motion``). Per motion code (the head's
+``encode_motion`` layout, in B0's frame)
+
+    code_t = w * code_events + (1 - w) * t * code_track
+
+with one weight for the translation and one for the heading change per class and track-age
+bucket (the track's number of updates, cut at ``HITS_EDGES``; a tentative track has 0 updates
+and no motion, so there w only scales the event motion). The weights are fitted by least
+squares on the training split, not tuned on val (``tools/fit_track_fusion.py``,
+``pcdet_ev.evaluation.track_fusion``): a young track knows little of the motion and the events
+carry it; a long track's velocity is better than what 10-90 ms of events show.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Mapping, Sequence
+
+import torch
+
+from ...config import ConfigError
+
+__all__ = ["TRACK_FUSION_KEYS", "TrackFusion"]
+
+TRACK_FUSION_KEYS = {
+    "HITS_EDGES": "list of increasing ints >= 1: the track-age buckets' lower edges (updates); "
+    "bucket 0 is below the first edge (a tentative track)",
+    "EVENT_WEIGHT": "mapping class name -> {TRANSLATION: [w per bucket], HEADING: [w per "
+    "bucket]}: the event motion's share, in [0, 1] (1 = the event head alone)",
+}
+_PARTS = ("TRANSLATION", "HEADING")
+
+
+class TrackFusion:
+    """The TRACK_FUSION section, checked: per (class, bucket) weights for the blend."""
+
+    def __init__(self, cfg: Mapping[str, Any], class_names: Sequence[str], where: str) -> None:
+        for key in cfg:
+            if key not in TRACK_FUSION_KEYS:
+                raise ConfigError(f"{where}: unknown key {key!r} (allowed: "
+                                  f"{', '.join(sorted(TRACK_FUSION_KEYS))})")  # fmt: skip
+        edges = cfg.get("HITS_EDGES")
+        if (
+            not isinstance(edges, (list, tuple))
+            or not edges
+            or not all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in edges)
+            or any(b <= a for a, b in zip(edges, edges[1:]))
+        ):
+            raise ConfigError(
+                f"{where}.HITS_EDGES: expected a list of increasing ints >= 1, got {edges!r}"
+            )
+        self.hits_edges: List[int] = [int(e) for e in edges]
+        num_buckets = len(edges) + 1
+        weights = cfg.get("EVENT_WEIGHT")
+        if not isinstance(weights, Mapping):
+            raise ConfigError(f"{where}.EVENT_WEIGHT: expected a mapping class -> weights")
+        unknown = [c for c in weights if c not in class_names]
+        missing = [c for c in class_names if c not in weights]
+        if unknown or missing:
+            raise ConfigError(
+                f"{where}.EVENT_WEIGHT: expected one entry per class of CLASS_NAMES "
+                f"{list(class_names)} (unknown: {unknown}, missing: {missing})"
+            )
+        table = torch.ones(len(class_names) + 1, num_buckets, 2)  # row 0: padding label
+        for label, name in enumerate(class_names, start=1):
+            entry = weights[name]
+            if not isinstance(entry, Mapping) or set(entry) != set(_PARTS):
+                raise ConfigError(
+                    f"{where}.EVENT_WEIGHT.{name}: expected {{TRANSLATION: [...], HEADING: "
+                    f"[...]}}, got {entry!r}"
+                )
+            for j, part in enumerate(_PARTS):
+                values = entry[part]
+                if (
+                    not isinstance(values, (list, tuple))
+                    or len(values) != num_buckets
+                    or not all(_is_weight(v) for v in values)
+                ):
+                    raise ConfigError(
+                        f"{where}.EVENT_WEIGHT.{name}.{part}: expected {num_buckets} weights in "
+                        f"[0, 1] (one per HITS_EDGES bucket), got {values!r}"
+                    )
+                table[label, :, j] = torch.tensor([float(v) for v in values])
+        self.table = table  # (1 + classes, buckets, 2)
+
+    def weights(self, labels: torch.Tensor, hits: torch.Tensor) -> torch.Tensor:
+        """Event weights (B, R, 2) [translation, heading] of RoIs with labels (B, R) (1-based,
+        0 padding) and their tracks' hits (B, R) (0: none or tentative)."""
+        edges = torch.tensor(self.hits_edges, dtype=hits.dtype, device=hits.device)
+        bucket = torch.bucketize(hits.contiguous(), edges, right=True)
+        table = self.table.to(hits.device)
+        return table[labels.long().clamp(0, table.shape[0] - 1), bucket]
+
+    @staticmethod
+    def fuse(
+        codes: torch.Tensor, prior: torch.Tensor, weights: torch.Tensor, times: torch.Tensor
+    ) -> torch.Tensor:
+        """Blended codes (B, S, R, 4) from the head's codes (B, S, R, 4) of the windows times
+        (B, S), the tracks' codes per period prior (B, R, >= 4) (v3d_ef_head.prior_codes) and
+        weights (B, R, 2) (``weights``)."""
+        w = torch.cat((weights[..., 0:1].expand(-1, -1, 3), weights[..., 1:2]), dim=-1)
+        w = w[:, None].to(codes.dtype)
+        track = prior[:, None, :, 0:4].to(codes.dtype) * times[:, :, None, None].to(codes.dtype)
+        return w * codes + (1.0 - w) * track
+
+    def as_config(self, class_names: Sequence[str]) -> Dict[str, Any]:
+        """The section back as a plain mapping (round-trips through the constructor)."""
+        return {
+            "HITS_EDGES": list(self.hits_edges),
+            "EVENT_WEIGHT": {
+                name: {
+                    part: [round(float(v), 4) for v in self.table[label, :, j]]
+                    for j, part in enumerate(_PARTS)
+                }  # fmt: skip
+                for label, name in enumerate(class_names, start=1)
+            },
+        }
+
+
+def _is_weight(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0

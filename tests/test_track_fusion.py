@@ -1,0 +1,239 @@
+"""TRACK_FUSION: the config section, the per-(class, track age) weights, the blend of the head's
+motion with the track's, the least-squares fit, and Ev3DOD / StreamingDetector using it."""
+
+from __future__ import annotations
+
+import math
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from helpers import MOVING_LINEAR, data_path_args, make_scene_infos, run_tool
+
+from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_yaml_file
+from pcdet_ev.datasets import build_dataloader
+from pcdet_ev.evaluation.baselines import gt_detections
+from pcdet_ev.evaluation.track_fusion import fit_track_fusion, least_squares_weight
+from pcdet_ev.models import build_network, load_data_to_gpu
+from pcdet_ev.models.model_utils.track_fusion import TrackFusion
+from pcdet_ev.training.track_prior import needs_track_prior
+from pcdet_ev.utils.frames import frame_id_of
+
+CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"
+CLASSES = ["Vehicle", "Pedestrian", "Cyclist"]
+
+
+def _section(translation=(1.0, 0.6, 0.2), heading=(1.0, 1.0, 0.5), edges=(2, 4)):
+    return {
+        "HITS_EDGES": list(edges),
+        "EVENT_WEIGHT": {
+            c: {"TRANSLATION": list(translation), "HEADING": list(heading)} for c in CLASSES
+        },  # fmt: skip
+    }
+
+
+def _weights(section, name):
+    return section["EVENT_WEIGHT"][name]
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda s: s.update(HITS_EDGES=[3, 2]), "HITS_EDGES: expected a list of increasing"),
+        (lambda s: s.update(HITS_EDGES=[0, 2]), "HITS_EDGES: expected a list of increasing"),
+        (lambda s: s.update(HITS=[2]), "unknown key 'HITS'"),
+        (lambda s: s["EVENT_WEIGHT"].pop("Cyclist"), "missing: \\['Cyclist'\\]"),
+        (lambda s: s["EVENT_WEIGHT"].update(Car=_weights(s, "Vehicle")),
+         "unknown: \\['Car'\\]"),
+        (lambda s: _weights(s, "Vehicle").update(TRANSLATION=[1.0, 0.5]),
+         "Vehicle.TRANSLATION: expected 3 weights"),
+        (lambda s: _weights(s, "Pedestrian").update(HEADING=[1.0, 1.5, 0.0]),
+         "Pedestrian.HEADING: expected 3 weights in \\[0, 1\\]"),
+        (lambda s: _weights(s, "Vehicle").pop("HEADING"), "Vehicle: expected \\{TRANSLATION"),
+    ],
+)  # fmt: skip
+def test_track_fusion_section_is_checked(change, match):
+    section = _section()
+    change(section)
+    with pytest.raises(ConfigError, match=match):
+        TrackFusion(section, CLASSES, "MODEL.TRACK_FUSION")
+
+
+def test_weights_look_up_class_and_track_age_bucket():
+    section = _section()
+    section["EVENT_WEIGHT"]["Cyclist"]["TRANSLATION"] = [0.9, 0.8, 0.7]
+    fusion = TrackFusion(section, CLASSES, "x")
+    assert TrackFusion(fusion.as_config(CLASSES), CLASSES, "x").table.equal(fusion.table)
+    labels = torch.tensor([[1, 1, 1, 1, 3, 0]])
+    hits = torch.tensor([[0.0, 2.0, 3.0, 9.0, 4.0, 0.0]])  # edges [2, 4]: <2, 2-3, >=4
+    w = fusion.weights(labels, hits)
+    assert w.shape == (1, 6, 2)
+    torch.testing.assert_close(w[0, :, 0], torch.tensor([1.0, 0.6, 0.6, 0.2, 0.7, 1.0]))
+    torch.testing.assert_close(w[0, :, 1], torch.tensor([1.0, 1.0, 1.0, 0.5, 0.5, 1.0]))
+
+
+def test_fuse_blends_translation_and_heading_separately():
+    torch.manual_seed(0)
+    codes = torch.randn(2, 3, 4, 4)  # (B, S, R, 4)
+    prior = torch.randn(2, 4, 6)
+    times = torch.tensor([[0.1, 0.5, 0.9], [0.2, 0.4, 0.6]])
+    ones = torch.ones(2, 4, 2)
+    torch.testing.assert_close(TrackFusion.fuse(codes, prior, ones, times), codes)
+    track = prior[:, None, :, 0:4] * times[:, :, None, None]
+    torch.testing.assert_close(TrackFusion.fuse(codes, prior, torch.zeros(2, 4, 2), times),
+                               track)  # fmt: skip
+    w = torch.zeros(2, 4, 2)
+    w[..., 0] = 0.25  # translation: a quarter events; heading: the track's
+    got = TrackFusion.fuse(codes, prior, w, times)
+    torch.testing.assert_close(got[..., 0:3], 0.25 * codes[..., 0:3] + 0.75 * track[..., 0:3])
+    torch.testing.assert_close(got[..., 3], track[..., 3])
+
+
+def test_least_squares_weight():
+    rng = np.random.default_rng(0)
+    events, track = rng.normal(size=(200, 3)), rng.normal(size=(200, 3))
+    true = 0.3 * events + 0.7 * track
+    assert math.isclose(least_squares_weight(events, track, true), 0.3, abs_tol=1e-9)
+    assert least_squares_weight(events, track, 2.0 * events - track) == 1.0  # clipped
+    assert least_squares_weight(events, track, 2.0 * track - events) == 0.0
+    assert least_squares_weight(track, track, events) == 1.0  # the estimates agree: no choice
+
+
+def test_fit_prefers_a_long_track_to_shrunk_event_motion():
+    # detections = GT boxes (a near-perfect track once it has a few updates); the "event head"
+    # moves every box by half its true motion, as a head that shrinks towards holding does
+    infos = make_scene_infos(MOVING_LINEAR, 8)
+    dets = gt_detections(infos)
+    preds = []
+    for info in infos:
+        fid = frame_id_of(info)
+        d = dets[fid]
+        for k, anno in enumerate(info["annos"]):
+            boxes = np.asarray(d["boxes_lidar"], np.float64).copy()
+            true = np.asarray(anno["gt_boxes_lidar"])[:, 0:3] - boxes[:, 0:3]
+            boxes[:, 0:3] += 0.5 * true
+            preds.append({"frame_id": fid, "time_index": k, "t": k / 10, "name": d["name"],
+                          "score": d["score"], "boxes_lidar": boxes})  # fmt: skip
+    fit = fit_track_fusion(infos, preds, ["Vehicle"], hits_edges=[2, 4], min_samples=5)
+    w = fit["config"]["EVENT_WEIGHT"]["Vehicle"]["TRANSLATION"]
+    rows = {r["bucket"]: r for r in fit["report"]}
+    assert w[0] == 1.0  # tentative: no track motion, the events (even shrunk) beat holding
+    assert w[2] < 0.1  # >= 4 updates: the track's velocity
+    assert rows[2]["rmse_fused"] <= min(rows[2]["rmse_events"], rows[2]["rmse_track"]) + 1e-9
+    with pytest.raises(ValueError, match="no t = 0 entry"):
+        fit_track_fusion(infos, [p for p in preds if p["time_index"] > 0], ["Vehicle"])
+
+
+def _fusion_cfg(root: Path, translation, heading):
+    cfg = cfg_from_yaml_file(CFG_DIR / "ev3dod_small.yaml")
+    cfg.DATA_CONFIG.DATA_PATH = str(root)
+    cfg.MODEL.POST_PROCESSING.SCORE_THRESH = 0.0  # untrained stage 1: keep its boxes
+    cfg.MODEL.TRACK_FUSION = _section(translation, heading)
+    return cfg
+
+
+def test_ev3dod_blends_its_motion_with_the_track_at_test(tiny_synth_root):
+    torch.manual_seed(0)
+    cfg = _fusion_cfg(tiny_synth_root, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    ds, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
+                                     workers=0, training=False)  # fmt: skip
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).eval()
+    assert needs_track_prior(model) and not needs_track_prior(model, training=True)
+    with pytest.raises(ValueError, match="TRACK_FUSION needs batch_dict\\['track_prior'\\]"):
+        model(load_data_to_gpu(next(iter(loader)), torch.device("cpu")))
+    with torch.no_grad():
+        preds0 = model.active_predictions(load_data_to_gpu(next(iter(loader)), "cpu"))
+    boxes0 = preds0[0]["pred_boxes"].numpy()
+    assert len(boxes0) > 0
+    rows = np.zeros((len(boxes0), 10), np.float32)
+    rows[:, 0:3] = boxes0[:, 0:3]
+    rows[:, 3:7] = [1.0, -0.5, 0.0, 0.05]
+    rows[:, 7] = 1.0
+    rows[:, 8] = preds0[0]["pred_labels"].numpy()
+    rows[:, 9] = 6.0
+    ds.track_prior = {frame_id_of(info): rows for info in ds.infos}
+    batch = load_data_to_gpu(next(iter(loader)), torch.device("cpu"))
+    with torch.no_grad():
+        track_only, _ = model(batch)
+    t = float(batch["blind_times"][0, 5])
+    got = track_only[0][5]["pred_boxes"]
+    want = torch.as_tensor(boxes0).clone()
+    want[:, 0] += 1.0 * t
+    want[:, 1] -= 0.5 * t
+    want[:, 6] += 0.05 * t
+    torch.testing.assert_close(got[:, 0:3], want[:, 0:3], atol=1e-4, rtol=1e-4)
+    delta = torch.remainder(got[:, 6] - want[:, 6] + math.pi / 2, math.pi) - math.pi / 2
+    assert delta.abs().max() < 1e-4
+    # weights 1: the event head alone, as the same weights without TRACK_FUSION
+    model.track_fusion = TrackFusion(_section((1.0,) * 3, (1.0,) * 3), CLASSES, "x")
+    with torch.no_grad():
+        events_only, _ = model(batch)
+        model.track_fusion = None
+        plain, _ = model(batch)
+    for k in range(len(plain[0])):
+        torch.testing.assert_close(events_only[0][k]["pred_boxes"], plain[0][k]["pred_boxes"])
+    assert not torch.allclose(plain[0][5]["pred_boxes"], got)
+
+
+def test_track_fusion_and_motion_prior_exclude_each_other(tiny_synth_root):
+    cfg = _fusion_cfg(tiny_synth_root, (1.0, 0.5, 0.0), (1.0,) * 3)
+    cfg.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True
+    ds, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
+                                workers=0, training=False)  # fmt: skip
+    with pytest.raises(ConfigError, match="use one of the two"):
+        build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds)
+
+
+def test_streaming_detector_keeps_a_tracker_for_track_fusion(tiny_synth_root):
+    from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
+    from pcdet_ev.runtime import StreamingDetector
+    from pcdet_ev.runtime.replay import read_stream_frame
+
+    cfg = _fusion_cfg(tiny_synth_root, (1.0, 0.5, 0.0), (1.0,) * 3)
+    ds, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
+                                workers=0, training=False)  # fmt: skip
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).eval()
+    stream_ds = EvWaymoDataset(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES,
+                               training=False, include_infos=False)  # fmt: skip
+    det = StreamingDetector(model, stream_ds)
+    assert det.tracker is not None
+    frame = read_stream_frame(ds, 0)
+    with pytest.raises(ValueError, match="push_frame: pose: this model uses a tracker"):
+        det.push_frame(frame.points, frame.image, frame.t0_us, frame.calib)
+    det.push_frame(frame.points, frame.image, frame.t0_us, frame.calib, frame.pose)
+    det.push_events(*frame.events)
+    out = det.query(frame.t0_us + 50_000)
+    assert out["boxes"].shape[1] == 7
+
+
+def test_fit_track_fusion_tool_writes_a_loadable_section(tiny_synth_root, tmp_path):
+    cfg = cfg_from_yaml_file(CFG_DIR / "ev3dod_small.yaml")
+    cfg.DATA_CONFIG.DATA_PATH = str(tiny_synth_root)
+    data_cfg = dict(cfg.DATA_CONFIG)
+    data_cfg["DATA_SPLIT"] = {"train": "train", "test": "train"}
+    ds, _, _ = build_dataloader(data_cfg, cfg.CLASS_NAMES, 1, False, workers=0, training=False)
+    dets = gt_detections(ds.infos)
+    preds = [
+        {**dets[frame_id_of(info)], "frame_id": frame_id_of(info), "time_index": k, "t": k / 10}
+        for info in ds.infos
+        for k in range(10)
+    ]  # the boxes held: an event head that sees no motion
+    pred_path = tmp_path / "result.pkl"
+    pred_path.write_bytes(pickle.dumps(preds))
+    out = tmp_path / "fusion.yaml"
+    args = ["--cfg_file", str(CFG_DIR / "ev3dod_small.yaml"), "--pred", str(pred_path),
+            "--split", "train", "--min_samples", "1", "--out", str(out)]  # fmt: skip
+    res = run_tool("fit_track_fusion.py", args + data_path_args(tiny_synth_root), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "| Vehicle | < 2 |" in res.stdout and "TRACK_FUSION:" in res.stdout
+    section = yaml.safe_load(out.read_text())["TRACK_FUSION"]
+    fusion = TrackFusion(section, list(cfg.CLASS_NAMES), "fitted")
+    assert fusion.hits_edges == [2, 3, 4, 6]
+    res = run_tool("fit_track_fusion.py", args + data_path_args(tiny_synth_root), cwd=tmp_path)
+    assert res.returncode == 2 and "error: --out" in res.stderr and "exists" in res.stderr
+    missing = ["--cfg_file", str(CFG_DIR / "ev3dod_small.yaml"), "--pred", str(tmp_path / "no.pkl")]
+    res = run_tool("fit_track_fusion.py", missing, cwd=tmp_path)
+    assert res.returncode == 2 and "error: --pred: file not found" in res.stderr
