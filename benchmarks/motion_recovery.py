@@ -27,6 +27,7 @@ from typing import Dict, List
 import numpy as np
 import torch
 
+from pcdet_ev.evaluation.association import nearest_same_class
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time
 from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
 from pcdet_ev.utils.frames import frame_id_of
@@ -44,15 +45,11 @@ def load_infos(data: Path, split: str) -> Dict[str, dict]:
     return out
 
 
-def match_to_gt0(box: np.ndarray, cls: str, gt0: dict, max_dist: float = 1.0) -> int:
-    """Row of the t = 0 GT of class cls whose BEV centre is nearest box (7,), or -1 beyond
-    max_dist metres."""
-    if len(gt0["gt_boxes_lidar"]) == 0:
-        return -1
-    dist = np.linalg.norm(gt0["gt_boxes_lidar"][:, :2] - box[:2], axis=1)
-    dist[gt0["name"] != cls] = np.inf
-    j = int(np.argmin(dist))
-    return j if dist[j] <= max_dist else -1
+def match_to_gt0(p0: dict, gt0: dict, max_dist: float = 1.0) -> np.ndarray:
+    """(K,) row of the t = 0 GT of its class whose BEV centre is nearest each box of the
+    prediction p0, or -1 beyond max_dist metres."""
+    return nearest_same_class(p0["boxes_lidar"], p0["name"], gt0["gt_boxes_lidar"],
+                              gt0["name"], max_dist)  # fmt: skip
 
 
 def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[dict]:
@@ -62,7 +59,7 @@ def true_motion_predictions(preds: List[dict], infos: Dict[str, dict]) -> List[d
     for p0 in (p for p in preds if int(p["time_index"]) == 0):
         annos = infos[p0["frame_id"]]["annos"]
         gt0 = annos[0]
-        rows = [match_to_gt0(b, c, gt0) for b, c in zip(p0["boxes_lidar"], p0["name"])]
+        rows = match_to_gt0(p0, gt0)
         for k in range(len(annos)):
             boxes = np.array(p0["boxes_lidar"], dtype=np.float64)[:, :7].copy()
             for i, j in enumerate(rows):
@@ -102,9 +99,10 @@ def motion_recovery(
             continue
         annos, p0 = labels[fid], per_t[0]
         gt0 = annos[0]
+        matched = match_to_gt0(p0, gt0)
         for i in np.nonzero(p0["score"] >= score)[0]:
             b0, cls = p0["boxes_lidar"][i], p0["name"][i]
-            j = match_to_gt0(b0, cls, gt0)
+            j = int(matched[i])
             if j < 0:
                 continue
             key = cls

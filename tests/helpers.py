@@ -574,3 +574,39 @@ def gt_track_prior(dataset, velocity=(0.5, -0.2, 0.0), yaw_rate=0.02) -> None:
         rows[:, 9] = 5.0  # hits: a track of five updates
         table[frame_id_of(info)] = rows
     dataset.track_prior = table
+
+
+TRACK_MOTION = (1.0, -0.5, 0.0, 0.05)  # vx, vy, vz (m per period), yaw rate (rad per period)
+
+
+def constant_track_table(dataset, pred0: dict, hits: float) -> np.ndarray:
+    """Gives `dataset` a track prior table whose every frame holds the rows (K, 10) of the
+    stage-1 boxes pred0 (a pred_dict), each on a confirmed track of `hits` updates moving at
+    TRACK_MOTION; returns the rows."""
+    from pcdet_ev.utils.frames import frame_id_of
+
+    boxes0 = pred0["pred_boxes"].numpy()
+    rows = np.zeros((len(boxes0), 10), np.float32)
+    rows[:, 0:3] = boxes0[:, 0:3]
+    rows[:, 3:7] = TRACK_MOTION
+    rows[:, 7] = 1.0
+    rows[:, 8] = pred0["pred_labels"].numpy()
+    rows[:, 9] = hits
+    dataset.track_prior = {frame_id_of(info): rows for info in dataset.infos}
+    return rows
+
+
+def assert_moved_by_track_motion(got, boxes0, t: float) -> None:
+    """got (K, 7) torch boxes are boxes0 (K, 7) moved t periods at TRACK_MOTION (the heading
+    modulo pi)."""
+    import torch
+
+    vx, vy, vz, yaw_rate = TRACK_MOTION
+    want = torch.as_tensor(boxes0).clone()
+    want[:, 0] += vx * t
+    want[:, 1] += vy * t
+    want[:, 2] += vz * t
+    want[:, 6] += yaw_rate * t
+    torch.testing.assert_close(got[:, 0:3], want[:, 0:3], atol=1e-4, rtol=1e-4)
+    delta = torch.remainder(got[:, 6] - want[:, 6] + math.pi / 2, math.pi) - math.pi / 2
+    assert delta.abs().max() < 1e-4

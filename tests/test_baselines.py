@@ -23,6 +23,7 @@ from helpers import (
 
 from pcdet_ev.evaluation.association import (
     associate_boxes,
+    nearest_same_class,
     relative_transform,
     transform_boxes,
     wrap_angle,
@@ -363,3 +364,21 @@ def test_baseline_input_errors():
     dets["seq_a_001"] = {"name": ["Vehicle"], "score": [1.0], "boxes_lidar": np.zeros((2, 7))}
     with pytest.raises(ValueError, match=r"detections\['seq_a_001'\].*name"):
         offline_box_interp(infos, dets)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_nearest_same_class_matches_a_loop(seed):
+    rng = np.random.default_rng(seed)
+    classes = np.array(["Vehicle", "Pedestrian", "Cyclist"])
+    boxes, gt = rng.uniform(-5, 5, (12, 7)), rng.uniform(-5, 5, (9, 7))
+    names, gt_names = rng.choice(classes, 12), rng.choice(classes, 9)
+    got = nearest_same_class(boxes, names, gt, gt_names, 2.0)
+    for i in range(len(boxes)):  # the slow reference
+        best, want = np.inf, -1
+        for j in range(len(gt)):
+            d = float(np.hypot(*(boxes[i, 0:2] - gt[j, 0:2])))
+            if gt_names[j] == names[i] and d < best:
+                best, want = d, j
+        assert got[i] == (want if best <= 2.0 else -1)
+    assert nearest_same_class(boxes[:0], names[:0], gt, gt_names, 2.0).shape == (0,)
+    assert np.all(nearest_same_class(boxes, names, gt[:0], gt_names[:0], 2.0) == -1)

@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import MOVING_LINEAR, data_path_args, make_scene_infos, run_tool
+from helpers import (
+    MOVING_LINEAR,
+    assert_moved_by_track_motion,
+    constant_track_table,
+    data_path_args,
+    make_scene_infos,
+    run_tool,
+)
 
 from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
@@ -117,6 +124,13 @@ def test_fit_prefers_a_long_track_to_shrunk_event_motion():
             boxes[:, 0:3] += 0.5 * true
             preds.append({"frame_id": fid, "time_index": k, "t": k / 10, "name": d["name"],
                           "score": d["score"], "boxes_lidar": boxes})  # fmt: skip
+    # empty inputs are valid: a frame without boxes, a label time without objects
+    for p in preds:
+        if p["frame_id"] == frame_id_of(infos[0]):
+            p.update(name=p["name"][:0], score=p["score"][:0], boxes_lidar=p["boxes_lidar"][:0])
+    last = infos[-1]["annos"][9]
+    infos[-1]["annos"][9] = {**last, "name": last["name"][:0], "obj_ids": last["obj_ids"][:0],
+                             "gt_boxes_lidar": last["gt_boxes_lidar"][:0]}  # fmt: skip
     fit = fit_track_fusion(infos, preds, ["Vehicle"], hits_edges=[2, 4], min_samples=5)
     w = fit["config"]["EVENT_WEIGHT"]["Vehicle"]["TRANSLATION"]
     rows = {r["bucket"]: r for r in fit["report"]}
@@ -148,25 +162,13 @@ def test_ev3dod_blends_its_motion_with_the_track_at_test(tiny_synth_root):
         preds0 = model.active_predictions(load_data_to_gpu(next(iter(loader)), "cpu"))
     boxes0 = preds0[0]["pred_boxes"].numpy()
     assert len(boxes0) > 0
-    rows = np.zeros((len(boxes0), 10), np.float32)
-    rows[:, 0:3] = boxes0[:, 0:3]
-    rows[:, 3:7] = [1.0, -0.5, 0.0, 0.05]
-    rows[:, 7] = 1.0
-    rows[:, 8] = preds0[0]["pred_labels"].numpy()
-    rows[:, 9] = 6.0
-    ds.track_prior = {frame_id_of(info): rows for info in ds.infos}
+    constant_track_table(ds, preds0[0], hits=6.0)
     batch = load_data_to_gpu(next(iter(loader)), torch.device("cpu"))
     with torch.no_grad():
         track_only, _ = model(batch)
     t = float(batch["blind_times"][0, 5])
     got = track_only[0][5]["pred_boxes"]
-    want = torch.as_tensor(boxes0).clone()
-    want[:, 0] += 1.0 * t
-    want[:, 1] -= 0.5 * t
-    want[:, 6] += 0.05 * t
-    torch.testing.assert_close(got[:, 0:3], want[:, 0:3], atol=1e-4, rtol=1e-4)
-    delta = torch.remainder(got[:, 6] - want[:, 6] + math.pi / 2, math.pi) - math.pi / 2
-    assert delta.abs().max() < 1e-4
+    assert_moved_by_track_motion(got, boxes0, t)
     # weights 1: the event head alone, as the same weights without TRACK_FUSION
     model.track_fusion = TrackFusion(_section((1.0,) * 3, (1.0,) * 3), CLASSES, "x")
     with torch.no_grad():

@@ -11,7 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import MOVING_LINEAR, data_path_args, make_scene_infos, run_tool, tiny_tool_args
+from helpers import (
+    MOVING_LINEAR,
+    assert_moved_by_track_motion,
+    constant_track_table,
+    data_path_args,
+    make_scene_infos,
+    run_tool,
+    tiny_tool_args,
+)
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
@@ -135,26 +143,14 @@ def test_head_adds_the_prior_to_its_motion_and_needs_the_table(tiny_synth_root):
         preds0 = model.active_predictions(load_data_to_gpu(next(iter(loader)), "cpu"))
     boxes0 = preds0[0]["pred_boxes"].numpy()
     assert len(boxes0) > 0
-    rows = np.zeros((len(boxes0), 10), np.float32)
-    rows[:, 0:3] = boxes0[:, 0:3]
-    rows[:, 3:7] = [1.0, -0.5, 0.0, 0.05]
-    rows[:, 7] = 1.0
-    rows[:, 8] = preds0[0]["pred_labels"].numpy()
-    rows[:, 9] = 4.0
-    ds.track_prior = {frame_id_of(info): rows for info in ds.infos}
+    rows = constant_track_table(ds, preds0[0], hits=4.0)
     batch = load_data_to_gpu(next(iter(loader)), torch.device("cpu"))
     assert batch["track_prior"].shape == (1, len(rows), 10)
     with torch.no_grad():
         preds, _ = model(batch)
     t = float(batch["blind_times"][0, 5])
     got = preds[0][5]["pred_boxes"]
-    want = torch.as_tensor(boxes0).clone()
-    want[:, 0] += 1.0 * t
-    want[:, 1] -= 0.5 * t
-    want[:, 6] += 0.05 * t
-    torch.testing.assert_close(got[:, 0:3], want[:, 0:3], atol=1e-4, rtol=1e-4)
-    delta = torch.remainder(got[:, 6] - want[:, 6] + math.pi / 2, math.pi) - math.pi / 2
-    assert delta.abs().max() < 1e-4
+    assert_moved_by_track_motion(got, boxes0, t)
 
 
 def test_dataset_rejects_a_table_of_other_frames(tiny_synth_root):

@@ -74,6 +74,26 @@ def transform_boxes(boxes: Any, transform: Any) -> np.ndarray:
     return out
 
 
+def nearest_same_class(
+    boxes: Any, names: Any, gt_boxes: Any, gt_names: Any, max_dist: float
+) -> np.ndarray:
+    """(K,) int64: for each of boxes (K, >= 2) with names (K,), the row of the gt_boxes
+    (G, >= 2) of the same name (gt_names (G,)) whose BEV centre is nearest, or -1 where none is
+    within max_dist metres (not one-to-one: a matching of predictions to the objects they
+    describe, not an association)."""
+    out = np.full(len(names), -1, dtype=np.int64)
+    if len(names) == 0 or len(gt_names) == 0:
+        return out
+    boxes = np.asarray(boxes, np.float64).reshape(len(names), -1)
+    gt_boxes = np.asarray(gt_boxes, np.float64).reshape(len(gt_names), -1)
+    dist = np.linalg.norm(boxes[:, None, 0:2] - gt_boxes[None, :, 0:2], axis=-1)
+    dist[np.asarray(names)[:, None] != np.asarray(gt_names)[None, :]] = np.inf
+    j = np.argmin(dist, axis=1)
+    near = dist[np.arange(len(boxes)), j] <= max_dist
+    out[near] = j[near]
+    return out
+
+
 def _max_distance_per_box(names: np.ndarray, max_distance: MaxDistance) -> np.ndarray:
     if isinstance(max_distance, Mapping):
         default = max_distance.get("default")

@@ -23,7 +23,7 @@ from typing import Any, Dict, List, Mapping, Sequence
 
 import numpy as np
 
-from .association import wrap_half_turn
+from .association import nearest_same_class, wrap_half_turn
 from .baselines import kalman_motion_prior
 from .blind_time import frame_id_of
 
@@ -75,29 +75,25 @@ def fusion_samples(
     cols: Dict[str, List[np.ndarray]] = {k: [] for k in (
         "class", "bucket", "time", "events", "track", "true", "events_heading", "track_heading",
         "true_heading")}  # fmt: skip
+    names = list(class_names)
     for info, frame_id in zip(infos, frames):
         p0 = detections[frame_id]
-        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(-1, 7)
         names0 = np.asarray(p0["name"]).reshape(-1)
+        gt0 = info["annos"][0]
+        if len(names0) == 0 or len(gt0["name"]) == 0:
+            continue  # no box, or no object to match it to
+        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(len(names0), -1)[:, :7]
         motion = prior[frame_id].astype(np.float64)
         annos = info["annos"]
-        gt0 = annos[0]
         gt_boxes0 = np.asarray(gt0["gt_boxes_lidar"], np.float64).reshape(len(gt0["name"]), -1)
-        keep, rows = [], []
-        for i, (box, name) in enumerate(zip(boxes0, names0)):
-            if name not in class_names or len(gt_boxes0) == 0:
-                continue
-            dist = np.linalg.norm(gt_boxes0[:, 0:2] - box[0:2], axis=1)
-            dist[np.asarray(gt0["name"]) != name] = np.inf
-            j = int(np.argmin(dist))
-            if dist[j] <= match_distance:
-                keep.append(i)
-                rows.append(j)
-        if not keep:
+        rows = nearest_same_class(boxes0, names0, gt_boxes0, gt0["name"], match_distance)
+        keep = np.nonzero((rows >= 0) & np.isin(names0, names))[0]
+        if len(keep) == 0:
             continue
-        keep_a = np.asarray(keep)
-        cls = np.array([list(class_names).index(n) for n in names0[keep_a]])
-        bucket = np.searchsorted(edges, motion[keep_a, 5], side="right")
+        rows = rows[keep]
+        ids0 = np.asarray(gt0["obj_ids"]).reshape(-1)[rows]
+        cls = np.array([names.index(n) for n in names0[keep]], dtype=np.int64)
+        bucket = np.searchsorted(edges, motion[keep, 5], side="right")
         for k, p in sorted(by_frame[frame_id].items()):
             if k == 0:
                 continue
@@ -108,33 +104,32 @@ def fusion_samples(
                     f"but {len(boxes0)} at t = 0 (a motion model keeps B0's boxes, in order)"
                 )
             t = float(p.get("t", k / len(annos)))
-            gt_k = annos[k]
-            ids_k = np.asarray(gt_k["obj_ids"]).reshape(-1)
-            boxes_gt_k = np.asarray(gt_k["gt_boxes_lidar"], np.float64).reshape(len(ids_k), -1)
-            for m, (i, j) in enumerate(zip(keep, rows)):
-                at_k = np.nonzero(ids_k == gt0["obj_ids"][j])[0]
-                if len(at_k) == 0:
-                    continue
-                end = boxes_gt_k[at_k[0]]
-                cols["class"].append(cls[m])
-                cols["bucket"].append(bucket[m])
-                cols["time"].append(t)
-                cols["events"].append(boxes_t[i, 0:3] - boxes0[i, 0:3])
-                cols["track"].append(motion[i, 0:3] * t)
-                cols["true"].append(end[0:3] - gt_boxes0[j, 0:3])
-                cols["events_heading"].append([wrap_half_turn(boxes_t[i, 6] - boxes0[i, 6])])
-                cols["track_heading"].append([motion[i, 3] * t])
-                cols["true_heading"].append([wrap_half_turn(end[6] - gt_boxes0[j, 6])])
+            ids_k = np.asarray(annos[k]["obj_ids"]).reshape(-1)
+            if len(ids_k) == 0:
+                continue  # every object has left the labels by t
+            gt_k = np.asarray(annos[k]["gt_boxes_lidar"], np.float64).reshape(len(ids_k), -1)
+            row_k = {obj: r for r, obj in enumerate(ids_k.tolist())}
+            at_k = np.array([row_k.get(obj, -1) for obj in ids0.tolist()], dtype=np.int64)
+            present = at_k >= 0  # the object may have left the labels by t
+            i, j, end = keep[present], rows[present], gt_k[at_k[present]]
+            cols["class"].append(cls[present])
+            cols["bucket"].append(bucket[present])
+            cols["time"].append(np.full(len(i), t))
+            cols["events"].append(boxes_t[i, 0:3] - boxes0[i, 0:3])
+            cols["track"].append(motion[i, 0:3] * t)
+            cols["true"].append(end[:, 0:3] - gt_boxes0[j, 0:3])
+            cols["events_heading"].append(wrap_half_turn(boxes_t[i, 6] - boxes0[i, 6]))
+            cols["track_heading"].append(motion[i, 3] * t)
+            cols["true_heading"].append(wrap_half_turn(end[:, 6] - gt_boxes0[j, 6]))
     out = {}
-    for key, values in cols.items():
+    for key, parts in cols.items():
         width = 3 if key in ("events", "track", "true") else 1
-        arr = np.asarray(values, dtype=np.float64)
         if key in ("class", "bucket"):
-            out[key] = arr.astype(np.int64).reshape(-1)
+            out[key] = np.concatenate(parts or [np.zeros(0)]).astype(np.int64)
         elif key == "time":
-            out[key] = arr.reshape(-1)
+            out[key] = np.concatenate(parts or [np.zeros(0)]).astype(np.float64)
         else:
-            out[key] = arr.reshape(-1, width)
+            out[key] = np.concatenate(parts or [np.zeros((0, width))]).reshape(-1, width)
     return out
 
 
