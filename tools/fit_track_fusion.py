@@ -8,8 +8,10 @@
         [--hits_edges 2 3 4 6] [--out fusion.yaml] [--set KEY VALUE ...]
 
 The predictions must come from the same model without TRACK_FUSION (the event head alone).
-The weights are least-squares fits per class and track-age bucket
-(``pcdet_ev.evaluation.track_fusion``); paste the printed ``TRACK_FUSION:`` block under the
+The weights are least-squares fits per class and track-age bucket, then SCORE_DECAY the rate per
+class with the highest APH L2 on the split (``pcdet_ev.evaluation.track_fusion``; about 5 s per
+rate on the synthetic training split; --no_score_decay skips it); paste the printed
+``TRACK_FUSION:`` block under the
 config's ``MODEL:`` (or --out writes it to a new file). A missing file or a bad format prints
 one `error: ...` line and exits with code 2 (--debug or PCDET_EV_DEBUG=1: with the traceback).
 """
@@ -24,7 +26,7 @@ import yaml
 
 from pcdet_ev.config import add_set_argument
 from pcdet_ev.datasets import build_dataloader
-from pcdet_ev.evaluation.track_fusion import fit_track_fusion
+from pcdet_ev.evaluation.track_fusion import DECAY_GRID, fit_score_decay, fit_track_fusion
 from pcdet_ev.models.model_utils.track_fusion import TrackFusion
 from pcdet_ev.training.tool_utils import load_tool_config, run_tool
 from pcdet_ev.utils.cli import add_debug_argument
@@ -40,6 +42,10 @@ def main(argv: list) -> None:
                         help="track-age bucket edges (updates)")  # fmt: skip
     parser.add_argument("--min_samples", type=int, default=50,
                         help="fewer matched boxes in a bucket: weight 1 (events)")  # fmt: skip
+    parser.add_argument("--no_score_decay", action="store_true",
+                        help="fit the weights only (no SCORE_DECAY)")  # fmt: skip
+    parser.add_argument("--decay_grid", type=float, nargs="+", default=list(DECAY_GRID),
+                        help="SCORE_DECAY rates (per metre) to choose from")  # fmt: skip
     parser.add_argument("--out", help="also write the TRACK_FUSION block to this new file")
     add_debug_argument(parser)
     add_set_argument(parser)
@@ -78,7 +84,19 @@ def main(argv: list) -> None:
         print(f"| {row['class']} | {label} | {row['samples']} | {row['translation']:.3f} | "
               f"{row['heading']:.3f} | {row['rmse_events']:.3f} | {row['rmse_track']:.3f} | "
               f"{row['rmse_fused']:.3f} |")  # fmt: skip
-    block = yaml.safe_dump({"TRACK_FUSION": fit["config"]}, sort_keys=False,
+    config = dict(fit["config"])
+    if not args.no_score_decay:
+        decay = fit_score_decay(dataset.infos, predictions, config, class_names, args.decay_grid)
+        config["SCORE_DECAY"] = decay["rates"]
+        TrackFusion(config, class_names, "fitted TRACK_FUSION")
+        print("\nSCORE_DECAY: APH L2 (%) of the fused boxes on the split per rate (per metre):")
+        print("| rate | " + " | ".join(class_names) + " |")
+        print("|---:|" + "---:|" * len(class_names))
+        for row in decay["report"]:
+            cells = " | ".join(f"{100 * row[n]:.2f}" + (" *" if decay["rates"][n] == row["rate"]
+                                                        else "") for n in class_names)  # fmt: skip
+            print(f"| {row['rate']:g} | {cells} |")
+    block = yaml.safe_dump({"TRACK_FUSION": config}, sort_keys=False,
                            default_flow_style=None)  # fmt: skip
     print("\n" + block)
     if args.out:

@@ -3,8 +3,10 @@
 # Kalman track's (the online_kalman tracker over the past active frames' stage-1 boxes), per
 # class and track age (number of updates). The weights are least-squares fits on the
 # *training* split's predictions of ev3dod.pth (tools/fit_track_fusion.py; bucket edges 2, 3,
-# 4, 6 updates, bucket 0 a tentative track); training is unchanged. docs/MODEL_ZOO.md (Stage 2)
-# has the figures.
+# 4, 6 updates, bucket 0 a tentative track); training is unchanged. SCORE_DECAY scales each
+# box's score at t by exp(-a * the BEV distance, in metres, between the head's and the track's
+# displacement): the rate per class with the highest APH L2 on the training split (the same
+# tool). docs/MODEL_ZOO.md (Stage 2) has the figures.
 _BASE_CONFIG_: cfgs/ev_synth_models/ev3dod.yaml
 
 MODEL:
@@ -20,3 +22,4 @@ MODEL:
       Cyclist:
         TRANSLATION: [1.0, 0.7674, 0.527, 0.3357, 0.1474]
         HEADING: [0.0, 1.0, 0.9966, 0.9998, 0.998]
+    SCORE_DECAY: {Vehicle: 0.3, Pedestrian: 1.5, Cyclist: 0.3}

@@ -15,19 +15,32 @@ folded into [-pi/2, pi/2) as the head's motion code), where ``events`` is the mo
 the box at t, ``track`` its track's velocity times t (zero for a tentative track) and ``true``
 the matched object's. A bucket with fewer than ``min_samples`` matched boxes keeps w = 1 (the
 event head alone).
+
+``fit_score_decay`` then fits SCORE_DECAY for those weights: it rebuilds what the model with
+TRACK_FUSION would output from the same predictions (``fused_predictions``, equal to the model's
+boxes to float precision) and picks, per class, the rate of a grid whose rescored predictions
+give the highest APH L2 on the split (AP, not a squared error: the decay only reorders boxes).
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
 from .association import nearest_same_class, wrap_half_turn
 from .baselines import kalman_motion_prior
-from .blind_time import frame_id_of
+from .blind_time import evaluate_blind_time, frame_id_of
+from .reports import metric_key
 
-__all__ = ["fit_track_fusion", "fusion_samples", "least_squares_weight"]
+__all__ = [
+    "DECAY_GRID",
+    "fit_score_decay",
+    "fit_track_fusion",
+    "fused_predictions",
+    "fusion_samples",
+    "least_squares_weight",
+]
 
 PARTS = ("TRANSLATION", "HEADING")
 
@@ -51,6 +64,23 @@ def _predictions_by_frame(predictions: Sequence[Mapping[str, Any]]) -> Dict[str,
     return out
 
 
+def _frames_and_tracks(
+    infos: Sequence[Mapping[str, Any]], predictions: Sequence[Mapping[str, Any]]
+) -> Tuple[Dict[str, Dict[int, Any]], List[str], Dict[str, np.ndarray]]:
+    """(predictions by frame and time index, the infos' frame ids, the online_kalman track
+    motion (K, 6) of each frame's t = 0 boxes, ``baselines.kalman_motion_prior``)."""
+    by_frame = _predictions_by_frame(predictions)
+    frames = [frame_id_of(info) for info in infos]
+    missing = [f for f in frames if 0 not in by_frame.get(f, {})]
+    if missing:
+        raise ValueError(
+            f"predictions: no t = 0 entry for {len(missing)} frame(s) of the infos, e.g. "
+            f"'{missing[0]}' (fit on the predictions of the same split)"
+        )
+    prior = kalman_motion_prior(infos, {f: by_frame[f][0] for f in frames})
+    return by_frame, frames, prior
+
+
 def fusion_samples(
     infos: Sequence[Mapping[str, Any]],
     predictions: Sequence[Mapping[str, Any]],
@@ -61,16 +91,8 @@ def fusion_samples(
     """The matched (box, t > 0) pairs of the module docstring: {class (N,) int 0-based, bucket
     (N,) int, time (N,) float, events / track / true (N, 3) displacements, events_heading /
     track_heading / true_heading (N, 1)}."""
-    by_frame = _predictions_by_frame(predictions)
-    frames = [frame_id_of(info) for info in infos]
-    missing = [f for f in frames if 0 not in by_frame.get(f, {})]
-    if missing:
-        raise ValueError(
-            f"predictions: no t = 0 entry for {len(missing)} frame(s) of the infos, e.g. "
-            f"'{missing[0]}' (fit on the predictions of the same split)"
-        )
+    by_frame, frames, prior = _frames_and_tracks(infos, predictions)
     detections = {f: by_frame[f][0] for f in frames}
-    prior = kalman_motion_prior(infos, detections)
     edges = np.asarray(list(hits_edges), dtype=np.float64)
     cols: Dict[str, List[np.ndarray]] = {k: [] for k in (
         "class", "bucket", "time", "events", "track", "true", "events_heading", "track_heading",
@@ -178,3 +200,83 @@ def fit_track_fusion(
 
 def _rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
+
+
+def fused_predictions(
+    infos: Sequence[Mapping[str, Any]],
+    predictions: Sequence[Mapping[str, Any]],
+    config: Mapping[str, Any],
+    class_names: Sequence[str],
+) -> Tuple[List[Dict[str, Any]], List[np.ndarray]]:
+    """What an Ev3DOD model with the TRACK_FUSION section `config` (HITS_EDGES, EVENT_WEIGHT;
+    SCORE_DECAY ignored) would output, rebuilt from the predictions of the same model without
+    it: (fused predictions, in the order of `predictions`; per prediction the (N,) BEV
+    distance, metres, between the event head's displacement of each box and its track's)."""
+    by_frame, _, prior = _frames_and_tracks(infos, predictions)
+    edges = np.asarray(list(config["HITS_EDGES"]), dtype=np.float64)
+    table = np.ones((len(class_names), len(edges) + 1, 2))
+    for c, name in enumerate(class_names):
+        for j, part in enumerate(PARTS):
+            table[c, :, j] = config["EVENT_WEIGHT"][name][part]
+    names = list(class_names)
+    fused, distance = [], []
+    for p in predictions:
+        frame_id = str(p["frame_id"])
+        p0 = by_frame[frame_id][0]
+        names0 = np.asarray(p0["name"]).reshape(-1)
+        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(len(names0), -1)[:, :7]
+        boxes_t = np.asarray(p["boxes_lidar"], np.float64).reshape(-1, 7)
+        if len(boxes_t) != len(boxes0):
+            raise ValueError(
+                f"predictions of frame '{frame_id}': {len(boxes_t)} boxes at time index "
+                f"{p.get('time_index')} but {len(boxes0)} at t = 0 (a motion model keeps B0's "
+                "boxes, in order)"
+            )
+        motion = prior[frame_id].astype(np.float64).reshape(len(boxes0), 6)
+        t = float(p.get("t", 0.0))
+        cls = np.array([names.index(n) if n in names else -1 for n in names0], dtype=np.int64)
+        w = table[cls.clip(0), np.searchsorted(edges, motion[:, 5], side="right")]
+        w[cls < 0] = 1.0
+        events, track = boxes_t[:, 0:3] - boxes0[:, 0:3], motion[:, 0:3] * t
+        out = boxes_t.copy()
+        out[:, 0:3] = boxes0[:, 0:3] + w[:, 0:1] * events + (1.0 - w[:, 0:1]) * track
+        turn = wrap_half_turn(boxes_t[:, 6] - boxes0[:, 6])
+        out[:, 6] = boxes0[:, 6] + w[:, 1] * turn + (1.0 - w[:, 1]) * motion[:, 3] * t
+        fused.append({**p, "boxes_lidar": out.astype(np.float32)})
+        distance.append(np.linalg.norm(events[:, 0:2] - track[:, 0:2], axis=1))
+    return fused, distance
+
+
+DECAY_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0)
+
+
+def fit_score_decay(
+    infos: Sequence[Mapping[str, Any]],
+    predictions: Sequence[Mapping[str, Any]],
+    config: Mapping[str, Any],
+    class_names: Sequence[str],
+    grid: Sequence[float] = DECAY_GRID,
+    *,
+    metric_fn: Any = None,
+) -> Dict[str, Any]:
+    """TRACK_FUSION's SCORE_DECAY for the weights of `config`, fitted on `predictions` (of the
+    model without TRACK_FUSION, as ``fit_track_fusion``): per class the rate of `grid` whose
+    scores exp(-a * disagreement) * p give the highest APH L2 over the split's (frame, t).
+    Returns {"rates": {class: a}, "report": [{rate, class: APH L2}] per grid rate}."""
+    if not grid or any(float(a) < 0 for a in grid):
+        raise ValueError(f"grid: expected rates >= 0, got {list(grid)}")
+    fused, distance = fused_predictions(infos, predictions, config, class_names)
+    report, best = [], {}
+    for rate in grid:
+        scored = [{**p, "score": (np.asarray(p["score"], np.float64) * np.exp(-float(rate) * d))
+                   .astype(np.float32)} for p, d in zip(fused, distance)]  # fmt: skip
+        pooled = evaluate_blind_time(infos, scored, class_names, metric_fn=metric_fn,
+                                     warn=False)["pooled"]  # fmt: skip
+        row = {"rate": float(rate)}
+        for name in class_names:
+            aph = float(pooled.get(metric_key(name, "LEVEL_2", "APH"), 0.0))
+            row[name] = aph
+            if name not in best or aph > best[name][1] + 1e-9:
+                best[name] = (float(rate), aph)
+        report.append(row)
+    return {"rates": {name: best[name][0] for name in class_names}, "report": report}

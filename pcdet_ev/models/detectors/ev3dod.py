@@ -242,12 +242,15 @@ class Ev3DOD(CenterPoint):
         if not isinstance(times, torch.Tensor):
             times = torch.full((len(state["preds0"]), 1), float(times), device=rois.device)
         num_times = times.shape[1]
-        codes = logits = None
+        codes = logits = factor = None
         if state["ctx"] is not None and num_times > 0:
             codes, logits = self._codes(state, event_voxels, times, ego_motion)
             if state.get("fusion") is not None:
                 prior, weights = state["fusion"]
-                codes = TrackFusion.fuse(codes, prior, weights, times.to(codes.device))
+                times_d = times.to(codes.device)
+                if self.track_fusion.decays_scores:
+                    factor = self.track_fusion.score_factor(codes, prior, times_d, rois, labels)
+                codes = TrackFusion.fuse(codes, prior, weights, times_d)
         head = self.event_roi_head
         outputs = []
         for b, pred0 in enumerate(state["preds0"]):
@@ -259,7 +262,10 @@ class Ev3DOD(CenterPoint):
                 [
                     {
                         "pred_boxes": decode_motion(codes[b, i, :n], rois[b, :n]),
-                        "pred_scores": head.fuse_scores(state["scores0"][b, :n], logits[b, i, :n]),
+                        "pred_scores": _decayed(
+                            head.fuse_scores(state["scores0"][b, :n], logits[b, i, :n]),
+                            None if factor is None else factor[b, i, :n],
+                        ),
                         "pred_labels": labels[b, :n],
                     }
                     for i in range(num_times)
@@ -292,6 +298,11 @@ class Ev3DOD(CenterPoint):
 
 
 _CAMERA_KEYS = ("calib_K", "T_cam_lidar", "image_shape")
+
+
+def _decayed(scores: torch.Tensor, factor: Optional[torch.Tensor]) -> torch.Tensor:
+    """scores (N,) times TRACK_FUSION's SCORE_DECAY factor (N,), when there is one."""
+    return scores if factor is None else scores * factor.to(scores.dtype)
 
 
 def _pad_predictions(preds: List[dict]) -> Tuple[torch.Tensor, ...]:

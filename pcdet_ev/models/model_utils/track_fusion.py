@@ -14,11 +14,21 @@ and no motion, so there w only scales the event motion). The weights are fitted 
 squares on the training split, not tuned on val (``tools/fit_track_fusion.py``,
 ``pcdet_ev.evaluation.track_fusion``): a young track knows little of the motion and the events
 carry it; a long track's velocity is better than what 10-90 ms of events show.
+
+The two estimates are independent, so where they disagree the blended box is likely off. With
+``SCORE_DECAY`` (per class, per metre) each box's score at t is also scaled by
+
+    exp(-a * || d_events - d_track ||)
+
+with d the BEV displacements (metres) of the box over [0, t) by the head and by the track (a
+tentative track's is zero). It is 1 at t = 0, so it ranks a box whose motion is uncertain below
+one whose motion both sources agree on; ``a`` is fitted on the training split for the AP it
+gives (``fit_score_decay``), like the weights.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
@@ -31,6 +41,8 @@ TRACK_FUSION_KEYS = {
     "bucket 0 is below the first edge (a tentative track)",
     "EVENT_WEIGHT": "mapping class name -> {TRANSLATION: [w per bucket], HEADING: [w per "
     "bucket]}: the event motion's share, in [0, 1] (1 = the event head alone)",
+    "SCORE_DECAY": "optional mapping class name -> a >= 0 (per metre): scores times exp(-a * "
+    "BEV distance between the head's and the track's displacement); absent: scores unchanged",
 }
 _PARTS = ("TRANSLATION", "HEADING")
 
@@ -86,6 +98,12 @@ class TrackFusion:
                     )
                 table[label, :, j] = torch.tensor([float(v) for v in values])
         self.table = table  # (1 + classes, buckets, 2)
+        self.score_decay = _score_decay(cfg.get("SCORE_DECAY"), class_names, where)
+
+    @property
+    def decays_scores(self) -> bool:
+        """Whether SCORE_DECAY scales any class's scores."""
+        return self.score_decay is not None and bool((self.score_decay > 0).any())
 
     def weights(self, labels: torch.Tensor, hits: torch.Tensor) -> torch.Tensor:
         """Event weights (B, R, 2) [translation, heading] of RoIs with labels (B, R) (1-based,
@@ -107,8 +125,35 @@ class TrackFusion:
         track = prior[:, None, :, 0:4].to(codes.dtype) * times[:, :, None, None].to(codes.dtype)
         return w * codes + (1.0 - w) * track
 
+    def score_factor(
+        self,
+        codes: torch.Tensor,
+        prior: torch.Tensor,
+        times: torch.Tensor,
+        rois: torch.Tensor,
+        labels: torch.Tensor,
+    ) -> torch.Tensor:
+        """Score factors (B, S, R) exp(-a * disagreement) of the head's codes (B, S, R, 4) (before
+        ``fuse``) against the tracks' codes per period prior (B, R, >= 4) over the windows times
+        (B, S), for rois (B, R, 7) with labels (B, R) (1-based, 0 padding); all 1 without
+        SCORE_DECAY."""
+        if self.score_decay is None:
+            return codes.new_ones(codes.shape[:3])
+        track = prior[:, None, :, 0:2].to(codes.dtype) * times[:, :, None, None].to(codes.dtype)
+        diag = torch.sqrt(rois[..., 3] ** 2 + rois[..., 4] ** 2).clamp(min=1e-3)
+        # The codes are in B0's frame over its diagonal; a rotation keeps the distance.
+        distance = torch.linalg.norm(codes[..., 0:2] - track, dim=-1)
+        distance = distance * diag[:, None].to(codes.dtype)
+        decay = self.score_decay.to(codes.device, codes.dtype)
+        rate = decay[labels.long().clamp(0, decay.shape[0] - 1)]
+        return torch.exp(-rate[:, None] * distance)
+
     def as_config(self, class_names: Sequence[str]) -> Dict[str, Any]:
         """The section back as a plain mapping (round-trips through the constructor)."""
+        decay = {}
+        if self.score_decay is not None:
+            rates = [round(float(v), 4) for v in self.score_decay[1:]]
+            decay = {"SCORE_DECAY": dict(zip(class_names, rates))}
         return {
             "HITS_EDGES": list(self.hits_edges),
             "EVENT_WEIGHT": {
@@ -118,7 +163,27 @@ class TrackFusion:
                 }  # fmt: skip
                 for label, name in enumerate(class_names, start=1)
             },
+            **decay,
         }
+
+
+def _score_decay(decay: Any, class_names: Sequence[str], where: str) -> Optional[torch.Tensor]:
+    """SCORE_DECAY checked -> rates (1 + classes,) per metre (row 0: padding), or None."""
+    if decay is None:
+        return None
+    if not isinstance(decay, Mapping) or set(decay) != set(class_names):
+        raise ConfigError(
+            f"{where}.SCORE_DECAY: expected one rate per class of CLASS_NAMES "
+            f"{list(class_names)}, got {decay!r}"
+        )
+    bad = {c: v for c, v in decay.items() if not _is_rate(v)}
+    if bad:
+        raise ConfigError(f"{where}.SCORE_DECAY: expected rates >= 0 (per metre), got {bad!r}")
+    return torch.tensor([0.0] + [float(decay[c]) for c in class_names])
+
+
+def _is_rate(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1e3
 
 
 def _is_weight(value: Any) -> bool:
