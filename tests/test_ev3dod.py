@@ -197,6 +197,34 @@ def test_eval_outputs_per_blind_time_and_one_active_step(tiny_synth_root):
             assert torch.equal(out["pred_labels"], preds0[b]["pred_labels"])
 
 
+@pytest.mark.parametrize(
+    "name, fusion", [("ev3dod.yaml", "after"), ("ev3dod_small.yaml", "before")]
+)
+def test_blind_step_pools_through_the_active_steps_plan(name, fusion, tiny_synth_root):
+    # prepare works out each level's pooling once (StackSAModuleMSG.plan); the blind step must
+    # give what the unplanned pooling gives, for every blind time of the batch
+    torch.manual_seed(0)
+    cfg = _tiny_cfg(name, tiny_synth_root)
+    cfg.MODEL.EVENT_ROI_HEAD.FUSION = fusion
+    ds, batch = _batch(cfg, training=False, batch_size=2)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).eval()
+    for m in model.event_roi_head.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):  # not the identity of a fresh BN
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    with torch.no_grad():
+        state = model.active_step(dict(batch))
+        levels = state["ctx"]["levels"]
+        assert levels and all(level["plan"] is not None for level in levels)
+        codes, logits = model._codes(state, batch["event_voxels"], batch["blind_times"])
+        for level in levels:
+            level["plan"] = None
+        ref_codes, ref_logits = model._codes(state, batch["event_voxels"], batch["blind_times"])
+    assert codes.shape[:2] == (2, 10)
+    torch.testing.assert_close(codes, ref_codes, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(logits, ref_logits, atol=1e-5, rtol=1e-4)
+
+
 @pytest.mark.parametrize("fusion", ["before", "lidar_only", "event_only"])
 def test_ablation_variants_build_and_step(fusion, tiny_synth_root):
     torch.manual_seed(0)

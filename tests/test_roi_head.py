@@ -359,6 +359,32 @@ def test_pooling_matches_naive_openpcdet_form(block, training):
         assert empty.any() and torch.all(out[empty, :7] == 0)  # empty neighbourhood -> zeros
 
 
+def test_planned_pooling_equals_the_naive_form_for_new_features():
+    """A plan made once (test time: the same points, new event features per blind time) pools
+    as OpenPCDet's form, empty balls to zeros; with autograd or in training there is none."""
+    g = torch.Generator().manual_seed(1)
+    s = torch.rand(300, 3, generator=g) * 4 + 40.0
+    q = torch.rand(80, 3, generator=g) * 5 + 39.5
+    sb, qb = torch.randint(0, 2, (300,), generator=g), torch.randint(0, 2, (80,), generator=g)
+    torch.manual_seed(0)
+    module = StackSAModuleMSG(in_channels=5, radii=[0.5, 1.0], nsamples=[4, 8], mlps=[[6, 7], [8]])
+    _randomise_bn(module)
+    module.eval()
+    with torch.no_grad():
+        plan = module.plan(q, qb, s, sb)
+        for _ in range(2):
+            f = torch.randn(300, 5, generator=g)
+            got = module.forward_planned(plan, f)
+            torch.testing.assert_close(got, _naive_stack_sa(module, q, qb, s, sb, f), atol=5e-5,
+                                       rtol=1e-4)  # fmt: skip
+            torch.testing.assert_close(got, module(q, qb, s, sb, f), atol=5e-5, rtol=1e-4)
+        none = module.plan(q, qb, torch.zeros(0, 3), torch.zeros(0, dtype=torch.long))
+        assert torch.equal(module.forward_planned(none, torch.zeros(0, 5)), torch.zeros(80, 15))
+    assert module.plan(q, qb, s, sb) is None  # autograd on: the features may need gradients
+    with torch.no_grad():
+        assert module.train().plan(q, qb, s, sb) is None  # batch statistics
+
+
 def test_pooling_modules_handle_empty_sources_and_queries():
     for cls in (StackSAModuleMSG, NeighborVoxelSAModuleMSG):
         module = cls(in_channels=3, radii=[1.0], nsamples=[4], mlps=[[4, 4]])

@@ -23,17 +23,19 @@ convolutions run as matrix products on (rows, C) tensors.
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ...ops.roi_query import ball_query_centroids
+from ...ops.segment_max import segment_max
 from ...utils.common_utils import rotate_points_along_z
 
 __all__ = [
     "NeighborVoxelSAModuleMSG",
+    "PoolPlan",
     "StackSAModuleMSG",
     "apply_pointwise",
     "get_dense_grid_points",
@@ -317,6 +319,82 @@ class StackSAModuleMSG(nn.Module):
             out = out.view(p, nsample, -1)
             outputs.append(_pool(out, self.pool_method) * keep)
         return torch.cat(outputs, dim=-1)
+
+    def plan(
+        self,
+        query_xyz: torch.Tensor,
+        query_batch: torch.Tensor,
+        src_xyz: torch.Tensor,
+        src_batch: torch.Tensor,
+        groups: Optional[Sequence[Tuple[torch.Tensor, torch.Tensor]]] = None,
+    ) -> Optional[PoolPlan]:
+        """The pooling of these points (as ``forward``'s arguments) for many source features:
+        the hits, the relative-xyz terms and the folded BatchNorm once, so that
+        ``forward_planned(plan, f)`` equals ``forward(..., f)`` at the cost of one gather and
+        the MLP per call (a blind-time step pools new event features at the same points).
+        None where that does not hold (autograd, training BatchNorm, avg pool, no xyz)."""
+        first = [list(mlp)[1] if len(mlp) > 1 else None for mlp in self.mlps]
+        if (
+            torch.is_grad_enabled()
+            or self.training
+            or self.pool_method != "max_pool"
+            or not self.use_xyz
+            or not all(bn is not None and _foldable(bn) for bn in first)
+        ):
+            return None
+        if groups is None:
+            groups = self.group(query_xyz, query_batch, src_xyz, src_batch)
+        centre = query_xyz.mean(dim=0, keepdim=True)  # as forward: float32 precision at 75 m
+        src_rel, query_rel = src_xyz - centre, query_xyz - centre
+        plan = PoolPlan(query_xyz.shape[0], [], [], [], [], [])
+        for (idx, empty), mlp, bn in zip(groups, self.mlps, first):
+            w = mlp[0].weight.flatten(1)
+            scale, shift = _bn_affine(bn)
+            hit = torch.ones_like(idx, dtype=torch.bool)
+            hit[:, 1:] = idx[:, 1:] != idx[:, :1]  # padding slots repeat the first hit
+            hit &= ~empty[:, None]
+            query, slot = torch.nonzero(hit, as_tuple=True)
+            src = idx[query, slot].long()
+            src_term = F.linear(src_rel.to(w.dtype), w[:, :3]) * scale
+            query_term = F.linear(query_rel.to(w.dtype), w[:, :3]) * scale - shift
+            counts = torch.bincount(query, minlength=query_xyz.shape[0])  # nonzero: query order
+            plan.src.append(src)
+            plan.starts.append(torch.cat((counts.new_zeros(1), torch.cumsum(counts, 0))))
+            plan.const.append(src_term.index_select(0, src) - query_term.index_select(0, query))
+            plan.weight.append(w[:, 3:] * scale[:, None])
+            plan.rest.append(list(mlp)[2:])
+        return plan
+
+    def forward_planned(
+        self, plan: PoolPlan, src_features: torch.Tensor, out: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        """pooled (P, out_channels) of src_features (M, C) at the points of ``plan``, written
+        into `out` (a zeroed (P, out_channels) view, e.g. columns of a wider buffer) if given."""
+        if out is None:
+            out = src_features.new_zeros(plan.num_queries, self.out_channels)
+        start = 0
+        for src, starts, const, weight, rest in zip(plan.src, plan.starts, plan.const, plan.weight,
+                                                    plan.rest):  # fmt: skip
+            table = F.linear(src_features, weight.to(src_features.dtype))
+            h = apply_pointwise(rest, table.index_select(0, src).add_(const), owned=True)
+            out[:, start : start + h.shape[1]] = segment_max(h, starts)  # empty balls: zeros
+            start += h.shape[1]
+        return out
+
+
+class PoolPlan(NamedTuple):
+    """StackSAModuleMSG's pooling of fixed query and source points, everything but the source
+    features worked out once (``StackSAModuleMSG.plan``): per radius, the (query, hit) pairs
+    src (N,) long, their constant first-layer term const (N, C1), the source features'
+    first-layer weight (C1, C) and the layers after it; the pairs are in query order, query
+    p's from starts[p] to starts[p + 1] ((P + 1,) long)."""
+
+    num_queries: int
+    src: List[torch.Tensor]
+    starts: List[torch.Tensor]
+    const: List[torch.Tensor]
+    weight: List[torch.Tensor]
+    rest: List[List[nn.Module]]
 
 
 class NeighborVoxelSAModuleMSG(nn.Module):

@@ -25,7 +25,7 @@ MOTION_CONFIDENCE False keeps p0.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -519,9 +519,13 @@ class V3DEFHead(nn.Module):
             entry = centroids[src]
             features = batch_dict["multi_scale_3d_features"][src].features[entry["site_index"]]
             groups = blocks[k].group(flat_xyz, grid_batch, entry["xyz"], entry["batch_idx"])
-            ctx["levels"].append(
-                {"xyz": entry["xyz"], "batch": entry["batch_idx"], "v0": features, "groups": groups}
-            )
+            level = {"xyz": entry["xyz"], "batch": entry["batch_idx"], "v0": features,
+                     "groups": groups, "plan": None}  # fmt: skip
+            if self.use_events and self.nonempty_mask:
+                # At test every blind time pools new event features at these same points.
+                level["plan"] = self.event_pool[k].plan(flat_xyz, grid_batch, entry["xyz"],
+                                                        entry["batch_idx"], groups)  # fmt: skip
+            ctx["levels"].append(level)
             if self.use_lidar and self.fusion != "before":
                 pooled = self.lidar_pool[k](
                     flat_xyz, grid_batch, entry["xyz"], entry["batch_idx"], features, groups
@@ -628,20 +632,35 @@ class V3DEFHead(nn.Module):
             per_point = per_point.view(num_t, batch_size, num_rois, g3, -1).transpose(0, 1)
             return per_point.reshape(batch_size * num_t * num_rois, -1)
         pooled = []
-        query = ctx["query_xyz"].repeat(num_t, 1)
+        planned = all(level.get("plan") is not None for level in ctx["levels"])
+        if planned:  # test time: every block writes its columns of one buffer
+            width = sum(block.out_channels for block in self.event_pool)
+            buffer = event_features.new_zeros(num_t, ctx["query_xyz"].shape[0], width)
+            column = 0
         for level, block in zip(ctx["levels"], self.event_pool):
-            virtual = sample_at_points(level["xyz"], level["batch"], event_features, stride,
-                                       calib_K, T_cam_lidar, image_shape)  # fmt: skip
+            key = (tuple(event_features.shape[3:]), float(stride), event_features.dtype)
+            if level.get("projection", (None,))[0] != key:
+                # The points, the camera and the map size are those of every blind time.
+                level["projection"] = (key, project_to_features(
+                    level["xyz"], level["batch"], event_features.shape, stride, calib_K,
+                    T_cam_lidar, image_shape, dtype=event_features.dtype))  # fmt: skip
+            virtual = sample_projected(level["projection"][1], event_features)
             if self.training and len(self.point_motion_fc):
                 level["virtual_events"] = virtual  # (T, M, C), for the point motion loss
             num_src = virtual.shape[1]
             if self.fusion == "before":
                 v0 = level["v0"].to(virtual.dtype)
                 virtual = torch.cat((v0.expand(num_t, -1, -1), virtual), dim=-1)
+            if planned:
+                columns = slice(column, column + block.out_channels)
+                for t in range(num_t):
+                    block.forward_planned(level["plan"], virtual[t], buffer[t, :, columns])
+                column += block.out_channels
+                continue
             groups = [_repeat_group(idx, empty, num_t, num_src) for idx, empty in level["groups"]]
             # T copies of the sample batch: copy t's queries only reach copy t's sources.
             out = block(
-                query,
+                ctx["query_xyz"].repeat(num_t, 1),
                 ctx["query_batch"].repeat(num_t),
                 level["xyz"].repeat(num_t, 1),
                 level["batch"].repeat(num_t),
@@ -649,7 +668,11 @@ class V3DEFHead(nn.Module):
                 groups,
             )
             pooled.append(out.view(num_t, batch_size, num_rois, g3, -1))
-        event = torch.cat(pooled, dim=-1).transpose(0, 1)  # (B, T, R, G^3, C)
+        # (B, T, R, G^3, C)
+        if planned:
+            event = buffer.view(num_t, batch_size, num_rois, g3, -1).transpose(0, 1)
+        else:
+            event = torch.cat(pooled, dim=-1).transpose(0, 1)
         return event.reshape(batch_size * num_t * num_rois, -1)
 
     # -------------------------------------------------------------------------- outputs
@@ -932,14 +955,40 @@ def sample_at_points(
     points xyz (M, 3) of samples batch (M,) long with calib_K (B, 3, 3), T_cam_lidar (B, 4, 4),
     image_shape (B, 2) (H, W); points behind the camera or off the image get zeros (pixel
     centres at +0.5, as ``roi_grid_pool.sample_image_features``)."""
-    num_b, num_t, channels = features.shape[0], features.shape[1], features.shape[2]
-    out = features.new_zeros(num_t, xyz.shape[0], channels)
-    dtype = features.dtype
-    for b in range(num_b):
+    projection = project_to_features(xyz, batch, features.shape, stride, calib_K, T_cam_lidar,
+                                     image_shape, min_depth, features.dtype)  # fmt: skip
+    return sample_projected(projection, features)
+
+
+class PointProjection(NamedTuple):
+    """Where M points fall in a feature map: per sample with points (b, rows (M_b,) long,
+    grid_sample coordinates (M_b, 2), valid (M_b,) bool)."""
+
+    num_points: int
+    parts: List[Tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def project_to_features(
+    xyz: torch.Tensor,
+    batch: torch.Tensor,
+    feature_shape: Sequence[int],
+    stride: float,
+    calib_K: torch.Tensor,
+    T_cam_lidar: torch.Tensor,
+    image_shape: torch.Tensor,
+    min_depth: float = 1e-3,
+    dtype: torch.dtype = torch.float32,
+) -> PointProjection:
+    """Where ``sample_at_points`` samples points xyz (M, 3) of samples batch (M,) in feature
+    maps of shape feature_shape (B, T, C, Hf, Wf), computed in dtype. It does not depend on
+    the features, so the blind steps of one active frame share it."""
+    hf, wf = int(feature_shape[3]), int(feature_shape[4])
+    out = []
+    for b in range(int(feature_shape[0])):
         rows = torch.nonzero(batch == b, as_tuple=True)[0]
         if rows.numel() == 0:
             continue
-        pts = xyz[rows].to(dtype)
+        pts = xyz[rows].detach().to(dtype)
         T = T_cam_lidar[b].to(dtype)
         cam = pts @ T[:3, :3].T + T[:3, 3]
         depth = cam[:, 2]
@@ -948,10 +997,19 @@ def sample_at_points(
         u, v = uvw[:, 0] / safe, uvw[:, 1] / safe
         h, w = float(image_shape[b, 0]), float(image_shape[b, 1])
         valid = (depth > min_depth) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        hf, wf = features.shape[3], features.shape[4]
         grid = torch.stack((2.0 * u / (stride * wf) - 1.0, 2.0 * v / (stride * hf) - 1.0), -1)
-        grid = torch.where(valid[:, None], grid, torch.zeros_like(grid))
-        grid = grid.detach().view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
+        out.append((b, rows, torch.where(valid[:, None], grid, torch.zeros_like(grid)), valid))
+    return PointProjection(int(xyz.shape[0]), out)
+
+
+def sample_projected(projection: PointProjection, features: torch.Tensor) -> torch.Tensor:
+    """``sample_at_points``'s samples (T, M, C) of features (B, T, C, Hf, Wf) at a
+    ``project_to_features`` projection of M points."""
+    num_t, channels = features.shape[1], features.shape[2]
+    out = features.new_zeros(num_t, projection.num_points, channels)
+    dtype = features.dtype
+    for b, rows, grid, valid in projection.parts:
+        grid = grid.to(dtype).view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
         sampled = F.grid_sample(features[b], grid, mode="bilinear", align_corners=False)
         out[:, rows] = sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
     return out
