@@ -31,8 +31,9 @@ import torch
 from pcdet_ev.config import ROOT_DIR
 from pcdet_ev.utils.cli import add_debug_argument, add_overwrite_argument, repo_path, run_cli
 
-DEFAULT_CFG = "cfgs/ev_synth_models/ev3dod.yaml"
-DEFAULT_CKPT = "checkpoints/ev_synth_models/ev3dod.pth"
+# The best shipped model (docs/MODEL_ZOO.md): Small's event head blended with the live tracker.
+DEFAULT_CFG = "cfgs/ev_synth_models/ev3dod_small_track_fusion.yaml"
+DEFAULT_CKPT = "checkpoints/ev_synth_models/ev3dod_small.pth"
 STRIP_TIMES = (0, 3, 6, 9)  # label indices of the picture strip (t = 0, 0.3, 0.6, 0.9)
 MARKER = "demo"
 LOG = logging.getLogger("pcdet_ev.demo")
