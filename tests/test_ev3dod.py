@@ -129,6 +129,12 @@ def test_sample_at_points_matches_the_image_sampler():
     got = sample_at_points(pts.reshape(-1, 3), torch.arange(2).repeat_interleave(50), feats, 4.0,
                            K, T, shape)  # fmt: skip
     assert torch.allclose(got[0].view(2, 50, 4), ref, atol=1e-5)
+    # batch 1 (every point in one sample: no scatter into rows), and a sample with no points
+    one = sample_at_points(pts[1], torch.zeros(50, dtype=torch.long), feats[1:], 4.0, K[1:],
+                           T[1:], shape[1:])  # fmt: skip
+    assert one.is_contiguous() and torch.allclose(one[0], ref[1], atol=1e-5)
+    none = sample_at_points(pts[1], torch.ones(50, dtype=torch.long), feats, 4.0, K, T, shape)
+    assert torch.allclose(none[0], ref[1], atol=1e-5)
 
 
 # ---------------------------------------------------------------------------------- detector

@@ -635,7 +635,8 @@ class V3DEFHead(nn.Module):
         planned = all(level.get("plan") is not None for level in ctx["levels"])
         if planned:  # test time: every block writes its columns of one buffer
             width = sum(block.out_channels for block in self.event_pool)
-            buffer = event_features.new_zeros(num_t, ctx["query_xyz"].shape[0], width)
+            # every column is written below (empty balls as zeros)
+            buffer = event_features.new_empty(num_t, ctx["query_xyz"].shape[0], width)
             column = 0
         for level, block in zip(ctx["levels"], self.event_pool):
             key = (tuple(event_features.shape[3:]), float(stride), event_features.dtype)
@@ -1006,10 +1007,16 @@ def sample_projected(projection: PointProjection, features: torch.Tensor) -> tor
     """``sample_at_points``'s samples (T, M, C) of features (B, T, C, Hf, Wf) at a
     ``project_to_features`` projection of M points."""
     num_t, channels = features.shape[1], features.shape[2]
-    out = features.new_zeros(num_t, projection.num_points, channels)
     dtype = features.dtype
-    for b, rows, grid, valid in projection.parts:
+    parts = projection.parts
+    out = None
+    if not (len(parts) == 1 and parts[0][1].numel() == projection.num_points):
+        out = features.new_zeros(num_t, projection.num_points, channels)
+    for b, rows, grid, valid in parts:
         grid = grid.to(dtype).view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
         sampled = F.grid_sample(features[b], grid, mode="bilinear", align_corners=False)
-        out[:, rows] = sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
+        sampled = sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
+        if out is None:  # one sample holds every point, in order (batch 1)
+            return sampled.contiguous()
+        out[:, rows] = sampled
     return out
