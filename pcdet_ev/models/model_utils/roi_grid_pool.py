@@ -160,6 +160,17 @@ def _pool(x: torch.Tensor, method: str) -> torch.Tensor:
     return x.max(dim=1).values if torch.is_grad_enabled() else x.amax(dim=1)
 
 
+def _hit_pairs(idx: torch.Tensor, empty: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The (query, hit) pairs of a ball query idx (P, nsample), empty (P,) in OpenPCDet's layout
+    (the slots after a ball's hits repeat its first hit): (query (N,), source row (N,)) long, in
+    query order."""
+    hit = torch.ones_like(idx, dtype=torch.bool)
+    hit[:, 1:] = idx[:, 1:] != idx[:, :1]
+    hit &= ~empty[:, None]
+    query, slot = torch.nonzero(hit, as_tuple=True)
+    return query, idx[query, slot].long()
+
+
 def _max_pool_hits(
     rest: Sequence[nn.Module],
     table: torch.Tensor,
@@ -173,11 +184,8 @@ def _max_pool_hits(
     table (M, C) first-layer source terms, per_query (P, C) / (C,) / None, idx (P, nsample),
     empty (P,) -> (P, C_out)."""
     p = idx.shape[0]
-    hit = torch.ones_like(idx, dtype=torch.bool)
-    hit[:, 1:] = idx[:, 1:] != idx[:, :1]
-    hit &= ~empty[:, None]
-    query, slot = torch.nonzero(hit, as_tuple=True)
-    h = table.index_select(0, idx[query, slot].long())
+    query, src = _hit_pairs(idx, empty)
+    h = table.index_select(0, src)
     if per_query is not None:
         h = h - (per_query.index_select(0, query) if per_query.dim() == 2 else per_query)
     out = apply_pointwise(rest, h, owned=True)
@@ -350,11 +358,7 @@ class StackSAModuleMSG(nn.Module):
         for (idx, empty), mlp, bn in zip(groups, self.mlps, first):
             w = mlp[0].weight.flatten(1)
             scale, shift = _bn_affine(bn)
-            hit = torch.ones_like(idx, dtype=torch.bool)
-            hit[:, 1:] = idx[:, 1:] != idx[:, :1]  # padding slots repeat the first hit
-            hit &= ~empty[:, None]
-            query, slot = torch.nonzero(hit, as_tuple=True)
-            src = idx[query, slot].long()
+            query, src = _hit_pairs(idx, empty)
             src_term = F.linear(src_rel.to(w.dtype), w[:, :3]) * scale
             query_term = F.linear(query_rel.to(w.dtype), w[:, :3]) * scale - shift
             counts = torch.bincount(query, minlength=query_xyz.shape[0])  # nonzero: query order
@@ -369,9 +373,10 @@ class StackSAModuleMSG(nn.Module):
         self, plan: PoolPlan, src_features: torch.Tensor, out: Optional[torch.Tensor] = None
     ) -> torch.Tensor:
         """pooled (P, out_channels) of src_features (M, C) at the points of ``plan``, written
-        into `out` (a zeroed (P, out_channels) view, e.g. columns of a wider buffer) if given."""
+        into `out` (a (P, out_channels) view, e.g. columns of a wider buffer; every element is
+        written) if given."""
         if out is None:
-            out = src_features.new_zeros(plan.num_queries, self.out_channels)
+            out = src_features.new_empty(plan.num_queries, self.out_channels)
         start = 0
         for src, starts, const, weight, rest in zip(plan.src, plan.starts, plan.const, plan.weight,
                                                     plan.rest):  # fmt: skip

@@ -90,7 +90,7 @@ class TrackFusion:
                 if (
                     not isinstance(values, (list, tuple))
                     or len(values) != num_buckets
-                    or not all(_is_weight(v) for v in values)
+                    or not all(_is_number_in(v, 0.0, 1.0) for v in values)
                 ):
                     raise ConfigError(
                         f"{where}.EVENT_WEIGHT.{name}.{part}: expected {num_buckets} weights in "
@@ -176,15 +176,12 @@ def _score_decay(decay: Any, class_names: Sequence[str], where: str) -> Optional
             f"{where}.SCORE_DECAY: expected one rate per class of CLASS_NAMES "
             f"{list(class_names)}, got {decay!r}"
         )
-    bad = {c: v for c, v in decay.items() if not _is_rate(v)}
+    bad = {c: v for c, v in decay.items() if not _is_number_in(v, 0.0, 1e3)}
     if bad:
         raise ConfigError(f"{where}.SCORE_DECAY: expected rates >= 0 (per metre), got {bad!r}")
     return torch.tensor([0.0] + [float(decay[c]) for c in class_names])
 
 
-def _is_rate(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1e3
-
-
-def _is_weight(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0
+def _is_number_in(value: Any, low: float, high: float) -> bool:
+    """A real number (not a bool) in [low, high]."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high

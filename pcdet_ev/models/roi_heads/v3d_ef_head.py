@@ -1008,15 +1008,17 @@ def sample_projected(projection: PointProjection, features: torch.Tensor) -> tor
     ``project_to_features`` projection of M points."""
     num_t, channels = features.shape[1], features.shape[2]
     dtype = features.dtype
-    parts = projection.parts
-    out = None
-    if not (len(parts) == 1 and parts[0][1].numel() == projection.num_points):
-        out = features.new_zeros(num_t, projection.num_points, channels)
-    for b, rows, grid, valid in parts:
+
+    def sample(b: int, grid: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:  # (T, M_b, C)
         grid = grid.to(dtype).view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
         sampled = F.grid_sample(features[b], grid, mode="bilinear", align_corners=False)
-        sampled = sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
-        if out is None:  # one sample holds every point, in order (batch 1)
-            return sampled.contiguous()
-        out[:, rows] = sampled
+        return sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
+
+    parts = projection.parts
+    if len(parts) == 1 and parts[0][1].numel() == projection.num_points:
+        # One sample holds every point, in order (batch 1): no scatter into rows.
+        return sample(parts[0][0], parts[0][2], parts[0][3]).contiguous()
+    out = features.new_zeros(num_t, projection.num_points, channels)
+    for b, rows, grid, valid in parts:
+        out[:, rows] = sample(b, grid, valid)
     return out
