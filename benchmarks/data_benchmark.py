@@ -22,7 +22,7 @@ from typing import List, Optional
 import numpy as np
 import torch
 
-from pcdet_ev.config import cfg_from_yaml_file
+from pcdet_ev.config import load_config
 from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
 from pcdet_ev.datasets.dataset import REPO_ROOT
 from pcdet_ev.datasets.synthetic.__main__ import main as generate_main
@@ -45,7 +45,7 @@ def time_generation(args: argparse.Namespace, out: str) -> float:
 
 def time_batches(root: str, batches: int, batch_size: int) -> List[float]:
     """Seconds per training batch (ds[i] for batch_size samples + collate_batch)."""
-    cfg = cfg_from_yaml_file(REPO_ROOT / "cfgs/dataset_configs/ev_synth_dataset.yaml")
+    cfg = load_config(REPO_ROOT / "cfgs/dataset_configs/ev_synth_dataset.yaml")
     cfg.DATA_PATH = root
     logger = logging.getLogger("data_benchmark")
     ds = EvWaymoDataset(dataset_cfg=cfg, class_names=cfg.CLASS_NAMES, training=True, logger=logger)

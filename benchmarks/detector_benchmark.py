@@ -21,7 +21,7 @@ from typing import Callable, List
 
 import torch
 
-from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
+from pcdet_ev.config import load_config
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 
@@ -54,9 +54,7 @@ def main(argv: List[str]) -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--skip_train", action="store_true")
     args = parser.parse_args(argv)
-    cfg = cfg_from_yaml_file(args.cfg_file)
-    if args.data:
-        cfg_from_list(["DATA_CONFIG.DATA_PATH", args.data], cfg)
+    cfg = load_config(args.cfg_file, ["DATA_CONFIG.DATA_PATH", args.data] if args.data else None)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {device}")
     test_set, _, _ = build_dataloader(

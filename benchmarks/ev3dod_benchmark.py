@@ -28,7 +28,7 @@ from typing import List
 import numpy as np
 import torch
 
-from pcdet_ev.config import ROOT_DIR, cfg_from_list, cfg_from_yaml_file
+from pcdet_ev.config import ROOT_DIR, load_config
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
@@ -39,11 +39,9 @@ from detector_benchmark import timed  # noqa: E402  (the same warm-up + synchron
 
 
 def bench_config(cfg_file: str, ckpt: str, args: argparse.Namespace, device: torch.device):
-    cfg = cfg_from_yaml_file(cfg_file)
+    cfg = load_config(cfg_file, ["DATA_CONFIG.DATA_PATH", args.data] if args.data else None)
     cfg.DATA_CONFIG.EVENTS.OUTPUT = ["events"]  # raw events: the grid is part of the step
     cfg.DATA_CONFIG.BLIND_TIMES.test = [args.t]
-    if args.data:
-        cfg_from_list(["DATA_CONFIG.DATA_PATH", args.data], cfg)
     test_set, _, _ = build_dataloader(
         cfg.DATA_CONFIG, cfg.CLASS_NAMES, 1, False, workers=0, training=False
     )

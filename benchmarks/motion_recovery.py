@@ -27,9 +27,9 @@ from typing import Dict, List
 import numpy as np
 import torch
 
-from pcdet_ev.evaluation.association import nearest_same_class
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time
 from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
+from pcdet_ev.tracking.association import nearest_same_class
 from pcdet_ev.utils.frames import frame_id_of
 from pcdet_ev.utils.safe_pickle import load_pickle
 

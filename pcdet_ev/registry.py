@@ -30,7 +30,7 @@ import inspect
 from collections.abc import Mapping
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Set
 
-from .config import ConfigError
+from .config.errors import ConfigError
 
 __all__ = [
     "BACKBONE_2D",

@@ -17,8 +17,8 @@ import pytest
 from PIL import Image
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
-from pcdet_ev.evaluation.association import wrap_angle
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
+from pcdet_ev.tracking.association import wrap_angle
 from pcdet_ev.utils.box_utils import boxes_to_corners_3d
 from pcdet_ev.utils.calibration import Calibration
 

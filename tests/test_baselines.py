@@ -21,19 +21,9 @@ from helpers import (
     turning_motion,
 )
 
-from pcdet_ev.evaluation.association import (
-    associate_boxes,
-    nearest_same_class,
-    relative_transform,
-    transform_boxes,
-    wrap_angle,
-    wrap_half_turn,
-)
 from pcdet_ev.evaluation.baselines import (
     detections_at_time,
-    extrapolate_ctrv,
     gt_detections,
-    interpolate_boxes,
     offline_box_interp,
     online_const_velocity,
     online_hold,
@@ -41,6 +31,15 @@ from pcdet_ev.evaluation.baselines import (
 )
 from pcdet_ev.evaluation.blind_time import BLIND_TIMES, evaluate_blind_time
 from pcdet_ev.evaluation.waymo_metric import compute_waymo_metrics
+from pcdet_ev.tracking.association import (
+    associate_boxes,
+    nearest_same_class,
+    relative_transform,
+    transform_boxes,
+    wrap_angle,
+    wrap_half_turn,
+)
+from pcdet_ev.tracking.motion import extrapolate_ctrv, interpolate_boxes
 
 
 def assert_boxes_close(pred, gt, atol=1e-9):

@@ -21,11 +21,11 @@ from pcdet_ev.config import (
     cfg_from_yaml_file,
     import_custom_modules,
     log_config_to_file,
-    main,
     save_config_to_file,
 )
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+PRINT_CONFIG = REPO_ROOT / "tools" / "print_config.py"
 
 
 def write(path: Path, text: str) -> Path:
@@ -45,7 +45,7 @@ def search_root(tmp_path, monkeypatch):
     """A fake repo root with a cfgs/ folder, used as the fallback lookup instead of the repo."""
     root = tmp_path / "fake_repo"
     (root / "cfgs").mkdir(parents=True)
-    monkeypatch.setattr(config_mod, "CONFIG_SEARCH_ROOTS", [root, root / "cfgs"])
+    monkeypatch.setattr(config_mod.loader, "CONFIG_SEARCH_ROOTS", [root, root / "cfgs"])
     return root
 
 
@@ -161,7 +161,7 @@ def test_including_dir_wins_over_search_roots(tmp_path, search_root):
 
 def test_default_search_roots_are_the_repo():
     assert config_mod.ROOT_DIR == REPO_ROOT
-    assert (config_mod.ROOT_DIR / "pcdet_ev" / "config.py").is_file()
+    assert (config_mod.ROOT_DIR / "pcdet_ev" / "config" / "loader.py").is_file()
     assert config_mod.CONFIG_SEARCH_ROOTS == [REPO_ROOT, REPO_ROOT / "cfgs"]
 
 
@@ -586,7 +586,7 @@ def test_save_config_converts_paths_and_tuples(tmp_path):
 
 def run_cli(args, cwd):
     return subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", *args],
+        [sys.executable, str(PRINT_CONFIG), *args],
         cwd=cwd,
         capture_output=True,
         text=True,
@@ -622,12 +622,17 @@ def test_cli_error_is_one_stderr_line_and_exit_2(tmp_path, text, extra, fragment
 
 
 def test_main_in_process(tmp_path, capsys):
+    import importlib.util
+
+    from pcdet_ev.utils.cli import run_cli as run_tool_cli
+
+    spec = importlib.util.spec_from_file_location("print_config", PRINT_CONFIG)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
     f = write(tmp_path / "c.yaml", "A: 1\nB: {C: true}\n")
-    main([str(f), "--set", "B.C", "False"])
+    assert run_tool_cli(tool.main, [str(f), "--set", "B.C", "False"]) == 0
     assert yaml.safe_load(capsys.readouterr().out) == {"A": 1, "B": {"C": False}}
-    with pytest.raises(SystemExit) as info:
-        main([str(f), "--set", "A"])
-    assert info.value.code == 2
+    assert run_tool_cli(tool.main, [str(f), "--set", "A"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --set needs KEY VALUE pairs")
 
@@ -689,7 +694,7 @@ def test_describe_prints_a_modules_declared_keys(tmp_path):
     import sys
 
     res = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", "--describe", "CenterHead"],
+        [sys.executable, str(PRINT_CONFIG), "--describe", "CenterHead"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -700,7 +705,7 @@ def test_describe_prints_a_modules_declared_keys(tmp_path):
     for key in ("SHARED_CONV_CHANNEL", "TARGET_ASSIGNER_CONFIG", "POST_PROCESSING"):
         assert f"  {key}: " in res.stdout
     bad = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", "--describe", "CenterHeed"],
+        [sys.executable, str(PRINT_CONFIG), "--describe", "CenterHeed"],
         cwd=tmp_path,
         capture_output=True,
         text=True,

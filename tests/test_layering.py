@@ -87,3 +87,143 @@ def test_no_module_imports_a_private_name_from_another_module():
                         where = f"{path.relative_to(ROOT)}:{node.lineno}"
                         leaks.append(f"{where} imports {alias.name} from {node.module}")
     assert not leaks, "\n".join(leaks)
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _import_graph() -> dict:
+    """{module: {pcdet_ev modules it imports}} from every import statement of the package,
+    those inside functions included (a lazy import still closes a circle: it only hides it
+    until the function runs). `from pkg import name` counts as importing pkg.name when that is
+    a module, else pkg."""
+    import ast
+
+    files = {_module_name(p): p for p in sorted((ROOT / "pcdet_ev").rglob("*.py"))}
+    graph = {}
+    for name, path in files.items():
+        is_package = path.name == "__init__.py"
+        package = name if is_package else name.rsplit(".", 1)[0]
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - (node.level - 1)]
+                    module = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    module = node.module or ""
+                for alias in node.names:
+                    sub = f"{module}.{alias.name}"
+                    targets.append(sub if sub in files else module)
+            for target in targets:
+                while target and target not in files:  # `import a.b.c` of a package path
+                    target = target.rpartition(".")[0]
+                if target.startswith("pcdet_ev") and target != name:
+                    edges.add(target)
+        graph[name] = edges
+    return graph
+
+
+def _cycles(graph: dict) -> list:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circle_anywhere_in_the_package():
+    """Every module's imports, lazy ones included, form no circle: each module can be read
+    (and imported) without the modules that import it."""
+    cycles = _cycles(_import_graph())
+    assert not cycles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_import_graph_sees_relative_and_lazy_imports():
+    """The walker itself: a known relative import and a known lazy (in-function) import."""
+    graph = _import_graph()
+    assert "pcdet_ev.tracking.kalman" in graph["pcdet_ev.evaluation.baselines"]
+    assert "pcdet_ev.tracking.association" in graph["pcdet_ev.tracking.kalman"]
+    assert "pcdet_ev.datasets" in graph["pcdet_ev.training.track_prior"]  # inside a function
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+@pytest.mark.parametrize(
+    "layer, forbidden",
+    [
+        ("pcdet_ev.runtime", ["pcdet_ev.training"]),
+        (
+            "pcdet_ev.tracking",
+            [
+                "pcdet_ev.datasets",
+                "pcdet_ev.evaluation",
+                "pcdet_ev.models",
+                "pcdet_ev.runtime",
+                "pcdet_ev.training",
+            ],
+        ),
+    ],
+)
+def test_layer_imports_nothing_from_the_layers_above_it(layer, forbidden):
+    """docs/ARCHITECTURE.md's rules on the static graph (lazy imports included)."""
+    graph = _import_graph()
+    leaks = [
+        f"{module} imports {target}"
+        for module, targets in sorted(graph.items())
+        if _under([module], layer)
+        for target in sorted(targets)
+        if any(_under([target], bad) for bad in forbidden)
+    ]
+    assert not leaks, "\n".join(leaks)
+
+
+def test_every_config_is_loaded_through_the_one_door():
+    """Outside pcdet_ev/config/, the package, the tools and the benchmarks load configs with
+    `pcdet_ev.config.load_config` (CUSTOM_IMPORTS and the key checks included), never the
+    bare YAML reader."""
+    import ast
+
+    calls = []
+    for folder in ("pcdet_ev", "tools", "benchmarks"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if (ROOT / "pcdet_ev" / "config") in path.parents:
+                continue
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.Call):
+                    func = node.func
+                    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+                    if name == "cfg_from_yaml_file":
+                        calls.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not calls, "cfg_from_yaml_file outside the config layer:\n" + "\n".join(calls)

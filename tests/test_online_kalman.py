@@ -17,7 +17,6 @@ from helpers import (
     planar_pose,
 )
 
-from pcdet_ev.evaluation.association import wrap_angle
 from pcdet_ev.evaluation.baselines import (
     BASELINES,
     gt_detections,
@@ -25,9 +24,10 @@ from pcdet_ev.evaluation.baselines import (
     online_hold,
     online_kalman,
     online_kalman_motion,
-    turn_matrices,
 )
 from pcdet_ev.evaluation.blind_time import BLIND_TIMES
+from pcdet_ev.tracking.association import wrap_angle
+from pcdet_ev.tracking.kalman import turn_matrices
 
 
 def _centre_errors(preds, infos, frame_id, time_index):

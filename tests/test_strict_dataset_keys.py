@@ -1,7 +1,7 @@
 """Strict DATA_CONFIG keys (pcdet_ev.datasets.dataset_config) and a real GENERATOR section.
 
 A misspelled key at any level of a dataset config fails with one line naming the file, the key
-path and the allowed keys: when the dataset is built, when a tool or `python -m pcdet_ev.config`
+path and the allowed keys: when the dataset is built, when a tool or `tools/print_config.py`
 loads the config, and when the generator reads GENERATOR. Every shipped config passes.
 """
 
@@ -26,6 +26,7 @@ from pcdet_ev.datasets.synthetic.writer import sequence_names, write_dataset
 from pcdet_ev.registry import DATASET
 
 EV_SYNTH = ROOT_DIR / "cfgs" / "dataset_configs" / "ev_synth_dataset.yaml"
+PRINT_CONFIG = ROOT_DIR / "tools" / "print_config.py"
 SHIPPED = sorted((ROOT_DIR / "cfgs").rglob("*.yaml"))
 
 
@@ -155,7 +156,7 @@ def test_unknown_dataset_class_loads_and_prints_unchecked(tmp_path):
         """,
     )
     res = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", str(path)],
+        [sys.executable, str(PRINT_CONFIG), str(path)],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -177,7 +178,7 @@ def test_cli_rejects_a_typo_in_one_line_naming_the_file(tmp_path):
         """,
     )
     res = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", str(path)],
+        [sys.executable, str(PRINT_CONFIG), str(path)],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -190,7 +191,7 @@ def test_cli_rejects_a_typo_in_one_line_naming_the_file(tmp_path):
 
 def test_describe_prints_a_datasets_nested_keys(tmp_path):
     res = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", "--describe", "EvWaymoDataset"],
+        [sys.executable, str(PRINT_CONFIG), "--describe", "EvWaymoDataset"],
         cwd=tmp_path,
         capture_output=True,
         text=True,

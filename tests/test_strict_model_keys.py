@@ -1,7 +1,7 @@
-"""Strict MODEL and OPTIMIZATION keys at load (pcdet_ev.training.tool_utils.check_loaded_config).
+"""Strict MODEL and OPTIMIZATION keys at load (pcdet_ev.config.check_loaded_config).
 
 A misspelled key in a model section, at its top or nested (a head's LOSS_CONFIG, TARGET_CONFIG,
-ROI_GRID_POOL ...), or in OPTIMIZATION fails when a tool or `python -m pcdet_ev.config` loads the
+ROI_GRID_POOL ...), or in OPTIMIZATION fails when a tool or `tools/print_config.py` loads the
 config, in one line naming the file, the key path and the allowed keys: before any dataset or
 tensor is built. Every shipped config passes.
 """
@@ -14,10 +14,10 @@ import textwrap
 
 import pytest
 
-from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_yaml_file
-from pcdet_ev.training.tool_utils import check_loaded_config
+from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_yaml_file, check_loaded_config
 
 MODELS = ROOT_DIR / "cfgs" / "ev_synth_models"
+PRINT_CONFIG = ROOT_DIR / "tools" / "print_config.py"
 SHIPPED = sorted((ROOT_DIR / "cfgs").rglob("*.yaml"))
 
 # (config, where the typo goes, text the message starts with after the file, an allowed key)
@@ -143,7 +143,7 @@ def test_cli_rejects_a_nested_head_typo_in_one_line(tmp_path):
         encoding="utf-8",
     )
     res = subprocess.run(
-        [sys.executable, "-m", "pcdet_ev.config", str(path)],
+        [sys.executable, str(PRINT_CONFIG), str(path)],
         cwd=tmp_path,
         capture_output=True,
         text=True,

@@ -23,7 +23,7 @@ from helpers import (
 
 from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
-from pcdet_ev.evaluation.baselines import gt_detections, kalman_motion_prior
+from pcdet_ev.evaluation.baselines import gt_detections
 from pcdet_ev.evaluation.track_fusion import (
     fit_score_decay,
     fit_track_fusion,
@@ -33,7 +33,8 @@ from pcdet_ev.evaluation.track_fusion import (
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.model_utils.track_fusion import TrackFusion
 from pcdet_ev.models.roi_heads.v3d_ef_head import decode_motion, encode_motion, prior_codes
-from pcdet_ev.training.track_prior import needs_track_prior
+from pcdet_ev.tracking.kalman import kalman_motion_prior
+from pcdet_ev.tracking.track_prior import needs_track_prior
 from pcdet_ev.utils.frames import frame_id_of
 
 CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"

@@ -25,13 +25,14 @@ from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.datasets.augmentor import DataAugmentor
 from pcdet_ev.datasets.dataset import augmented_track_prior
-from pcdet_ev.evaluation.baselines import gt_detections, kalman_motion_prior
+from pcdet_ev.evaluation.baselines import gt_detections
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.roi_heads.v3d_ef_head import (
     PRIOR_MATCH_DISTANCE,
     encode_motion,
     prior_codes,
 )
+from pcdet_ev.tracking.kalman import kalman_motion_prior
 from pcdet_ev.utils.frames import frame_id_of
 
 CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"

@@ -36,7 +36,7 @@ from typing import Dict, List, Optional
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pcdet_ev.config import cfg_from_yaml_file  # noqa: E402
+from pcdet_ev.config import load_config  # noqa: E402
 from pcdet_ev.datasets.validation import read_split_file  # noqa: E402
 from pcdet_ev.evaluation.reports import format_results_table  # noqa: E402
 from pcdet_ev.utils.cli import add_debug_argument, run_cli  # noqa: E402
@@ -173,7 +173,7 @@ def write_table(results: List[Dict[str, object]], args: argparse.Namespace, clas
 
 def main(argv: Optional[List[str]] = None) -> None:
     args = parse_args(argv)
-    cfg = cfg_from_yaml_file(args.cfg_file)
+    cfg = load_config(args.cfg_file)
     data = Path(args.data or cfg.DATA_CONFIG.DATA_PATH)
     data = data if data.is_absolute() else ROOT / data
     view = make_data_view(data, Path(args.out_dir) / "data", args.train_sequences,

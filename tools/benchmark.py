@@ -144,9 +144,9 @@ def _data_root(args, cfg_file: Path) -> Path:
     """--data, else the config's DATA_PATH when it has a val split, else a generated sequence."""
     if args.data:
         return repo_path(args.data)
-    from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.config import load_config
 
-    root = Path(cfg_from_yaml_file(str(cfg_file)).DATA_CONFIG.DATA_PATH)
+    root = Path(load_config(cfg_file).DATA_CONFIG.DATA_PATH)
     root = root if root.is_absolute() else ROOT_DIR / root
     if (root / "ImageSets" / "val_sample.txt").is_file():
         return root

@@ -126,7 +126,7 @@ def gt_boxes(info: Dict[str, Any], k: int, class_names: List[str]) -> np.ndarray
 
 def pictures(out_dir: Path, run: Dict[str, Any], scores: Dict[str, Any], class_names, args):
     """strip.png, boxes.gif, bev.png and ap_vs_time.png."""
-    from pcdet_ev.evaluation.association import relative_transform, transform_boxes
+    from pcdet_ev.tracking.association import relative_transform, transform_boxes
     from pcdet_ev.visualization.demo_plots import (
         StripPanel,
         ap_vs_time_plot,

@@ -69,13 +69,11 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Path]:
     out_dir = check_output_dir(args.out, args.overwrite, marker=MARKER)
 
     from pcdet_ev import datasets  # noqa: F401  (registers the dataset classes)
-    from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
+    from pcdet_ev.config import load_config
     from pcdet_ev.registry import DATASET
     from pcdet_ev.visualization import plot_bev, plot_image_overlay
 
-    cfg = cfg_from_yaml_file(args.cfg)
-    if args.set_cfgs:
-        cfg_from_list(args.set_cfgs, cfg)
+    cfg = load_config(args.cfg, args.set_cfgs)
     data_cfg = cfg.get("DATA_CONFIG", cfg)  # a model config nests the dataset config
     times = sorted({0.0, float(args.blind_time)})
     data_cfg["DATA_SPLIT"] = {"train": args.split, "test": args.split}

@@ -14,7 +14,7 @@ A subclass implements `__len__` and `__getitem__`, builds the raw sample and cal
     blind_times   optional (T,) float32; ego_motion optional (T, 3) float32 [dx, dy, dyaw] of
                   the LiDAR at each blind time in the t = 0 LiDAR frame (odometry);
                   anything else is passed through. With a `track_prior` table set (a dict
-                  frame_id -> (K, 10) float32, pcdet_ev.training.track_prior), `prepare_data`
+                  frame_id -> (K, 10) float32, pcdet_ev.tracking.track_prior), `prepare_data`
                   adds the frame's rows as `track_prior`.
 
 `prepare_data` (in this order): augmentor (training; adds `aug_matrix (4, 4)` float64 and
@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
+from ..tracking.track_prior import TRACK_PRIOR_WIDTH
 from ..utils.common_utils import limit_period
 from .augmentor import DataAugmentor
 from .collate import COLLATE_RULES
@@ -71,9 +72,6 @@ def augmented_track_prior(prior: np.ndarray, aug_matrix: np.ndarray) -> np.ndarr
     rows[:, 3:6] = rows[:, 3:6] @ a[:3, :3].T
     rows[:, 6] *= np.sign(np.linalg.det(a[:2, :2]))
     return rows.astype(np.float32)
-
-
-TRACK_PRIOR_WIDTH = 10
 
 
 class DatasetTemplate(torch.utils.data.Dataset):

@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
 
-from ..config import ConfigError
+from ..config.errors import ConfigError
 
 __all__ = [
     "GENERATOR_KEYS",

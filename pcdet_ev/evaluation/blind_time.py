@@ -26,7 +26,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..utils.array_utils import as_numpy
+from ..tracking.detections import check_box_array, check_detections, check_field_1d
 
 # frame ids / label times live in utils.frames (datasets use them too); re-exported here
 from ..utils.frames import BLIND_TIMES, frame_id_of, index_to_time, time_to_index
@@ -35,57 +35,6 @@ DEFAULT_CLASSES: Tuple[str, ...] = ("Vehicle", "Pedestrian", "Cyclist")
 
 MetricFn = Callable[[List[dict], List[dict], Sequence[str]], Dict[str, float]]
 PredKey = Tuple[str, int]
-
-
-def _check_1d(value: Any, where: str, field: str, length: Optional[int]) -> np.ndarray:
-    try:
-        arr = as_numpy(value, f"{where}: field '{field}'")
-    except TypeError as err:
-        raise ValueError(str(err)) from err
-    if arr.ndim == 0:
-        arr = arr.reshape(1)
-    if arr.ndim != 1:
-        raise ValueError(f"{where}: field '{field}': expected shape (K,), got {arr.shape}")
-    if length is not None and len(arr) != length:
-        raise ValueError(
-            f"{where}: field '{field}': expected {length} values (one per box), got {len(arr)}"
-        )
-    return arr
-
-
-def _check_boxes(value: Any, where: str, field: str) -> np.ndarray:
-    try:
-        arr = as_numpy(value, f"{where}: field '{field}'", dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{where}: field '{field}': not a numeric array ({err})") from err
-    if arr.ndim == 2 and arr.shape[0] == 0:
-        arr = arr.reshape(0, max(arr.shape[1], 7))
-    elif arr.size == 0:
-        arr = arr.reshape(0, 7)
-    if arr.ndim != 2 or arr.shape[1] < 7:
-        raise ValueError(f"{where}: field '{field}': expected shape (K, >=7), got {arr.shape}")
-    if not np.all(np.isfinite(arr[:, :7])):
-        raise ValueError(f"{where}: field '{field}': contains non-finite values")
-    return arr
-
-
-def check_detections(det: Any, where: str) -> Dict[str, np.ndarray]:
-    """Validates one detection dict {name (K,), score (K,), boxes_lidar (K, >=7)}.
-
-    Returns {name (K,) str, score (K,) float64, boxes_lidar (K, 7) float64}; `where` names the
-    entry in error messages.
-    """
-    if not isinstance(det, Mapping):
-        raise ValueError(f"{where}: expected a dict, got {type(det).__name__}")
-    for field in ("name", "score", "boxes_lidar"):
-        if field not in det:
-            raise ValueError(f"{where}: missing field '{field}' (has {sorted(map(str, det))})")
-    boxes = _check_boxes(det["boxes_lidar"], where, "boxes_lidar")
-    names = _check_1d(det["name"], where, "name", len(boxes)).astype(str)
-    scores = _check_1d(det["score"], where, "score", len(boxes))
-    if not np.issubdtype(scores.dtype, np.number) or not np.all(np.isfinite(scores)):
-        raise ValueError(f"{where}: field 'score': expected finite numbers, got {scores[:5]}")
-    return {"name": names, "score": scores.astype(np.float64), "boxes_lidar": boxes[:, :7]}
 
 
 def prediction_time_index(pred: Mapping[str, Any], where: str, num_steps: int = 10) -> int:
@@ -172,7 +121,7 @@ def prediction_from_output(
     for field in ("pred_boxes", "pred_scores", "pred_labels"):
         if field not in output:
             raise ValueError(f"{where}: missing field '{field}'")
-    labels = _check_1d(output["pred_labels"], where, "pred_labels", None).astype(np.int64)
+    labels = check_field_1d(output["pred_labels"], where, "pred_labels", None).astype(np.int64)
     if len(labels) and (labels.min() < 1 or labels.max() > len(class_names)):
         raise ValueError(
             f"{where}: field 'pred_labels': expected 1-based labels in [1, {len(class_names)}] "
@@ -207,18 +156,18 @@ def _gt_anno(info: Mapping[str, Any], index: int, where: str) -> Dict[str, np.nd
     for field in ("name", "gt_boxes_lidar", "num_points_in_gt"):
         if field not in anno:
             raise ValueError(f"{where}: missing field '{field}' (has {sorted(map(str, anno))})")
-    boxes = _check_boxes(anno["gt_boxes_lidar"], where, "gt_boxes_lidar")
+    boxes = check_box_array(anno["gt_boxes_lidar"], where, "gt_boxes_lidar")
     out = {
-        "name": _check_1d(anno["name"], where, "name", len(boxes)).astype(str),
+        "name": check_field_1d(anno["name"], where, "name", len(boxes)).astype(str),
         "gt_boxes_lidar": boxes,
-        "num_points_in_gt": _check_1d(
+        "num_points_in_gt": check_field_1d(
             anno["num_points_in_gt"], where, "num_points_in_gt", len(boxes)
         ).astype(np.int64),
     }
     if "difficulty" in anno and anno["difficulty"] is not None:
-        out["difficulty"] = _check_1d(anno["difficulty"], where, "difficulty", len(boxes)).astype(
-            np.int64
-        )
+        out["difficulty"] = check_field_1d(
+            anno["difficulty"], where, "difficulty", len(boxes)
+        ).astype(np.int64)
     return out
 
 

@@ -28,8 +28,8 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
-from .association import nearest_same_class, wrap_half_turn
-from .baselines import kalman_motion_prior
+from ..tracking.association import nearest_same_class, wrap_half_turn
+from ..tracking.kalman import kalman_motion_prior
 from .blind_time import evaluate_blind_time, frame_id_of
 from .reports import metric_key
 

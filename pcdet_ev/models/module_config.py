@@ -28,7 +28,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, Optional
 
-from ..config import ConfigError
+from ..config.errors import ConfigError
+from .post_processing_config import check_post_processing_cfg
 
 __all__ = ["check_model_keys", "check_module_cfg", "describe_module", "section_keys"]
 
@@ -75,7 +76,6 @@ def check_model_keys(cfg: Mapping, where: str = "") -> None:
     starts with `where` (the config file) when given. No MODEL, or a DETECTOR NAME pcdet_ev
     does not have, checks nothing."""
     from ..registry import DETECTOR, UnknownModuleError
-    from .detectors.detector3d_template import check_post_processing_cfg
 
     model = cfg.get("MODEL") if isinstance(cfg, Mapping) else None
     if not isinstance(model, Mapping) or not isinstance(model.get("NAME"), str):

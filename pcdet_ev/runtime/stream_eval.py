@@ -33,9 +33,14 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from pcdet_ev.evaluation.association import associate_boxes, relative_transform, transform_boxes
-from pcdet_ev.evaluation.baselines import DEFAULT_MAX_DISTANCE, extrapolate_ctrv
 from pcdet_ev.evaluation.blind_time import frame_id_of
+from pcdet_ev.tracking.association import (
+    DEFAULT_MAX_DISTANCE,
+    associate_boxes,
+    relative_transform,
+    transform_boxes,
+)
+from pcdet_ev.tracking.motion import extrapolate_ctrv
 
 from .replay import StreamFrame, event_chunks, read_stream_frame
 from .streaming_detector import StreamingDetector

@@ -41,15 +41,15 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from pcdet_ev.config import cfg_from_list, cfg_from_yaml_file
+from pcdet_ev.config import load_config
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
 from pcdet_ev.datasets.events import as_timestamp_us
-from pcdet_ev.evaluation.association import check_pose
-from pcdet_ev.evaluation.baselines import KalmanTracker, track_motion_rows
-from pcdet_ev.evaluation.blind_time import check_detections
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
-from pcdet_ev.training.track_prior import needs_track_prior, stage1_detections, track_prior_rows
+from pcdet_ev.tracking.association import check_pose
+from pcdet_ev.tracking.detections import check_detections
+from pcdet_ev.tracking.kalman import KalmanTracker, track_motion_rows
+from pcdet_ev.tracking.track_prior import needs_track_prior, stage1_detections, track_prior_rows
 from pcdet_ev.utils.calibration import Calibration
 
 from .event_buffer import EventBuffer, EventStreamStats
@@ -131,7 +131,7 @@ class StreamingDetector:
         self.model = model.eval()
         self.dataset = dataset
         # MOTION_PRIOR / TRACK_FUSION: the Kalman tracker of the pushed frames' stage-1 boxes, as
-        # the batch tables build it (pcdet_ev.training.track_prior); it needs each frame's pose
+        # the batch tables build it (pcdet_ev.tracking.track_prior); it needs each frame's pose
         self.tracker = KalmanTracker() if needs_track_prior(model) else None
         self.device = torch.device(device)
         self.period_us = int(round(dataset.period_us))
@@ -173,9 +173,7 @@ class StreamingDetector:
         from pcdet_ev.models import build_network  # models import the registries' modules
 
         logger = logger or logging.getLogger(__name__)
-        cfg = cfg_from_yaml_file(str(cfg_file))
-        if set_cfgs:
-            cfg_from_list(list(set_cfgs), cfg)
+        cfg = load_config(cfg_file, set_cfgs)
         name = cfg.DATA_CONFIG.get("DATASET")
         dataset_cls = DATASET.get(name) if isinstance(name, str) and name in DATASET else None
         if dataset_cls is None or not issubclass(dataset_cls, EvWaymoDataset):

@@ -8,6 +8,8 @@ from typing import Any, List, Optional, Tuple
 import torch
 import torch.distributed as dist
 
+from ..utils.common_utils import unwrap_model  # noqa: F401  (one home; re-exported)
+
 __all__ = ["gather_objects", "get_dist_info", "init_dist_pytorch", "model_device", "unwrap_model"]
 
 
@@ -58,8 +60,3 @@ def gather_objects(obj: Any) -> List[Any]:
     out: List[Any] = [None] * world
     dist.all_gather_object(out, obj)
     return out
-
-
-def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
-    """The model inside a DistributedDataParallel wrapper (itself otherwise)."""
-    return model.module if hasattr(model, "module") else model

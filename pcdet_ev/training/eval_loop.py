@@ -16,7 +16,6 @@ the table.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import pickle
@@ -38,6 +37,7 @@ from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_me
 from ..models.builder import load_data_to_gpu
 from ..utils.safe_pickle import dump_pickle_atomic, load_pickle
 from .distributed import gather_objects, get_dist_info, unwrap_model
+from .fingerprint import active_fingerprint
 from .track_prior import attach_track_prior
 
 __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
@@ -115,8 +115,8 @@ def oracle_predictions(
     frame with the two poses; t = 0 reuses the active-time predictions `annos`."""
     from tqdm import tqdm
 
-    from ..evaluation.association import relative_transform, transform_boxes
     from ..evaluation.baselines import oracle_sensor
+    from ..tracking.association import relative_transform, transform_boxes
 
     by_frame = {a["frame_id"]: a for a in annos}
     index_of = {frame_id_of(info): k for k, info in enumerate(dataset.infos)}
@@ -199,37 +199,6 @@ def score_predictions(
     if oracle is not None:
         blind["oracle_sensor"] = evaluate_blind_time(infos, oracle, class_names, warn=False)
     return {"active_time": active, "blind_time": blind}
-
-
-def active_fingerprint(model: torch.nn.Module, dataset: Any) -> str:
-    """sha1 of what the active-time detections depend on: the stage-1 weights (those of
-    `model.active_state_dict()` where the model has it, e.g. Ev3DOD's frozen stage 1) and the
-    dataset's frames and point / image processing, so a stage-1 detector and an Ev3DOD built on
-    it share their `oracle_sensor` predictions."""
-    model = unwrap_model(model)
-    state = model.active_state_dict() if hasattr(model, "active_state_dict") else model.state_dict()
-    digest = hashlib.sha1()
-    for key in sorted(state):
-        if key == "global_step":
-            continue
-        digest.update(key.encode())
-        digest.update(state[key].detach().float().cpu().numpy().tobytes())
-    cfg = dataset.dataset_cfg
-    facts = {
-        "root": str(Path(dataset.root_path).resolve()),
-        "frames": [frame_id_of(info) for info in dataset.infos],
-        **{
-            k: cfg.get(k)
-            for k in (
-                "POINT_CLOUD_RANGE",
-                "DATA_PROCESSOR",
-                "POINT_FEATURE_ENCODING",
-                "IMAGE_SCALE",
-            )
-        },
-    }
-    digest.update(json.dumps(facts, sort_keys=True, default=str).encode())
-    return digest.hexdigest()[:16]
 
 
 def cached_oracle_predictions(

@@ -54,7 +54,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from ..config import ConfigError
+from ..config.errors import ConfigError
 
 __all__ = [
     "OPTIMIZATION_KEYS",

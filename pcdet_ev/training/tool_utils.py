@@ -10,18 +10,12 @@ import sys
 from pathlib import Path
 from typing import Any, Optional, Tuple
 
-from ..config import (
-    ROOT_DIR,
-    cfg_from_list,
-    cfg_from_yaml_file,
-    import_custom_modules,
-)
+from ..config import ROOT_DIR, load_config
 from ..utils.cli import add_debug_argument, run_cli
 
 __all__ = [
     "add_common_arguments",
     "add_oracle_cache_argument",
-    "check_loaded_config",
     "experiment_dir",
     "load_tool_config",
     "oracle_cache_dir",
@@ -99,30 +93,10 @@ def track_prior_cache_dir(args: argparse.Namespace) -> Optional[Path]:
     return None if cache is None else cache.parent / "track_prior"
 
 
-def check_loaded_config(cfg: Any, where: str = "") -> None:
-    """Every declared key of a loaded config, at load: DATA_CONFIG against its DATASET class,
-    MODEL against its DETECTOR and each section's module, OPTIMIZATION against the optimizer
-    builder's keys. One-line ConfigError naming `where` (the file), the key path and the
-    allowed keys; names pcdet_ev does not have are left to fail when built."""
-    from ..datasets.dataset_config import check_config_keys
-    from ..models.module_config import check_model_keys
-    from .optimization import check_optimization_cfg
-
-    check_config_keys(cfg, where=where)
-    check_model_keys(cfg, where=where)
-    if isinstance(cfg, dict) and cfg.get("OPTIMIZATION") is not None:
-        check_optimization_cfg(cfg["OPTIMIZATION"], where=where)
-
-
 def load_tool_config(args: argparse.Namespace) -> Any:
-    """The resolved config (+ `--set`), with CUSTOM_IMPORTS imported and every declared key
-    checked (`check_loaded_config`, ConfigError naming the file); TAG and EXP_GROUP_PATH set as
-    OpenPCDet's train.py does."""
-    cfg = cfg_from_yaml_file(args.cfg_file)
-    if args.set_cfgs:
-        cfg_from_list(args.set_cfgs, cfg)
-    import_custom_modules(cfg)
-    check_loaded_config(cfg, where=str(args.cfg_file))  # the file named; building checks too
+    """`pcdet_ev.config.load_config` of --cfg_file and --set, with TAG and EXP_GROUP_PATH set
+    as OpenPCDet's train.py does."""
+    cfg = load_config(args.cfg_file, args.set_cfgs)
     path = Path(args.cfg_file)
     parts = path.with_suffix("").parts
     if "cfgs" in parts:  # the path below the last cfgs/ folder, as OpenPCDet's output layout

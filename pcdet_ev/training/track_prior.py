@@ -1,15 +1,11 @@
-"""The tracker motion prior of a MOTION_PRIOR head: per active frame, every stage-1 detection's
-Kalman track motion (``evaluation.baselines.kalman_motion_prior``, online: the past frames of
-the sequence only).
+"""The track-prior table of a split (``tracking.track_prior``: per active frame, every
+stage-1 detection's Kalman track motion), computed with the frozen stage 1 and cached.
 
 ``track_prior_table`` runs the frozen stage 1 once over a split (test-mode processing: no
 augmentation, the frames as a user's detector sees them), walks the tracker over each sequence
-and returns ``{frame_id: (K, 10) float32 [x, y, z, vx, vy, vz, yaw_rate, confirmed, label,
-hits]}`` (the detection's centre, its track's velocity in m per period and yaw rate in rad per
-period in that frame's LiDAR frame, confirmed 1 for a track of >= 2 updates, the 1-based label,
-the track's number of updates; 0 for a tentative track). The
-table is cached under ``cache_dir/<active_fingerprint>.pkl`` (the stage-1 weights, the split's
-frames and processing), so a training and every test of the same stage 1 share it.
+and returns the table (``tracking.track_prior_from_detections``). The table is cached under
+``cache_dir/<active_fingerprint>.pkl`` (the stage-1 weights, the split's frames and
+processing), so a training and every test of the same stage 1 share it.
 ``attach_track_prior`` sets it on a dataset (``DatasetTemplate.track_prior``), whose samples
 then carry ``track_prior`` (augmented with the boxes in training).
 """
@@ -19,47 +15,25 @@ from __future__ import annotations
 import copy
 import logging
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence
+from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
 import torch
 
-from ..datasets.dataset import TRACK_PRIOR_WIDTH
-from ..evaluation.baselines import kalman_motion_prior
-from ..evaluation.blind_time import frame_id_of
 from ..models.builder import load_data_to_gpu
+from ..tracking.track_prior import (
+    TRACK_PRIOR_WIDTH,
+    needs_track_prior,
+    stage1_detections,
+    track_prior_from_detections,
+)
+from ..utils.common_utils import unwrap_model
+from ..utils.frames import frame_id_of
 from ..utils.safe_pickle import dump_pickle_atomic, load_pickle
-from .distributed import get_dist_info, unwrap_model
+from .distributed import get_dist_info
+from .fingerprint import active_fingerprint
 
-__all__ = [
-    "attach_track_prior",
-    "needs_track_prior",
-    "stage1_detections",
-    "track_prior_rows",
-    "track_prior_table",
-]
-
-
-def track_prior_rows(boxes: np.ndarray, labels: np.ndarray, motion: np.ndarray) -> np.ndarray:
-    """A frame's prior rows (K, 10) float32 from its detections boxes (K, 7 + C), labels (K,)
-    1-based and their track motion (K, 6) (baselines.track_motion_rows)."""
-    motion = np.asarray(motion)
-    rows = np.zeros((len(labels), TRACK_PRIOR_WIDTH), dtype=np.float32)
-    rows[:, 0:3] = np.asarray(boxes)[:, 0:3]
-    rows[:, 3:8] = motion[:, 0:5]
-    rows[:, 8] = labels
-    rows[:, 9] = motion[:, 5]
-    return rows
-
-
-def needs_track_prior(model: torch.nn.Module, training: bool = False) -> bool:
-    """True for a detector whose blind-time head has MOTION_PRIOR, or, outside training, one
-    with TRACK_FUSION (a test-time blend: its training does not read the table)."""
-    net = unwrap_model(model)
-    head = getattr(net, "event_roi_head", None)
-    if bool(getattr(head, "motion_prior", False)):
-        return True
-    return not training and getattr(net, "track_fusion", None) is not None
+__all__ = ["attach_track_prior", "track_prior_table"]
 
 
 def _stage1_loader(dataset: Any, workers: int) -> Any:
@@ -83,20 +57,6 @@ def _stage1_loader(dataset: Any, workers: int) -> Any:
             "dataset (a custom dataset must expose `split` and list its frames in `infos`)"
         )
     return loader
-
-
-def stage1_detections(
-    pred: Mapping[str, torch.Tensor], class_names: Sequence[str]
-) -> Dict[str, np.ndarray]:
-    """One sample's stage-1 pred_dict -> {name (K,), score (K,), boxes_lidar (K, 7) float64,
-    label (K,) int64 1-based}: the detections the tracker takes."""
-    labels = pred["pred_labels"].cpu().numpy().astype(np.int64)
-    return {
-        "name": np.array([class_names[k - 1] for k in labels], dtype=str),
-        "score": pred["pred_scores"].cpu().numpy().astype(np.float64),
-        "boxes_lidar": pred["pred_boxes"][:, :7].cpu().numpy().astype(np.float64),
-        "label": labels,
-    }
 
 
 @torch.no_grad()
@@ -135,8 +95,6 @@ def track_prior_table(
 ) -> Dict[str, np.ndarray]:
     """The prior table of `dataset`'s split (module docstring), read from / written to
     `cache_dir` (None: no cache)."""
-    from .eval_loop import active_fingerprint
-
     logger = logger or logging.getLogger(__name__)
     loader = _stage1_loader(dataset, workers)
     path = None
@@ -151,10 +109,7 @@ def track_prior_table(
     logger.info("track prior: stage 1 over %d frames, then the Kalman tracker",
                 len(loader.dataset))  # fmt: skip
     dets = _stage1_detections(model, loader, device, show_progress)
-    prior = kalman_motion_prior(loader.dataset.infos, dets)
-    table: Dict[str, np.ndarray] = {}
-    for frame_id, det in dets.items():
-        table[frame_id] = track_prior_rows(det["boxes_lidar"], det["label"], prior[frame_id])
+    table = track_prior_from_detections(loader.dataset.infos, dets)
     confirmed = sum(int(r[:, 7].sum()) for r in table.values())
     total = sum(len(r) for r in table.values())
     logger.info("track prior: %d of %d detections on a confirmed track", confirmed, total)

@@ -152,7 +152,7 @@ def mark_output_dir(path: PathLike, marker: str) -> Path:
 def repo_path(path: PathLike) -> Path:
     """A path argument as given when absolute or existing, else relative to the repository root
     (so `cfgs/...` and `checkpoints/...` work from any working directory)."""
-    from pcdet_ev.config import ROOT_DIR
+    from pcdet_ev.config.loader import ROOT_DIR
 
     p = Path(path).expanduser()
     return p if p.is_absolute() or p.exists() else ROOT_DIR / p

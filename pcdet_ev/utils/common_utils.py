@@ -24,7 +24,7 @@ def check_numpy_to_torch(x: Any) -> Tuple[Any, bool]:
 def limit_period(val: ArrayLike, offset: float = 0.5, period: float = np.pi) -> ArrayLike:
     """Wraps angles into [-offset * period, (1 - offset) * period); numpy or torch, any shape.
 
-    The one angle-wrap function of the package (``evaluation.association.wrap_angle`` and
+    The one angle-wrap function of the package (``tracking.association.wrap_angle`` and
     ``wrap_half_turn`` call it). Floating numpy arrays are wrapped in numpy, bit-identical to the
     torch route and without its round trip (so scalars, read-only and negative-stride arrays
     work too). ``ops.waymo_eval.matching.normalize_angle`` stays separate: it is the numba copy
@@ -119,3 +119,8 @@ def create_logger(
         file_handler.setFormatter(formatter)
         logger.addHandler(file_handler)
     return logger
+
+
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The model inside a DistributedDataParallel wrapper (itself otherwise)."""
+    return model.module if hasattr(model, "module") else model

@@ -20,9 +20,10 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any, Dict, List, Optional
 
-from ...config import ConfigError, cfg_from_yaml_file
+from ...config import load_config
+from ...config.errors import ConfigError
 from ...utils.cli import add_debug_argument, run_cli
-from ..dataset_config import GENERATOR_KEYS, check_config_keys, check_section
+from ..dataset_config import GENERATOR_KEYS, check_section
 from .generate import GeneratorConfig
 from .writer import write_dataset
 
@@ -118,9 +119,8 @@ def _is_number(value: Any) -> bool:
 def generator_settings(cfg_file: str) -> Dict[str, Any]:
     """The settings (DEFAULTS' names) the GENERATOR section of `cfg_file` states; ConfigError
     (one line naming the file and key) for an unknown key, a bad value or no GENERATOR."""
-    cfg = cfg_from_yaml_file(cfg_file)
+    cfg = load_config(cfg_file)
     where = str(cfg_file)
-    check_config_keys(cfg, where=where)
     data_cfg = cfg.get("DATA_CONFIG")
     if isinstance(data_cfg, Mapping) and data_cfg.get("GENERATOR") is not None:
         gen, path = data_cfg["GENERATOR"], "DATA_CONFIG.GENERATOR"

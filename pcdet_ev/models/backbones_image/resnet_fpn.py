@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...config import ROOT_DIR
+from ...config.loader import ROOT_DIR
 from ...registry import IMAGE_BACKBONE
 from ..model_utils.cfg_values import int_list, positive_int
 

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 from torch.nn.init import kaiming_normal_
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 from ...ops.iou3d_nms import nms_normal, nms_rotated
 from ...registry import DENSE_HEAD
 from ...utils import loss_utils

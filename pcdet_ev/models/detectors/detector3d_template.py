@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 from ...ops.iou3d_nms import boxes_iou3d, nms_rotated
 from ...registry import (
     BACKBONE_2D,
@@ -42,12 +42,14 @@ from ...registry import (
 )
 from ...utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..module_config import check_module_cfg
+from ..post_processing_config import (
+    NMS_TYPES,
+    check_post_processing_cfg,
+)
 
 __all__ = [
     "Detector3DTemplate",
     "MODEL_KEYS",
-    "POST_PROCESSING_KEYS",
-    "check_post_processing_cfg",
     "model_info_from_dataset",
 ]
 
@@ -76,19 +78,6 @@ UNSUPPORTED_MODEL_KEYS: Dict[str, str] = {
     "FUSER": "BEVFusion's camera-LiDAR fuser is not implemented",
 }
 
-POST_PROCESSING_KEYS: Dict[str, str] = {
-    "RECALL_THRESH_LIST": "list of float: 3D IoU thresholds of the recall report",
-    "SCORE_THRESH": "float (0.1): RoI-head predictions below this score are dropped",
-    "OUTPUT_RAW_SCORE": "bool (False): RoI head: report the logit instead of the sigmoid",
-    "EVAL_METRIC": "str: kept for OpenPCDet configs; pcdet_ev evaluates with the Waymo metric",
-    "NMS_CONFIG": "mapping: MULTI_CLASSES_NMS, NMS_TYPE, NMS_THRESH, NMS_PRE_MAXSIZE, "
-    "NMS_POST_MAXSIZE (RoI-head predictions)",
-    "ROI_SCORE_FUSION": "'none' (OpenPCDet: the head's score) or 'sqrt' (LoGoNet / Ev-3DOD: "
-    "sqrt(sigmoid(cls) * roi_score))",
-}
-NMS_KEYS = ("MULTI_CLASSES_NMS", "NMS_TYPE", "NMS_THRESH", "NMS_PRE_MAXSIZE", "NMS_POST_MAXSIZE")
-NMS_TYPES = ("nms_gpu", "nms_rotated", "nms_normal_gpu", "nms_normal")
-
 
 def model_info_from_dataset(dataset: Any) -> Dict[str, Any]:
     """The facts a dataset gives the model builder (OpenPCDet's model_info_dict seed)."""
@@ -108,21 +97,6 @@ def model_info_from_dataset(dataset: Any) -> Dict[str, Any]:
     if hasattr(dataset, "num_bins"):
         info["num_event_bins"] = int(dataset.num_bins)
     return info
-
-
-def _check_section(cfg: Mapping, allowed: Sequence[str], where: str) -> None:
-    for key in cfg:
-        if key not in allowed:
-            raise ConfigError(
-                f"{where}: unknown key {key!r} (allowed: {', '.join(sorted(allowed))})"
-            )
-
-
-def check_post_processing_cfg(post: Optional[Mapping]) -> None:
-    """MODEL.POST_PROCESSING's keys and its NMS_CONFIG's; ConfigError naming the key."""
-    post = post or {}
-    _check_section(post, list(POST_PROCESSING_KEYS), "MODEL.POST_PROCESSING")
-    _check_section(post.get("NMS_CONFIG", None) or {}, NMS_KEYS, "MODEL.POST_PROCESSING.NMS_CONFIG")
 
 
 def _build_kwargs(cls: Any, candidates: Mapping[str, Any], where: str) -> Dict[str, Any]:

@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Tuple
 import torch
 from torch import nn
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
 from ..model_utils.track_fusion import TrackFusion
 from ..roi_heads.v3d_ef_head import decode_motion, prior_codes

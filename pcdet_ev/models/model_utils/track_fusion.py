@@ -32,7 +32,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 
 __all__ = ["TRACK_FUSION_KEYS", "TrackFusion"]
 

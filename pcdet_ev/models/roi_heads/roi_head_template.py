@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 from ...ops.iou3d_nms import nms_normal, nms_rotated
 from ...utils import loss_utils
 from ...utils.box_coder_utils import ResidualCoder

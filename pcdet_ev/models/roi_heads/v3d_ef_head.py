@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...config import ConfigError
+from ...config.errors import ConfigError
 from ...ops.iou3d_nms import boxes_iou3d
 from ...ops.points_in_boxes import points_in_boxes
 from ...registry import ROI_HEAD

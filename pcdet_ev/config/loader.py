@@ -1,4 +1,4 @@
-"""OpenPCDet-compatible config loading: `_BASE_CONFIG_` inheritance, `--set` overrides, logging.
+"""OpenPCDet-compatible YAML configs: `_BASE_CONFIG_` inheritance, `--set` overrides, logging.
 
 Configs are values: `cfg_from_yaml_file(path)` returns a new EasyDict and touches nothing global.
 `cfg_from_yaml_file(path, cfg)` merges into the EasyDict it is given and returns it, as OpenPCDet
@@ -14,10 +14,8 @@ loaded first, then the including mapping's other keys are merged on top: mapping
 key, every other value (lists included) replaces the base value whole. The resolved config has
 no `_BASE_CONFIG_` keys left in it.
 
-Run `python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]` to print a resolved config (its
-DATA_CONFIG, MODEL and OPTIMIZATION keys checked against the classes they name,
-pcdet_ev.training.tool_utils.check_loaded_config), and
-`python -m pcdet_ev.config --describe NAME` to print the keys a registered module or dataset reads.
+`pcdet_ev.config.load_config` is the door every tool uses: this, then CUSTOM_IMPORTS and the
+key checks. `tools/print_config.py CFG [--set ...]` prints a resolved config.
 """
 
 from __future__ import annotations
@@ -29,7 +27,6 @@ import importlib
 import logging
 import os
 import re
-import sys
 from collections.abc import Mapping, MutableMapping
 from pathlib import Path
 from types import ModuleType
@@ -37,6 +34,8 @@ from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import yaml
 from easydict import EasyDict
+
+from .errors import ConfigError, ConfigFileNotFoundError
 
 __all__ = [
     "BASE_KEY",
@@ -51,7 +50,6 @@ __all__ = [
     "config_to_yaml",
     "import_custom_modules",
     "log_config_to_file",
-    "main",
     "save_config_to_file",
 ]
 
@@ -61,7 +59,7 @@ BASE_KEY = "_BASE_CONFIG_"
 CUSTOM_IMPORTS_KEY = "CUSTOM_IMPORTS"
 
 # The repo root is the folder holding pcdet_ev/ (and cfgs/).
-ROOT_DIR = Path(__file__).resolve().parents[1]
+ROOT_DIR = Path(__file__).resolve().parents[2]
 
 # Read at call time, so tests (and embedding projects) can point the fallback lookup elsewhere.
 CONFIG_SEARCH_ROOTS: List[Path] = [ROOT_DIR, ROOT_DIR / "cfgs"]
@@ -70,22 +68,6 @@ CONFIG_SEARCH_ROOTS: List[Path] = [ROOT_DIR, ROOT_DIR / "cfgs"]
 cfg = EasyDict({"ROOT_DIR": ROOT_DIR, "LOCAL_RANK": 0})
 
 logger = logging.getLogger(__name__)
-
-
-class ConfigError(ValueError):
-    """A config problem a person can fix; the message is one line naming the file and the key."""
-
-    def __init__(self, message: str) -> None:
-        # Tools print `error: <message>` as one line, so newlines from YAML or OS errors go.
-        super().__init__(re.sub(r"\s*\n\s*", " ", str(message)).strip())
-
-    def __str__(self) -> str:
-        # Explicit, because a KeyError subclass (registry.UnknownModuleError) would repr() it.
-        return str(self.args[0]) if self.args else ""
-
-
-class ConfigFileNotFoundError(ConfigError, FileNotFoundError):
-    """A config file or `_BASE_CONFIG_` that is not at any of the places tried."""
 
 
 # --------------------------------------------------------------------------- YAML in and out
@@ -562,7 +544,7 @@ def import_custom_modules(cfg: Mapping) -> List[ModuleType]:
     return modules
 
 
-# --------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- tools
 
 
 def add_set_argument(parser: argparse.ArgumentParser) -> None:
@@ -576,63 +558,3 @@ def add_set_argument(parser: argparse.ArgumentParser) -> None:
         metavar="KEY VALUE",
         help="override config keys (dotted), must come last",
     )
-
-
-def _describe_registered(name: str) -> str:
-    """The declared keys of every registered module called `name` (any registry)."""
-    from .datasets.dataset_config import describe_dataset
-    from .models.module_config import describe_module
-    from .registry import REGISTRIES
-
-    found = [(kind, reg.get(name)) for kind, reg in REGISTRIES.items() if name in reg]
-    if not found:
-        known = sorted({n for reg in REGISTRIES.values() for n in reg.names()})
-        raise ConfigError(f"no registered module {name!r} (known: {', '.join(known)})")
-    return "\n".join(
-        f"[{kind}] {(describe_dataset if kind == 'DATASET' else describe_module)(cls)}"
-        for kind, cls in found
-    )
-
-
-def main(argv: Optional[Sequence[str]] = None) -> None:
-    """`python -m pcdet_ev.config CFG_FILE [--set KEY VALUE ...]`: prints the resolved config;
-    an error prints one `error: ...` line and exits with code 2 (--debug: with the traceback)."""
-    from .utils.cli import run_cli
-
-    code = run_cli(_main, argv)
-    if code:
-        sys.exit(code)
-
-
-def _main(argv: Sequence[str]) -> None:
-    from .utils.cli import add_debug_argument
-
-    parser = argparse.ArgumentParser(
-        prog="python -m pcdet_ev.config",
-        description="Print a config with every _BASE_CONFIG_ and --set override applied.",
-    )
-    parser.add_argument("cfg_file", nargs="?", help="YAML config file")
-    parser.add_argument(
-        "--describe", metavar="NAME", help="print the config keys a registered module reads"
-    )
-    add_debug_argument(parser)
-    add_set_argument(parser)
-    args = parser.parse_args(argv)
-    if args.describe:
-        sys.stdout.write(_describe_registered(args.describe) + "\n")
-        return
-    if args.cfg_file is None:
-        parser.error("give a config file (or --describe NAME)")
-    from .training.tool_utils import check_loaded_config
-
-    config = cfg_from_yaml_file(args.cfg_file)
-    if args.set_cfgs:
-        cfg_from_list(args.set_cfgs, config)
-    import_custom_modules(config)
-    # DATA_CONFIG, MODEL and OPTIMIZATION keys, where they name pcdet_ev classes.
-    check_loaded_config(config, where=str(args.cfg_file))
-    sys.stdout.write(config_to_yaml(config))
-
-
-if __name__ == "__main__":
-    main()

@@ -11,7 +11,7 @@ first and minimises their total distance second.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Tuple, Union
+from typing import Any, Dict, Mapping, Tuple, Union
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -20,6 +20,16 @@ from ..utils.array_utils import as_numpy
 from ..utils.common_utils import limit_period
 
 MaxDistance = Union[float, Mapping[str, float]]
+
+# BEV centre distance (metres per active period, after ego-motion compensation) beyond which two
+# detections are not the same object: about 30 m/s for vehicles, 15 m/s for pedestrians (generous
+# for detection noise), 25 m/s for cyclists.
+DEFAULT_MAX_DISTANCE: Dict[str, float] = {
+    "Vehicle": 3.0,
+    "Pedestrian": 1.5,
+    "Cyclist": 2.5,
+    "default": 2.5,
+}
 
 
 def wrap_angle(angle: Any) -> np.ndarray:
@@ -165,3 +175,10 @@ def associate_boxes(
     idx_b = np.concatenate(pairs_b).astype(np.int64)
     order = np.argsort(idx_a, kind="stable")
     return idx_a[order], idx_b[order]
+
+
+def scaled_limits(max_distance: MaxDistance, gap: int) -> MaxDistance:
+    """max_distance (metres per period) scaled to a gap of `gap` periods."""
+    if isinstance(max_distance, Mapping):
+        return {k: float(v) * gap for k, v in max_distance.items()}
+    return float(max_distance) * gap
