@@ -14,7 +14,7 @@ import torch
 from pcdet_ev.config import cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.datasets.augmentor.data_augmentor import apply_world_transform
-from pcdet_ev.datasets.dataset import augmented_ego_motion
+from pcdet_ev.datasets.pipeline import augmented_ego_motion
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead, ego_rate
 

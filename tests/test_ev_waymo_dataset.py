@@ -684,19 +684,19 @@ def test_collate_pads_obj_ids_with_zero():
 
 
 def test_subclass_reads_its_keys_before_the_infos(fixture_root):
-    """Construction is a template method: a subclass's _configure runs after the base keys are
+    """Construction is a template method: a subclass's configure runs after the base keys are
     read and before any info is loaded through its hooks; constructors are keyword-only."""
     root, _ = fixture_root
     seen = []
 
     class Renamed(EvWaymoDataset):
-        def _configure(self, dataset_cfg) -> None:
-            super()._configure(dataset_cfg)
+        def configure(self, dataset_cfg) -> None:
+            super().configure(dataset_cfg)
             seen.append(self.split)  # the base attributes exist here
             self.split_name = "val_sample.txt"
 
         def split_file(self, split: str) -> Path:
-            return self.root_path / "ImageSets" / self.split_name  # set in _configure
+            return self.root_path / "ImageSets" / self.split_name  # set in configure
 
     ds = Renamed(dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES, training=False)
     assert seen == ["val"] and len(ds) == 2

@@ -227,3 +227,49 @@ def test_every_config_is_loaded_through_the_one_door():
                     if name == "cfg_from_yaml_file":
                         calls.append(f"{path.relative_to(ROOT)}:{node.lineno}")
     assert not calls, "cfg_from_yaml_file outside the config layer:\n" + "\n".join(calls)
+
+
+# torch's own private names that its documented extension points use
+TORCH_PRIVATE_NAMES = {"_modules", "_BatchNorm"}
+NAMEDTUPLE_METHODS = {"_replace", "_asdict", "_fields", "_make"}
+
+
+def test_no_module_uses_another_modules_private_attributes():
+    """`obj._name` is used only in the module that defines `_name` (a def, a class or an
+    assignment there): a subclass in another module, the runtime or a tool reaches a dataset or
+    a tensor through its public hooks, never through `_file`, `_to_image_grid`, ..."""
+    import ast
+
+    leaks = []
+    for path in sorted((ROOT / "pcdet_ev").rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        defined = set()
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                defined.add(node.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+                defined.add(node.attr)
+            elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                defined.add(node.id)
+        allowed = defined | TORCH_PRIVATE_NAMES | NAMEDTUPLE_METHODS
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and node.attr not in allowed
+            ):
+                where = f"{path.relative_to(ROOT)}:{node.lineno}"
+                leaks.append(f"{where} uses {ast.unparse(node.value)}.{node.attr}")
+    assert not leaks, "\n".join(leaks)
+
+
+def test_the_event_datasets_are_siblings_on_one_base():
+    """DSEC-3DOD does not inherit Ev-Waymo's layout: an override in one cannot change the
+    other, nor what the streaming detector (the pipeline) computes."""
+    from pcdet_ev.datasets import DSEC3DODDataset, EvWaymoDataset
+    from pcdet_ev.datasets.event_dataset import EventDataset
+
+    assert not issubclass(DSEC3DODDataset, EvWaymoDataset)
+    assert EventDataset in DSEC3DODDataset.__bases__ and EventDataset in EvWaymoDataset.__bases__
+    assert DSEC3DODDataset.CONFIG_KEYS.keys() >= EventDataset.CONFIG_KEYS.keys()

@@ -24,7 +24,7 @@ from helpers import (
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.datasets.augmentor import DataAugmentor
-from pcdet_ev.datasets.dataset import augmented_track_prior
+from pcdet_ev.datasets.pipeline import augmented_track_prior
 from pcdet_ev.evaluation.baselines import gt_detections
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.roi_heads.v3d_ef_head import (

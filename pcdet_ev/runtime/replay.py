@@ -66,15 +66,15 @@ def read_stream_frame(dataset: EvWaymoDataset, index: int) -> StreamFrame:
     info = dataset.infos[index]
     seq, idx = Path(info["_seq_dir"]), int(info["sample_idx"])
     image = read_png(
-        dataset._file(info["image"].get("image_0_path"), seq / "image_0" / f"{idx:04d}.png")
+        dataset.info_file(info["image"].get("image_0_path"), seq / "image_0" / f"{idx:04d}.png")
     )
     h, w = image.shape[1:]
     calib = Calibration.from_waymo(
         info["image"]["image_0_intrinsic"], info["image"]["image_0_extrinsic"], (h, w)
     )
-    path = dataset._file(info.get("event_path"), seq / "raw_events" / f"{idx:04d}.npz")
+    path = dataset.info_file(info.get("event_path"), seq / "raw_events" / f"{idx:04d}.npz")
     events = read_ev_waymo_events(path, height=h, width=w)
-    points = dataset._sample_points(info, seq, idx)
+    points = dataset.sample_points(info, seq, idx)
     return StreamFrame(
         points,
         image,

@@ -44,6 +44,7 @@ import torch
 from pcdet_ev.config import load_config
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
 from pcdet_ev.datasets.events import as_timestamp_us
+from pcdet_ev.datasets.pipeline import collate_batch, event_grid_to_image
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
 from pcdet_ev.tracking.association import check_pose
@@ -234,12 +235,12 @@ class StreamingDetector:
                 raise ValueError("push_frame: calib: needed for the first frame")
             raw_calib = self.calib if calib is None else _as_calibration(calib, shape)
             start = time.perf_counter()
-            image_in, calib_in = self.dataset.scale_image(img, raw_calib)
+            pipeline = self.dataset.pipeline
+            image_in, calib_in = pipeline.scale_image(img, raw_calib)
             sample = {"points": pts, "images": image_in, "calib": calib_in,
                       "frame_id": f"stream_{self.frames:06d}",
                       "image_shape": np.array(image_in.shape[1:], np.int64)}  # fmt: skip
-            sample = self.dataset.to_model_sample(self.dataset.prepare_data(sample))
-            batch = self.dataset.collate_batch([sample])
+            batch = collate_batch([pipeline.model_sample(sample)])
             from pcdet_ev.models import load_data_to_gpu
 
             load_data_to_gpu(batch, self.device)
@@ -324,7 +325,7 @@ class StreamingDetector:
             ds = self.dataset
             grid = events_to_voxel_grid(x, y, t, p, ds.num_bins, h, w, ds.normalize_events,
                                         self.frame_t_us - self.history_us, t_us)  # fmt: skip
-            return ds._to_image_grid(grid[None], self.image_shape)[0]
+            return event_grid_to_image(grid[None], self.image_shape)[0]
 
     def _keep_history(self, t_us: int) -> None:
         """Before the interval of a new frame at t_us opens: keep the events of [t_us -

@@ -51,7 +51,7 @@ import numpy as np
 from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..dataset_config import Section
-from ..ev_waymo.ev_waymo_dataset import EvWaymoDataset
+from ..event_dataset import EventDataset
 from ..events import Events, cumulative_windows, read_dsec3dod_events
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest
 from ..sensor_io import load_npy, read_png
@@ -81,14 +81,14 @@ def rigid_inverse(T: np.ndarray) -> np.ndarray:  # noqa: N803
 
 
 @DATASET.register
-class DSEC3DODDataset(EvWaymoDataset):
+class DSEC3DODDataset(EventDataset):
     """DSEC-3DOD samples in EvWaymoDataset's contract (layout and keys in the module docstring)."""
 
     EVENT_SOURCES = ("raw", "voxel", "h5")
     DEFAULT_IMAGE_SCALE = 0.5  # the official DSEC-3DOD configs
 
     EVENTS_KEYS = {
-        **EvWaymoDataset.EVENTS_KEYS,
+        **EventDataset.EVENTS_KEYS,
         "SOURCE": "str, default raw: raw (raw_events/*.npy), voxel (voxel/{M}_{j}.npz, "
         "official) or h5 (the raw DSEC events.h5)",
         "SENSOR_SIZE": "[H, W] int, default [480, 640]: the event camera",
@@ -100,7 +100,7 @@ class DSEC3DODDataset(EvWaymoDataset):
     CONFIG_KEYS = {
         # GENERATOR stays allowed (not read): cfgs/dsec_models/stage1_rcnn.yaml is based on
         # the ev_synth one, whose DATA_CONFIG carries it.
-        **EvWaymoDataset.CONFIG_KEYS,
+        **EventDataset.CONFIG_KEYS,
         "EVENTS": Section("mapping, default all defaults: event input", EVENTS_KEYS),
         "IMAGE_SCALE": "float > 0, default 0.5: image resize factor (K scaled)",
         "SPLIT_FILE": "str, default detection_{split}_sample_new.txt: the split list",
@@ -111,10 +111,10 @@ class DSEC3DODDataset(EvWaymoDataset):
         "EVENT_SCALE": "float > 0, default 0.5: event grid resize factor (nearest)",
     }
 
-    def _configure(self, dataset_cfg: Mapping) -> None:
-        """EvWaymoDataset's keys, then DSEC-3DOD's (runs before any info is read, so the
+    def configure(self, dataset_cfg: Mapping) -> None:
+        """EventDataset's keys, then DSEC-3DOD's (runs before any info is read, so the
         split and info hooks below can use every attribute set here)."""
-        super()._configure(dataset_cfg)
+        super().configure(dataset_cfg)
         if self.event_history > 0:
             raise ValueError(
                 f"EVENTS.HISTORY {self.event_history}: DSEC-3DOD windows start at the active "
@@ -177,7 +177,7 @@ class DSEC3DODDataset(EvWaymoDataset):
             raise ValueError(f"{path}: non-finite point values")
         return np.concatenate([xyz, np.full((len(xyz), 1), flag, np.float32)], axis=1)
 
-    def _sample_points(self, info: Mapping, seq_dir: Path, idx: int) -> np.ndarray:
+    def sample_points(self, info: Mapping, seq_dir: Path, idx: int) -> np.ndarray:
         """(N, 4) float32 x, y, z, flag: disparity points (0) then LiDAR points (1) (PCD_SOURCE)."""
         where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
         parts = []
@@ -194,7 +194,7 @@ class DSEC3DODDataset(EvWaymoDataset):
             warnings.warn(f"{where}: no points (PCD_SOURCE {self.pcd_source})", stacklevel=3)
         return np.ascontiguousarray(pts)
 
-    def _image_and_calib(self, info: Mapping, seq_dir: Path, idx: int, where: str) -> tuple:
+    def image_and_calib(self, info: Mapping, seq_dir: Path, idx: int, where: str) -> tuple:
         """image (3, H * IMAGE_SCALE, W * IMAGE_SCALE) float32 RGB and its Calibration."""
         img_info = info["image"]
         if not isinstance(img_info, Mapping):
@@ -257,7 +257,7 @@ class DSEC3DODDataset(EvWaymoDataset):
         x, y = rectify_events(events.x, events.y, rmap)
         return Events(x, y, events.t, events.p)
 
-    def _event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
+    def event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
         """EVENTS.SENSOR_SIZE (480, 640), after checking that EVENT_SCALE maps it onto the image."""
         sh, sw = self.sensor_size
         out_h, out_w = int(sh * self.event_scale), int(sw * self.event_scale)
@@ -270,19 +270,15 @@ class DSEC3DODDataset(EvWaymoDataset):
             )
         return self.sensor_size
 
-    def _to_image_grid(self, grids: np.ndarray, image_shape: tuple) -> np.ndarray:
-        """Sensor grids resized by EVENT_SCALE (nearest, as the official F.interpolate)."""
-        return resize_nearest(grids, *image_shape)
-
     @property
     def event_coord_scale(self) -> float:  # event pixels -> image pixels
         return self.event_scale
 
-    def _voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
+    def voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
         number = self._event_file_number(info, f"{info['_info_path']} (sample_idx {idx})")
         return seq_dir / "voxel" / f"{number:06d}_{j}.npz"
 
-    def _window_events(
+    def window_events(
         self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
     ) -> Tuple[Events, List[Tuple[int, int]]]:
         """SOURCE h5: events.h5 sliced over [t0, t0 + max t * PERIOD_US); raw: the npy file."""
@@ -294,5 +290,5 @@ class DSEC3DODDataset(EvWaymoDataset):
         where = f"{info['_info_path']} (sample_idx {idx})"
         path = seq_dir / "raw_events" / f"{self._event_file_number(info, where):06d}.npy"
         events = read_dsec3dod_events(path, height=self.sensor_size[0], width=self.sensor_size[1])
-        t0 = self._window_start(info, events, path)
+        t0 = self.window_start(info, events, path)
         return events, cumulative_windows(t0, self.period_us, times.tolist())

@@ -289,7 +289,7 @@ class SubMConv3d(_SparseConv3dBase):
             if self.indice_key is not None:
                 x.indice_dict[self.indice_key] = rb
         features = apply_rulebook(x.features, self.weight, self.bias, rb)
-        return SparseConvTensor._derived(
+        return SparseConvTensor.derived(
             features, x.indices, x.spatial_shape, x.batch_size, x.indice_dict
         )
 
@@ -308,7 +308,7 @@ class SparseConv3d(_SparseConv3dBase):
             if self.indice_key is not None:
                 x.indice_dict[self.indice_key] = rb
         features = apply_rulebook(x.features, self.weight, self.bias, rb)
-        return SparseConvTensor._derived(
+        return SparseConvTensor.derived(
             features, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict
         )
 
@@ -362,7 +362,7 @@ class SparseInverseConv3d(_SparseConv3dBase):
                 "of the SparseConv3d with this key"
             )
         features = apply_rulebook(x.features, self.weight, self.bias, rb, transpose=True)
-        return SparseConvTensor._derived(
+        return SparseConvTensor.derived(
             features, rb.in_indices, rb.in_shape, x.batch_size, x.indice_dict
         )
 

@@ -99,7 +99,7 @@ class SparseConvTensor:
         self.indice_dict: Dict[str, Any] = {} if indice_dict is None else indice_dict
 
     @classmethod
-    def _derived(
+    def derived(
         cls,
         features: torch.Tensor,
         indices: torch.Tensor,
@@ -125,7 +125,7 @@ class SparseConvTensor:
                 f"new_features: expected {self.indices.shape[0]} rows (one per site), "
                 f"got {new_features.shape[0]}"
             )
-        return SparseConvTensor._derived(
+        return SparseConvTensor.derived(
             new_features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict
         )
 
