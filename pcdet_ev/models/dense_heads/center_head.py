@@ -351,8 +351,8 @@ class CenterHead(nn.Module):
         added (eval, or always when predict_boxes_when_training): without predict_boxes_when_
         training ``final_box_dicts``, B dicts {pred_boxes (K, 7) float, pred_scores (K,) float,
         pred_labels (K,) int64 1-based}; with it ``rois`` (B, N, 7), ``roi_scores`` (B, N),
-        ``roi_labels`` (B, N) int64 1-based (0 pads), N = max(1, most boxes in a sample), and
-        ``has_class_labels`` True. Decoded boxes carry no gradient.
+        ``roi_labels`` (B, N) int64 1-based (0 pads), N = max(1, most boxes in a sample).
+        Decoded boxes carry no gradient.
 
     Differences from OpenPCDet: gt_boxes are not modified in place (OpenPCDet rewrites the class
     column per head); HEAD_DICT must be exactly center / center_z / dim / rot (no vel / iou);
@@ -365,7 +365,7 @@ class CenterHead(nn.Module):
     # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md): gt_boxes in
     # training; rois ... with a RoI head after it, final_box_dicts without one
     BATCH_READS = ("spatial_features_2d", "gt_boxes")
-    BATCH_WRITES = ("rois", "roi_scores", "roi_labels", "has_class_labels", "final_box_dicts")
+    BATCH_WRITES = ("rois", "roi_scores", "roi_labels", "final_box_dicts")
 
     @classmethod
     def check_config(cls, model_cfg: Mapping[str, Any], context: Mapping[str, Any]) -> None:
@@ -654,7 +654,6 @@ class CenterHead(nn.Module):
                 batch_dict["rois"] = rois
                 batch_dict["roi_scores"] = roi_scores
                 batch_dict["roi_labels"] = roi_labels
-                batch_dict["has_class_labels"] = True
             else:
                 batch_dict["final_box_dicts"] = final
         return batch_dict

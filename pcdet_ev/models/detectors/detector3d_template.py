@@ -308,6 +308,8 @@ class Detector3DTemplate(nn.Module):
             box_preds = batch_dict["batch_box_preds"][b]
             cls_logits = batch_dict["batch_cls_preds"][b]
             rois = batch_dict["rois"][b]
+            # The labels are the RoIs' (the RoI heads score class-agnostic: one logit per RoI),
+            # where OpenPCDet picks them by has_class_labels.
             labels = batch_dict["roi_labels"][b].long()
             valid = labels > 0  # padded RoIs carry label 0
             box_preds, cls_logits, labels = box_preds[valid], cls_logits[valid], labels[valid]

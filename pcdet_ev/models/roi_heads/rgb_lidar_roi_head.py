@@ -137,7 +137,6 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         "rois",
         "roi_scores",
         "roi_labels",
-        "has_class_labels",
         "voxel_centroids",
         "batch_box_preds",
         "batch_cls_preds",

@@ -300,7 +300,6 @@ class RoIHeadTemplate(nn.Module):
         batch_dict["rois"] = rois
         batch_dict["roi_scores"] = roi_scores
         batch_dict["roi_labels"] = roi_labels
-        batch_dict["has_class_labels"] = cls_preds_all.shape[-1] > 1
         batch_dict.pop("batch_index", None)
         return batch_dict
 
