@@ -402,7 +402,6 @@ def test_level_shapes_sites_strides_and_channels_on_41x64x64():
         out = model(batch)
     feats = out["multi_scale_3d_features"]
     assert out["multi_scale_3d_strides"] == {"x_conv1": 1, "x_conv2": 2, "x_conv3": 4, "x_conv4": 8}
-    assert out["encoded_spconv_tensor_stride"] == 8
     shapes = [list(feats[k].spatial_shape) for k in LEVELS]
     assert shapes == [[41, 64, 64], [21, 32, 32], [11, 16, 16], [5, 8, 8]]
     enc = out["encoded_spconv_tensor"]
@@ -742,9 +741,9 @@ def test_height_compression_channel_index_is_c_times_d_plus_d():
         EasyDict(NAME="HeightCompression", NUM_BEV_FEATURES=6), grid_size=None
     )
     assert module.num_bev_features == 6
-    out = module({"encoded_spconv_tensor": tensor, "encoded_spconv_tensor_stride": 8})
+    out = module({"encoded_spconv_tensor": tensor})
     bev = out["spatial_features"]
-    assert bev.shape == (2, 6, 3, 4) and out["spatial_features_stride"] == 8
+    assert bev.shape == (2, 6, 3, 4)
     expected = torch.zeros(2, 6, 3, 4)
     for i in range(11):
         for ch in range(c):
@@ -758,7 +757,7 @@ def test_height_compression_config_errors():
     module = HeightCompression({"NUM_BEV_FEATURES": 7})
     tensor = SparseConvTensor(torch.zeros(1, 3), torch.zeros(1, 4, dtype=torch.int32), [2, 2, 2], 1)
     with pytest.raises(ValueError, match="3 channels x depth 2 = 6"):
-        module({"encoded_spconv_tensor": tensor, "encoded_spconv_tensor_stride": 8})
+        module({"encoded_spconv_tensor": tensor})
 
 
 # --------------------------------------------------------------------------- empty samples

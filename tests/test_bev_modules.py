@@ -312,7 +312,6 @@ def test_pointpillar_scatter_matches_loop() -> None:
         b, _, y, x = (int(v) for v in data["voxel_coords"][i])
         expected[b, :, y, x] = feats[i].detach()
     assert canvas.shape == (4, 5, GRID[1], GRID[0])
-    assert out["spatial_features_stride"] == 1
     assert scatter.num_bev_features == 5
     torch.testing.assert_close(canvas, expected, rtol=0, atol=0)
 

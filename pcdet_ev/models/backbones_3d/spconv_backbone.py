@@ -183,7 +183,6 @@ class _SparseBackbone8xBase(nn.Module):
     BATCH_READS = ("batch_size", "voxel_coords", "voxel_features")
     BATCH_WRITES = (
         "encoded_spconv_tensor",
-        "encoded_spconv_tensor_stride",
         "multi_scale_3d_features",
         "multi_scale_3d_strides",
     )
@@ -214,8 +213,8 @@ class _SparseBackbone8xBase(nn.Module):
             required: ``voxel_features`` (M, C_in) float, ``voxel_coords`` (M, 4) [b, z, y, x]
             (int, or float as collated: cast with .int()), ``batch_size`` int.
             added: ``encoded_spconv_tensor`` (SparseConvTensor, ``num_point_features``
-            channels, spatial shape [2, H/8, W/8] for D = 41), ``encoded_spconv_tensor_stride``
-            8, ``multi_scale_3d_features`` {x_conv1..x_conv4: SparseConvTensor with
+            channels, spatial shape [2, H/8, W/8] for D = 41: stride 8),
+            ``multi_scale_3d_features`` {x_conv1..x_conv4: SparseConvTensor with
             ``backbone_channels`` channels}, ``multi_scale_3d_strides`` {x_conv1: 1, x_conv2:
             2, x_conv3: 4, x_conv4: 8}.
         """
@@ -245,7 +244,6 @@ class _SparseBackbone8xBase(nn.Module):
         x_conv4 = self.conv4(x_conv3)
         out = self.conv_out(x_conv4)  # z: 5 -> 2 for the usual D = 41
         batch_dict["encoded_spconv_tensor"] = out
-        batch_dict["encoded_spconv_tensor_stride"] = 8
         batch_dict["multi_scale_3d_features"] = {
             "x_conv1": x_conv1,
             "x_conv2": x_conv2,

@@ -18,15 +18,13 @@ class HeightCompression(nn.Module):
     raises ValueError at the first forward instead of failing later inside the BEV backbone.
 
     batch_dict keys:
-        required: ``encoded_spconv_tensor`` (SparseConvTensor, C channels, spatial [D, H, W]),
-        ``encoded_spconv_tensor_stride`` int.
-        added: ``spatial_features`` (B, C * D, H, W), the features' dtype;
-        ``spatial_features_stride`` int (= encoded_spconv_tensor_stride).
+        required: ``encoded_spconv_tensor`` (SparseConvTensor, C channels, spatial [D, H, W]).
+        added: ``spatial_features`` (B, C * D, H, W), the features' dtype.
     """
 
     # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
-    BATCH_READS = ("encoded_spconv_tensor", "encoded_spconv_tensor_stride")
-    BATCH_WRITES = ("spatial_features", "spatial_features_stride")
+    BATCH_READS = ("encoded_spconv_tensor",)
+    BATCH_WRITES = ("spatial_features",)
 
     CONFIG_KEYS = {
         "NUM_BEV_FEATURES": "int, required: BEV channels = the 3D backbone's output channels x "
@@ -62,5 +60,4 @@ class HeightCompression(nn.Module):
                 f"gives {c} channels x depth {d} = {c * d}"
             )
         batch_dict["spatial_features"] = dense.view(n, c * d, h, w)
-        batch_dict["spatial_features_stride"] = batch_dict["encoded_spconv_tensor_stride"]
         return batch_dict

@@ -24,13 +24,12 @@ class PointPillarScatter(nn.Module):
     batch_dict keys:
         required: ``pillar_features`` (M, NUM_BEV_FEATURES) float, ``voxel_coords`` (M, 4)
         [b, z, y, x] (int, or float as collated; z must be 0), ``batch_size`` int.
-        added: ``spatial_features`` (B, NUM_BEV_FEATURES, ny, nx), pillar_features' dtype;
-        ``spatial_features_stride`` 1.
+        added: ``spatial_features`` (B, NUM_BEV_FEATURES, ny, nx), pillar_features' dtype.
     """
 
     # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md)
     BATCH_READS = ("batch_size", "pillar_features", "voxel_coords")
-    BATCH_WRITES = ("spatial_features", "spatial_features_stride")
+    BATCH_WRITES = ("spatial_features",)
 
     CONFIG_KEYS = {
         "NUM_BEV_FEATURES": "int, required: channels of pillar_features and of the canvas "
@@ -61,7 +60,7 @@ class PointPillarScatter(nn.Module):
 
     def forward(self, batch_dict: dict) -> dict:
         """pillar_features (M, C), voxel_coords (M, 4), batch_size -> adds spatial_features
-        (B, C, ny, nx) and spatial_features_stride = 1."""
+        (B, C, ny, nx)."""
         features = batch_dict["pillar_features"]
         coords = batch_dict["voxel_coords"]
         batch_size = int(batch_dict["batch_size"])
@@ -95,5 +94,4 @@ class PointPillarScatter(nn.Module):
         canvas = canvas.index_copy(0, flat, features)
         canvas = canvas.view(batch_size, self.ny, self.nx, self.num_bev_features)
         batch_dict["spatial_features"] = canvas.permute(0, 3, 1, 2).contiguous()
-        batch_dict["spatial_features_stride"] = 1
         return batch_dict
