@@ -131,7 +131,6 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         "T_cam_lidar",
         "batch_box_preds",
         "batch_cls_preds",
-        "batch_index",
     )
     BATCH_WRITES = (
         "rois",
@@ -141,7 +140,6 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         "batch_box_preds",
         "batch_cls_preds",
         "cls_preds_normalized",
-        "batch_index",
     )
 
     def __init__(

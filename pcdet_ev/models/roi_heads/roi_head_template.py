@@ -270,9 +270,8 @@ class RoIHeadTemplate(nn.Module):
     # ------------------------------------------------------------------------------ proposals
     @torch.no_grad()
     def proposal_layer(self, batch_dict: Dict[str, Any], nms_config: Mapping[str, Any]) -> Dict:
-        """NMS proposals from batch_box_preds (B, N, 7 + C) or (sum N, 7 + C) with batch_index,
-        batch_cls_preds (B, N, K) / (sum N, K) -> rois, roi_scores, roi_labels (1-based);
-        a no-op when batch_dict already has rois."""
+        """NMS proposals from batch_box_preds (B, N, 7 + C) and batch_cls_preds (B, N, K) ->
+        rois, roi_scores, roi_labels (1-based); a no-op when batch_dict already has rois."""
         if batch_dict.get("rois", None) is not None:
             return batch_dict
         for key in ("batch_box_preds", "batch_cls_preds"):
@@ -284,13 +283,8 @@ class RoIHeadTemplate(nn.Module):
         rois = box_preds_all.new_zeros(batch_size, post, box_preds_all.shape[-1])
         roi_scores = box_preds_all.new_zeros(batch_size, post)
         roi_labels = torch.zeros(batch_size, post, dtype=torch.long, device=rois.device)
-        batch_index = batch_dict.get("batch_index", None)
         for b in range(batch_size):
-            if batch_index is not None:
-                mask = batch_index == b
-                box_preds, cls_preds = box_preds_all[mask], cls_preds_all[mask]
-            else:
-                box_preds, cls_preds = box_preds_all[b], cls_preds_all[b]
+            box_preds, cls_preds = box_preds_all[b], cls_preds_all[b]
             scores, labels = torch.max(cls_preds, dim=1)
             selected = self._nms(box_preds, scores, labels, nms_config)
             n = selected.numel()
@@ -300,7 +294,6 @@ class RoIHeadTemplate(nn.Module):
         batch_dict["rois"] = rois
         batch_dict["roi_scores"] = roi_scores
         batch_dict["roi_labels"] = roi_labels
-        batch_dict.pop("batch_index", None)
         return batch_dict
 
     @staticmethod
