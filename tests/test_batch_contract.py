@@ -119,6 +119,7 @@ def _cases(synth_root, dsec_root):
     dsec.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
     prior = _synth_cfg("ev3dod_small.yaml", synth_root)
     prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
+    fusion = _synth_cfg("ev3dod_small_track_fusion.yaml", synth_root)  # Ev3DOD reads the table
     return {
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
@@ -126,6 +127,7 @@ def _cases(synth_root, dsec_root):
         "synth/voxel_rcnn": (rcnn, train),
         "synth/ev3dod_small": (_synth_cfg("ev3dod_small.yaml", synth_root), both),
         "synth/ev3dod_small_prior": (prior, train),
+        "synth/ev3dod_small_track_fusion": (fusion, ("eval",)),
         "dsec/ev3dod_small": (dsec, both),
     }
 
@@ -151,7 +153,7 @@ def _run(cfg, training: bool):
     torch.manual_seed(0)
     ds, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False,
                                      workers=0, training=training, seed=0)  # fmt: skip
-    if cfg.MODEL.get("EVENT_ROI_HEAD", {}).get("MOTION_PRIOR"):
+    if cfg.MODEL.get("EVENT_ROI_HEAD", {}).get("MOTION_PRIOR") or cfg.MODEL.get("TRACK_FUSION"):
         row = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 3.0]], np.float32)
         ds.track_prior = {frame_id_of(info): row for info in ds.infos}
     batch = next(iter(loader))

@@ -42,6 +42,10 @@ class EventResNetFPN(ResNetFPN):
     normalised over its non-zero cells). Keys as IMAGE_BACKBONE ResNetFPN's."""
 
     SECTION = "EVENT_BACKBONE"
+    # forward maps a tensor to a tensor: no batch_dict keys (ResNetFPN's declarations are not
+    # this class's; docs/BATCH_DICT.md: the event encoders declare nothing)
+    BATCH_READS = None
+    BATCH_WRITES = None
     CONFIG_KEYS = {
         k: v
         for k, v in ResNetFPN.CONFIG_KEYS.items()

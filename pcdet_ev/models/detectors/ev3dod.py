@@ -65,6 +65,7 @@ class Ev3DOD(CenterPoint):
         "calib_K",
         "T_cam_lidar",
         "image_shape",
+        "track_prior",  # TRACK_FUSION (eval): the Kalman tracks' motion
         "active_recall",
     )
     BATCH_WRITES = ("active_recall",)
