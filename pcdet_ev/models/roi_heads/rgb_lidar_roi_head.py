@@ -131,18 +131,15 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
         "T_cam_lidar",
         "batch_box_preds",
         "batch_cls_preds",
-        "batch_index",
     )
     BATCH_WRITES = (
         "rois",
         "roi_scores",
         "roi_labels",
-        "has_class_labels",
         "voxel_centroids",
         "batch_box_preds",
         "batch_cls_preds",
         "cls_preds_normalized",
-        "batch_index",
     )
 
     def __init__(
