@@ -180,35 +180,6 @@ def test_import_graph_sees_relative_and_lazy_imports():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
-@pytest.mark.parametrize(
-    "layer, forbidden",
-    [
-        ("pcdet_ev.runtime", ["pcdet_ev.training"]),
-        (
-            "pcdet_ev.tracking",
-            [
-                "pcdet_ev.datasets",
-                "pcdet_ev.evaluation",
-                "pcdet_ev.models",
-                "pcdet_ev.runtime",
-                "pcdet_ev.training",
-            ],
-        ),
-    ],
-)
-def test_layer_imports_nothing_from_the_layers_above_it(layer, forbidden):
-    """docs/ARCHITECTURE.md's rules on the static graph (lazy imports included)."""
-    graph = _import_graph()
-    leaks = [
-        f"{module} imports {target}"
-        for module, targets in sorted(graph.items())
-        if _under([module], layer)
-        for target in sorted(targets)
-        if any(_under([target], bad) for bad in forbidden)
-    ]
-    assert not leaks, "\n".join(leaks)
-
-
 def test_every_config_is_loaded_through_the_one_door():
     """Outside pcdet_ev/config/, the package, the tools and the benchmarks load configs with
     `pcdet_ev.config.load_config` (CUSTOM_IMPORTS and the key checks included), never the
@@ -273,3 +244,68 @@ def test_the_event_datasets_are_siblings_on_one_base():
     assert not issubclass(DSEC3DODDataset, EvWaymoDataset)
     assert EventDataset in DSEC3DODDataset.__bases__ and EventDataset in EvWaymoDataset.__bases__
     assert DSEC3DODDataset.CONFIG_KEYS.keys() >= EventDataset.CONFIG_KEYS.keys()
+
+
+# docs/ARCHITECTURE.md's layer table: the pcdet_ev parts each part may import (lazy imports
+# included). `config.base` is pcdet_ev/config/'s submodules (errors, loader, values, keys);
+# `config` is the door, pcdet_ev.config.load_config, which runs the checks of the layers above.
+ALLOWED_IMPORTS = {
+    "version": set(),
+    "config.base": set(),
+    "utils": {"config.base", "ops"},  # ops: box_utils' lazy alias of an OpenPCDet name only
+    "ops": {"utils"},
+    "registry": {"config.base"},
+    "tracking": {"utils"},
+    "datasets": {"config", "config.base", "ops", "registry", "tracking", "utils"},
+    "models": {"config.base", "ops", "registry", "utils"},
+    "evaluation": {"ops", "tracking", "utils", "version"},
+    "visualization": {"evaluation", "utils"},
+    "training": {
+        "config",
+        "config.base",
+        "datasets",
+        "evaluation",
+        "models",
+        "tracking",
+        "utils",
+        "version",
+    },
+    "runtime": {
+        "config",
+        "config.base",
+        "datasets",
+        "evaluation",
+        "models",
+        "ops",
+        "registry",
+        "tracking",
+        "utils",
+    },
+    "config": {"config.base", "datasets", "models", "training"},
+    "pcdet_ev": {"version"},
+}
+
+
+def _part(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) == 1:
+        return "pcdet_ev"
+    if parts[1] == "config":
+        return "config" if len(parts) == 2 else "config.base"
+    return parts[1]
+
+
+def test_every_import_follows_the_layer_table():
+    graph = _import_graph()
+    assert {_part(m) for m in graph} == set(ALLOWED_IMPORTS), "a part missing from the table"
+    leaks = sorted(
+        f"{module} ({_part(module)}) imports {target} ({_part(target)})"
+        for module, targets in graph.items()
+        for target in targets
+        if _part(target) != _part(module) and _part(target) not in ALLOWED_IMPORTS[_part(module)]
+    )
+    assert not leaks, "\n".join(leaks)
+    if "ops" in ALLOWED_IMPORTS["utils"]:  # the one upward exception stays the one it is
+        users = sorted(m for m, ts in graph.items() if _part(m) == "utils" and any(
+            _part(t) == "ops" for t in ts))  # fmt: skip
+        assert users == ["pcdet_ev.utils.box_utils"], users

@@ -102,7 +102,7 @@ class DatasetTemplate(torch.utils.data.Dataset):
         self.class_names = list(class_names)
         self.logger = logger or logging.getLogger(__name__)
         # A relative DATA_PATH resolves against the repository root, never the working directory
-        # (DESIGN.md section 2); an explicit root_path is used as given.
+        # (docs/ARCHITECTURE.md, Conventions); an explicit root_path is used as given.
         if root_path is not None:
             self.root_path = Path(root_path)
         else:

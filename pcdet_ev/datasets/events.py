@@ -1,7 +1,7 @@
 """Event I/O shared by the dataset loaders: one event container, half-open time windows, voxel
 grids of windows, and readers of the official Ev-Waymo / DSEC-3DOD raw-event files.
 
-Format (DESIGN.md section 3): four 1-D arrays, x (column) and y (row) pixels (int32, or float
+Format (docs/ARCHITECTURE.md, Conventions): four 1-D arrays, x (column) and y (row) pixels (int32, or float
 for rectified coordinates), t int64 microseconds, p int8 in {-1, +1} (inputs in {0, 1} or bool
 are mapped). Every window is half-open [t0, t1).
 

@@ -43,6 +43,7 @@ import torch
 
 from pcdet_ev.config import load_config
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
+from pcdet_ev.datasets.event_dataset import EventDataset
 from pcdet_ev.datasets.events import as_timestamp_us
 from pcdet_ev.datasets.pipeline import collate_batch, event_grid_to_image
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
@@ -177,7 +178,7 @@ class StreamingDetector:
         cfg = load_config(cfg_file, set_cfgs)
         name = cfg.DATA_CONFIG.get("DATASET")
         dataset_cls = DATASET.get(name) if isinstance(name, str) and name in DATASET else None
-        if dataset_cls is None or not issubclass(dataset_cls, EvWaymoDataset):
+        if dataset_cls is None or not issubclass(dataset_cls, EventDataset):
             raise ValueError(f"{cfg_file}: DATA_CONFIG.DATASET {name!r}: the streaming detector "
                              "takes Ev-Waymo-layout configs (EvWaymoDataset)")  # fmt: skip
         if dataset_cls is not EvWaymoDataset:

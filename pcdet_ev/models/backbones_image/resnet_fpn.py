@@ -83,7 +83,7 @@ def _float_list(
 
 def resolve_pretrained_path(path: str) -> Path:
     """An absolute path as is; a relative one against the repository root (never the working
-    directory, see DESIGN.md)."""
+    directory: docs/ARCHITECTURE.md, Conventions)."""
     p = Path(path).expanduser()
     return p if p.is_absolute() else ROOT_DIR / p
 
