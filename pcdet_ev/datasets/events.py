@@ -1,9 +1,9 @@
 """Event I/O shared by the dataset loaders: one event container, half-open time windows, voxel
 grids of windows, and readers of the official Ev-Waymo / DSEC-3DOD raw-event files.
 
-Format (docs/ARCHITECTURE.md, Conventions): four 1-D arrays, x (column) and y (row) pixels (int32, or float
-for rectified coordinates), t int64 microseconds, p int8 in {-1, +1} (inputs in {0, 1} or bool
-are mapped). Every window is half-open [t0, t1).
+Format (docs/ARCHITECTURE.md, Conventions): four 1-D arrays, x (column) and y (row) pixels
+(int32, or float for rectified coordinates), t int64 microseconds, p int8 in {-1, +1} (inputs in
+{0, 1} or bool are mapped). Every window is half-open [t0, t1).
 
 Blind-time windows are cumulative from the active frame: the window of blind time t (a fraction
 of the active period) is [t_start, t_start + t * period). The official Ev-3DOD DSEC script

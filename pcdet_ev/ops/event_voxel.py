@@ -12,8 +12,9 @@ Optional normalisation (always on in DSEC / E-RAFT / Ev-3DOD): over the non-zero
 v = (v - mean) / std with the unbiased (N - 1) std as torch `.std()`, or v = v - mean when that
 std is 0 or undefined; zero cells stay exactly 0.
 
-Events are four 1-D arrays (docs/ARCHITECTURE.md, Conventions): x (column), y (row), t (integer microseconds,
-or float), p in {0, 1}, {-1, +1} or bool. `validate_events` is the one check of that format.
+Events are four 1-D arrays (docs/ARCHITECTURE.md, Conventions): x (column), y (row), t (integer
+microseconds, or float), p in {0, 1}, {-1, +1} or bool. `validate_events` is the one check of
+that format.
 """
 
 from __future__ import annotations
