@@ -29,7 +29,7 @@ import torch
 
 from pcdet_ev.evaluation.association import nearest_same_class
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time
-from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
+from pcdet_ev.models.model_utils.motion_coding import rigid_follow
 from pcdet_ev.utils.frames import frame_id_of
 from pcdet_ev.utils.safe_pickle import load_pickle
 

@@ -16,7 +16,8 @@ from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.datasets.augmentor.data_augmentor import apply_world_transform
 from pcdet_ev.datasets.dataset import augmented_ego_motion
 from pcdet_ev.models import build_network, load_data_to_gpu
-from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead, ego_rate
+from pcdet_ev.models.model_utils.motion_coding import ego_rate
+from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead
 
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs" / "ev_synth_models"
 

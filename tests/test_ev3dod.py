@@ -28,12 +28,11 @@ from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.backbones_image.event_backbones import EventResNetFPN, EventSmallConv
+from pcdet_ev.models.model_utils.motion_coding import decode_motion, encode_motion
 from pcdet_ev.models.model_utils.roi_grid_pool import StackSAModuleMSG
 from pcdet_ev.models.roi_heads.v3d_ef_head import (
     _repeat_group,
     confidence_target,
-    decode_motion,
-    encode_motion,
     sample_at_points,
 )
 from pcdet_ev.training.optimization import build_optimizer
@@ -381,7 +380,7 @@ def test_ablate_tool_writes_the_table(ev3dod_training, tiny_synth_root, tmp_path
 
 
 def test_rigid_follow_moves_a_roi_with_its_object():
-    from pcdet_ev.models.roi_heads.v3d_ef_head import rigid_follow
+    from pcdet_ev.models.model_utils.motion_coding import rigid_follow
 
     start = torch.tensor([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
     end = torch.tensor([[12.0, 1.0, 1.2, 4.0, 2.0, 1.5, math.pi / 2]])  # +2, +1, a quarter turn

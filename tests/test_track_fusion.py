@@ -31,8 +31,8 @@ from pcdet_ev.evaluation.track_fusion import (
     least_squares_weight,
 )
 from pcdet_ev.models import build_network, load_data_to_gpu
+from pcdet_ev.models.model_utils.motion_coding import decode_motion, encode_motion, prior_codes
 from pcdet_ev.models.model_utils.track_fusion import TrackFusion
-from pcdet_ev.models.roi_heads.v3d_ef_head import decode_motion, encode_motion, prior_codes
 from pcdet_ev.training.track_prior import needs_track_prior
 from pcdet_ev.utils.frames import frame_id_of
 

@@ -27,7 +27,7 @@ from pcdet_ev.datasets.augmentor import DataAugmentor
 from pcdet_ev.datasets.dataset import augmented_track_prior
 from pcdet_ev.evaluation.baselines import gt_detections, kalman_motion_prior
 from pcdet_ev.models import build_network, load_data_to_gpu
-from pcdet_ev.models.roi_heads.v3d_ef_head import (
+from pcdet_ev.models.model_utils.motion_coding import (
     PRIOR_MATCH_DISTANCE,
     encode_motion,
     prior_codes,

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from pcdet_ev.config import ConfigError
-from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead, roi_geometry_features
+from pcdet_ev.models.model_utils.motion_coding import roi_geometry_features
+from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead
 
 CHANNELS = {"x_conv3": 32, "x_conv4": 64}
 EVENT_CHANNELS = 8

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from pcdet_ev.config import ConfigError
-from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead, encode_motion
+from pcdet_ev.models.model_utils.motion_coding import encode_motion
+from pcdet_ev.models.roi_heads.v3d_ef_head import V3DEFHead
 from pcdet_ev.utils import loss_utils
 
 CHANNELS = {"x_conv3": 32, "x_conv4": 64}

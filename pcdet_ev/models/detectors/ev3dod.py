@@ -26,8 +26,8 @@ from torch import nn
 
 from ...config import ConfigError
 from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
+from ..model_utils.motion_coding import decode_motion, prior_codes
 from ..model_utils.track_fusion import TrackFusion
-from ..roi_heads.v3d_ef_head import decode_motion, prior_codes
 from .centerpoint import CenterPoint
 from .detector3d_template import MODEL_KEYS
 

@@ -118,7 +118,7 @@ class TrackFusion:
         codes: torch.Tensor, prior: torch.Tensor, weights: torch.Tensor, times: torch.Tensor
     ) -> torch.Tensor:
         """Blended codes (B, S, R, 4) from the head's codes (B, S, R, 4) of the windows times
-        (B, S), the tracks' codes per period prior (B, R, >= 4) (v3d_ef_head.prior_codes) and
+        (B, S), the tracks' codes per period prior (B, R, >= 4) (motion_coding.prior_codes) and
         weights (B, R, 2) (``weights``)."""
         w = torch.cat((weights[..., 0:1].expand(-1, -1, 3), weights[..., 1:2]), dim=-1)
         w = w[:, None].to(codes.dtype)
