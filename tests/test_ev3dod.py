@@ -28,13 +28,10 @@ from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
 from pcdet_ev.models import build_network, load_data_to_gpu
 from pcdet_ev.models.backbones_image.event_backbones import EventResNetFPN, EventSmallConv
+from pcdet_ev.models.model_utils.event_sampling import repeat_group, sample_at_points
 from pcdet_ev.models.model_utils.motion_coding import decode_motion, encode_motion
 from pcdet_ev.models.model_utils.roi_grid_pool import StackSAModuleMSG
-from pcdet_ev.models.roi_heads.v3d_ef_head import (
-    _repeat_group,
-    confidence_target,
-    sample_at_points,
-)
+from pcdet_ev.models.roi_heads.v3d_ef_head import confidence_target
 from pcdet_ev.training.optimization import build_optimizer
 
 CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"
@@ -104,7 +101,7 @@ def test_repeated_ball_query_equals_pooling_each_copy():
     q_b = (torch.arange(30) >= 12).long()
     feats = torch.randn(3, 40, 6, generator=gen)  # T = 3 feature sets of the same points
     groups = block.group(q, q_b, src, src_b)
-    rep = [_repeat_group(i, e, 3, 40) for i, e in groups]
+    rep = [repeat_group(i, e, 3, 40) for i, e in groups]
     together = block(q.repeat(3, 1), q_b.repeat(3), src.repeat(3, 1), src_b.repeat(3),
                      feats.reshape(120, 6), rep)  # fmt: skip
     for t in range(3):
