@@ -31,7 +31,7 @@ from pcdet_ev.models.backbones_image.event_backbones import EventResNetFPN, Even
 from pcdet_ev.models.model_utils.event_sampling import repeat_group, sample_at_points
 from pcdet_ev.models.model_utils.motion_coding import decode_motion, encode_motion
 from pcdet_ev.models.model_utils.roi_grid_pool import StackSAModuleMSG
-from pcdet_ev.models.roi_heads.v3d_ef_head import confidence_target
+from pcdet_ev.models.roi_heads.v3d_ef_targets import confidence_target
 from pcdet_ev.training.optimization import build_optimizer
 
 CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"
