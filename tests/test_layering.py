@@ -1,4 +1,4 @@
-"""Import layering (DESIGN.md section 2): utils/ is the bottom layer, datasets/ sits below
+"""Import layering (docs/ARCHITECTURE.md, Layers): utils/ is the bottom layer, datasets/ sits below
 evaluation/. Each check imports a package and every one of its submodules in a fresh interpreter
 and lists the pcdet_ev modules that ended up in sys.modules."""
 

@@ -1,8 +1,8 @@
 """Box coders (OpenPCDet's `box_coder_utils`): boxes <-> regression residuals w.r.t. anchors/RoIs.
 
-Boxes and anchors are ``[x, y, z, dx, dy, dz, heading, *extra]`` (DESIGN §3). The RoI heads
-encode the GT in the RoI's canonical frame against a zero-centred, zero-heading copy of the RoI
-(see ``RoIHeadTemplate.assign_targets``), so the residual is box-local there.
+Boxes and anchors are ``[x, y, z, dx, dy, dz, heading, *extra]`` (docs/ARCHITECTURE.md). The RoI
+heads encode the GT in the RoI's canonical frame against a zero-centred, zero-heading copy of the
+RoI (see ``RoIHeadTemplate.assign_targets``), so the residual is box-local there.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The registry contract: ``cls(model_cfg=MODEL.EVENT_BACKBONE, input_channels=NUM_
 ``forward(event_voxels)`` maps ``(N, NUM_BINS, H, W)`` float grids (any N: the Ev3DOD detector
 flattens the blind times of a batch into it) to ``(N, OUT_CHANNELS, ceil(H / 4), ceil(W / 4))``;
 attributes ``num_event_features`` (OUT_CHANNELS) and ``feature_stride`` (4). The event pixel
-grid is the image's (DESIGN §3), so the V3D-EF head projects with the image calibration.
+grid is the image's (docs/ARCHITECTURE.md, Conventions), so the V3D-EF head projects with the
+image calibration.
 
 - ``EventResNetFPN``: the full encoder, the ResNetFPN image encoder over the bins (the official
   Swin + FPN whose patch embedding is replaced by a 5 -> 32 conv; REFERENCE_NOTES §3).

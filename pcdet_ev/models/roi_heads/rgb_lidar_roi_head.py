@@ -1,5 +1,5 @@
 """RGBLiDARRoIHead: active-time RoI refinement by RoI grid pooling of voxel features and image
-features sampled at the projected grid points (Voxel R-CNN / LoGoNet-style; DESIGN §4).
+features sampled at the projected grid points (Voxel R-CNN / LoGoNet-style).
 
 Reads from batch_dict (torch tensors on the model's device):
   - ``rois (B, R, 7)``, ``roi_scores (B, R)``, ``roi_labels (B, R)`` long 1-based (0 = padding);
@@ -502,7 +502,7 @@ class RGBLiDARRoIHead(RoIHeadTemplate):
             raise ValueError(f"rois: expected {batch_size} samples, got shape {tuple(rois.shape)}")
 
         lidar, img = self.roi_grid_pool(batch_dict)
-        # Fusion after pooling (DESIGN §4): per grid point ("concat") or one max-pooled image
+        # Fusion after pooling: per grid point ("concat") or one max-pooled image
         # vector per RoI ("max"), then the shared FC.
         if img is None:
             flat = lidar.flatten(1)

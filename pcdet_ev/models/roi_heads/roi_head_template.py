@@ -49,7 +49,7 @@ __all__ = [
     "resolve_template_cfg",
 ]
 
-# NMS_TYPE -> (rotated?) ; OpenPCDet's names and ours (DESIGN §5).
+# NMS_TYPE -> (rotated?) ; OpenPCDet's names and ours (docs/OPS.md).
 NMS_FUNCTIONS = {
     "nms_gpu": nms_rotated,
     "nms_rotated": nms_rotated,

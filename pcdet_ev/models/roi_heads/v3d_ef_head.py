@@ -1,4 +1,4 @@
-"""V3DEFHead: Ev-3DOD's blind-time head (the paper's Sec. 3.3-3.5; DESIGN §4).
+"""V3DEFHead: Ev-3DOD's blind-time head (the paper's Sec. 3.3-3.5).
 
 For the active-time boxes B0 of a sample and any number T of blind times t, from the event
 features of [0, t) and the frozen active-time voxel features V0:
@@ -20,193 +20,50 @@ Ablation switches: FUSION ``after`` (ours) | ``before`` (V0 and event features c
 centroid, pooled together) | ``lidar_only`` | ``event_only``; NONEMPTY_MASK False samples the
 event features at the RoI grid points themselves instead of at the non-empty voxels' centroids;
 MOTION_CONFIDENCE False keeps p0.
+
+This module builds the head and runs it (``prepare`` at the active time, ``blind`` per blind
+time, ``fuse_scores``). Its parts live beside it: the keys and their checks in
+``v3d_ef_config``, the training targets and losses in ``v3d_ef_targets`` (a mixin), the motion
+code in ``model_utils.motion_coding`` and the event sampling in ``model_utils.event_sampling``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ...config.errors import ConfigError
-from ...ops.iou3d_nms import boxes_iou3d
-from ...ops.points_in_boxes import points_in_boxes
 from ...registry import ROI_HEAD
-from ...utils import box_utils, loss_utils
-from ...utils.common_utils import limit_period
+from ..model_utils.event_sampling import (
+    project_to_features,
+    repeat_group,
+    sample_at_points,
+    sample_projected,
+)
+from ..model_utils.motion_coding import (
+    PRIOR_INPUT_SCALE,
+    ROI_GEOMETRY_WIDTH,
+    ego_rate,
+    prior_codes,
+    roi_geometry_features,
+)
 from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
-from .roi_head_template import make_fc_layers, resolve_section
+from .roi_head_template import make_fc_layers
+from .v3d_ef_config import resolve_v3d_ef_config
+from .v3d_ef_targets import V3DEFTargetsMixin
 
-__all__ = [
-    "V3DEFHead",
-    "confidence_target",
-    "decode_motion",
-    "ego_rate",
-    "encode_motion",
-    "rigid_follow",
-    "roi_geometry_features",
-]
+__all__ = ["V3DEFHead"]
 
-_PATH = "MODEL.EVENT_ROI_HEAD"
-FUSION_MODES = ("after", "before", "lidar_only", "event_only")
-SCORE_FUSIONS = ("product", "sqrt", "none")
-MOTION_PARAMS = ("window", "rate")
-
-DEFAULTS: Dict[str, Any] = {
-    "FUSION": "after",
-    "NONEMPTY_MASK": True,
-    "MOTION_CONFIDENCE": True,
-    "SCORE_FUSION": "product",
-    "TIME_INPUT": False,
-    "MOTION_PARAM": "window",
-    "ROI_GEOMETRY_INPUT": False,
-    "SCENE_CONTEXT": None,
-    "EGO_MOTION_INPUT": False,
-    "MOTION_PRIOR": False,
-    "SHARED_FC": [128, 128],
-    "REG_FC": [128, 128],
-    "CLS_FC": [128, 128],
-    "DP_RATIO": 0.3,
-}
-GRID_DEFAULTS: Dict[str, Any] = {
-    "FEATURES_SOURCE": ["x_conv3", "x_conv4"],
-    "GRID_SIZE": 6,
-    "POOL_LAYERS": {
-        "x_conv3": {"MLPS": [[16, 16], [16, 16]], "POOL_RADIUS": [0.8, 1.2], "NSAMPLE": [8, 8]},
-        "x_conv4": {"MLPS": [[32, 32], [32, 32]], "POOL_RADIUS": [1.2, 2.4], "NSAMPLE": [8, 8]},
-    },
-    "EVENT_MLPS": [32],
-}
-LAYER_KEYS = {"MLPS": None, "POOL_RADIUS": None, "NSAMPLE": None}
-TARGET_DEFAULTS: Dict[str, Any] = {
-    "ROI_PER_IMAGE": 96,
-    "REG_TARGET": "motion",
-    "USE_DETECTIONS": True,
-    "MATCH_IOU": 0.3,
-    "GT_JITTER": {"COPIES": 1, "CENTER_STD": 0.1, "SIZE_STD": 0.05, "HEADING_STD": 0.05},
-    "CONF_IOU_LOW": 0.25,
-    "CONF_IOU_HIGH": 0.75,
-}
-LOSS_DEFAULTS: Dict[str, Any] = {
-    "REG_WEIGHT": 1.0,
-    "CORNER_WEIGHT": 1.0,
-    "SCORE_WEIGHT": 1.0,
-    "CODE_WEIGHTS": [1.0, 1.0, 1.0, 1.0],
-    "POINT_MOTION_WEIGHT": 0.0,
-}
 POINT_MOTION_HIDDEN = 32
-
-
-# ---------------------------------------------------------------------------------- coding
-def encode_motion(gt_boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
-    """Motion code (N, 4) of targets gt_boxes (N, 7) from rois (N, 7): the target centre in the
-    RoI's frame over (diagonal, diagonal, height), and the heading change folded into
-    [-pi/2, pi/2) (a detector's heading flip is kept, not turned)."""
-    local = box_utils.boxes_to_box_frame(gt_boxes[:, :7], rois[:, :7])
-    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2).clamp(min=1e-3)
-    height = rois[:, 5].clamp(min=1e-3)
-    dalpha = limit_period(local[:, 6], offset=0.5, period=np.pi)
-    return torch.stack((local[:, 0] / diag, local[:, 1] / diag, local[:, 2] / height, dalpha), -1)
-
-
-def decode_motion(codes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
-    """Boxes B_t = g(B0, M) (N, 7) from motion codes (N, 4) and rois B0 (N, 7), size kept."""
-    diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
-    local = torch.cat(
-        (
-            (codes[:, 0] * diag)[:, None],
-            (codes[:, 1] * diag)[:, None],
-            (codes[:, 2] * rois[:, 5])[:, None],
-            rois[:, 3:6],
-            codes[:, 3:4],
-        ),
-        dim=-1,
-    )
-    return box_utils.boxes_from_box_frame(local, rois[:, :7])
-
-
-def rigid_follow(rois: torch.Tensor, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
-    """rois (N, 7) moved with the rigid motion that takes the object boxes start (N, 7) to end
-    (N, 7): rotated about the object's centre by the heading change (folded into [-pi/2,
-    pi/2)), translated with it; sizes kept."""
-    dtheta = limit_period(end[:, 6] - start[:, 6], offset=0.5, period=np.pi)
-    cos, sin = torch.cos(dtheta), torch.sin(dtheta)
-    off = rois[:, 0:2] - start[:, 0:2]
-    rot = torch.stack((cos * off[:, 0] - sin * off[:, 1], sin * off[:, 0] + cos * off[:, 1]), -1)
-    out = rois[:, :7].clone()
-    out[:, 0:2] = end[:, 0:2] + rot
-    out[:, 2] = rois[:, 2] + end[:, 2] - start[:, 2]
-    out[:, 6] = rois[:, 6] + dtheta
-    return out
-
-
-ROI_GEOMETRY_WIDTH = 8
-EGO_YAW_SCALE = 10.0  # a turning ego yaws ~0.05 rad per period; its displacement is ~1 m
-
-
-def ego_rate(ego_motion: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-    """The ego's odometry ego_motion (..., 3) [dx, dy, dyaw] over windows of times (...) ->
-    per period [dx / t, dy / t, EGO_YAW_SCALE * dyaw / t] (zeros at t = 0)."""
-    scale = ego_motion.new_tensor([1.0, 1.0, EGO_YAW_SCALE])
-    rate = ego_motion / times.clamp(min=1e-6)[..., None]
-    return torch.where(times[..., None] > 0, rate * scale, torch.zeros_like(rate))
-
-
-def roi_geometry_features(rois: torch.Tensor) -> torch.Tensor:
-    """The RoI head's view of where a box is: rois (N, 7) -> (N, 8) [x / 50, y / 50, z / 5,
-    log dx, log dy, log dz, cos heading, sin heading] (metres scaled to about unit range)."""
-    size = torch.log(rois[:, 3:6].clamp(min=0.05))
-    scale = rois.new_tensor([50.0, 50.0, 5.0])
-    heading = rois[:, 6:7]
-    return torch.cat((rois[:, 0:3] / scale, size, torch.cos(heading), torch.sin(heading)), -1)
-
-
-PRIOR_MATCH_DISTANCE = 2.0  # m: a jittered GT RoI lies within this of its object's detection
-PRIOR_INPUT_SCALE = (5.0, 5.0, 5.0, 10.0)  # motion codes per period are ~0.1-0.2, yaw ~0.05
-
-
-def prior_codes(rois: torch.Tensor, track_prior: torch.Tensor) -> torch.Tensor:
-    """Each RoI's tracker motion as a motion code per period: rois (B, R, 7), track_prior
-    (B, K, 10) [x, y, z, vx, vy, vz, yaw_rate, confirmed, label, hits] (label 0: padding) ->
-    (B, R, 6) [code (4) of the nearest row's motion in the RoI's frame (as encode_motion),
-    confirmed, hits]; all zero for a RoI with no row within PRIOR_MATCH_DISTANCE (BEV) or an
-    unconfirmed track."""
-    batch_size, num_rois = rois.shape[0], rois.shape[1]
-    out = rois.new_zeros(batch_size, num_rois, 6)
-    if track_prior.shape[1] == 0 or num_rois == 0:
-        return out
-    prior = track_prior.to(rois.dtype)
-    dist = torch.cdist(rois[..., 0:2].contiguous(), prior[..., 0:2].contiguous())
-    dist = torch.where(prior[:, None, :, 8] > 0, dist, torch.full_like(dist, float("inf")))
-    best, j = dist.min(dim=2)
-    rows = prior.gather(1, j[..., None].expand(-1, -1, prior.shape[-1]))  # (B, R, 10)
-    confirmed = rows[..., 7] * (best < PRIOR_MATCH_DISTANCE).to(rois.dtype)
-    cos, sin = torch.cos(rois[..., 6]), torch.sin(rois[..., 6])
-    vx, vy = rows[..., 3], rows[..., 4]
-    diag = torch.sqrt(rois[..., 3] ** 2 + rois[..., 4] ** 2).clamp(min=1e-3)
-    height = rois[..., 5].clamp(min=1e-3)
-    code = torch.stack(
-        ((cos * vx + sin * vy) / diag, (cos * vy - sin * vx) / diag, rows[..., 5] / height,
-         rows[..., 6]), dim=-1,
-    )  # fmt: skip
-    out[..., 0:4] = code * confirmed[..., None]
-    out[..., 4] = confirmed
-    out[..., 5] = rows[..., 9] * confirmed
-    return out
-
-
-def confidence_target(iou: torch.Tensor, low: float, high: float) -> torch.Tensor:
-    """The paper's IoU ramp (Eq. 6): 0 below theta_L, 1 at or above theta_H, linear between."""
-    return ((iou - low) / (high - low)).clamp(0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------- head
 @ROI_HEAD.register
-class V3DEFHead(nn.Module):
+class V3DEFHead(V3DEFTargetsMixin, nn.Module):
     """Virtual 3D event fusion -> motion (dx, dy, dz, dalpha) and motion confidence per box."""
 
     # the batch_dict keys `prepare` reads (docs/BATCH_DICT.md); `blind` takes tensors
@@ -374,9 +231,9 @@ class V3DEFHead(nn.Module):
         if self.point_motion_weight > 0:
             if not (self.use_events and self.nonempty_mask):
                 raise ConfigError(
-                    f"{_PATH}.LOSS_CONFIG.POINT_MOTION_WEIGHT: the point motion loss reads the "
-                    "virtual event features at the voxel centroids: it needs an event path and "
-                    "NONEMPTY_MASK True"
+                    "MODEL.EVENT_ROI_HEAD.LOSS_CONFIG.POINT_MOTION_WEIGHT: the point motion loss "
+                    "reads the virtual event features at the voxel centroids: it needs an event "
+                    "path and NONEMPTY_MASK True"
                 )
             for src in self.sources:
                 width_in = self.event_channels + int(backbone_channels.get(src, 0)) + 3
@@ -392,79 +249,9 @@ class V3DEFHead(nn.Module):
 
     @classmethod
     def resolve_config(cls, model_cfg: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
-        """MODEL.EVENT_ROI_HEAD checked (ConfigError) with defaults filled in: {head: the
-        top-level keys, ROI_GRID_POOL, TARGET_CONFIG, LOSS_CONFIG}; builds nothing."""
-        cfg = {**DEFAULTS, **{k: v for k, v in model_cfg.items() if k in DEFAULTS}}
-        if cfg["FUSION"] not in FUSION_MODES:
-            raise ConfigError(
-                f"MODEL.EVENT_ROI_HEAD.FUSION: expected one of {FUSION_MODES}, got "
-                f"{cfg['FUSION']!r}"
-            )
-        if cfg["SCORE_FUSION"] not in SCORE_FUSIONS:
-            raise ConfigError(
-                f"MODEL.EVENT_ROI_HEAD.SCORE_FUSION: expected one of {SCORE_FUSIONS}, got "
-                f"{cfg['SCORE_FUSION']!r}"
-            )
-        if cfg["MOTION_PARAM"] not in MOTION_PARAMS:
-            raise ConfigError(
-                f"MODEL.EVENT_ROI_HEAD.MOTION_PARAM: expected one of {MOTION_PARAMS}, got "
-                f"{cfg['MOTION_PARAM']!r}"
-            )
-        scene = cfg["SCENE_CONTEXT"]
-        if scene is not None and len(scene) > 0:
-            if not (
-                isinstance(scene, Sequence)
-                and len(scene) == 2
-                and all(isinstance(v, int) and v > 0 for v in scene)
-            ):
-                raise ConfigError(
-                    f"MODEL.EVENT_ROI_HEAD.SCENE_CONTEXT: expected null, [] or [rows, cols] of "
-                    f"positive ints, got {scene!r}"
-                )
-            if cfg["FUSION"] == "lidar_only":
-                raise ConfigError(
-                    "MODEL.EVENT_ROI_HEAD.SCENE_CONTEXT: needs the event path (FUSION "
-                    "lidar_only has none; set SCENE_CONTEXT [] with it)"
-                )
-        if cfg["FUSION"] == "before" and not cfg["NONEMPTY_MASK"]:
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD: FUSION before needs NONEMPTY_MASK True (events and V0 "
-                "are fused at the voxel centroids)"
-            )
-        target = resolve_section(
-            model_cfg.get("TARGET_CONFIG"),
-            TARGET_DEFAULTS,
-            f"{_PATH}.TARGET_CONFIG",
-            nested=("GT_JITTER",),
-        )
-        if target["REG_TARGET"] not in ("motion", "box"):
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.REG_TARGET: expected motion or box, got "
-                f"{target['REG_TARGET']!r}"
-            )
-        if not 0 <= target["CONF_IOU_LOW"] < target["CONF_IOU_HIGH"] <= 1:
-            raise ConfigError(
-                "MODEL.EVENT_ROI_HEAD.TARGET_CONFIG: expected 0 <= CONF_IOU_LOW < CONF_IOU_HIGH "
-                f"<= 1, got {target['CONF_IOU_LOW']}, {target['CONF_IOU_HIGH']}"
-            )
-        pool = resolve_section(
-            model_cfg.get("ROI_GRID_POOL"), GRID_DEFAULTS, f"{_PATH}.ROI_GRID_POOL"
-        )
-        layers = pool["POOL_LAYERS"]
-        if not isinstance(layers, Mapping):
-            raise ConfigError(
-                f"{_PATH}.ROI_GRID_POOL.POOL_LAYERS: expected a mapping, got {layers!r}"
-            )
-        for src, layer in layers.items():
-            resolve_section(layer, LAYER_KEYS, f"{_PATH}.ROI_GRID_POOL.POOL_LAYERS.{src}")
-        return {
-            "head": cfg,
-            "ROI_GRID_POOL": pool,
-            "TARGET_CONFIG": target,
-            "LOSS_CONFIG": resolve_section(
-                model_cfg.get("LOSS_CONFIG"), LOSS_DEFAULTS, f"{_PATH}.LOSS_CONFIG"
-            ),
-        }
+        """MODEL.EVENT_ROI_HEAD checked (ConfigError) with defaults filled in
+        (``v3d_ef_config.resolve_v3d_ef_config``); builds nothing."""
+        return resolve_v3d_ef_config(model_cfg)
 
     @classmethod
     def check_config(cls, model_cfg: Mapping[str, Any], context: Mapping[str, Any]) -> None:
@@ -658,7 +445,7 @@ class V3DEFHead(nn.Module):
                     block.forward_planned(level["plan"], virtual[t], buffer[t, :, columns])
                 column += block.out_channels
                 continue
-            groups = [_repeat_group(idx, empty, num_t, num_src) for idx, empty in level["groups"]]
+            groups = [repeat_group(idx, empty, num_t, num_src) for idx, empty in level["groups"]]
             # T copies of the sample batch: copy t's queries only reach copy t's sources.
             out = block(
                 ctx["query_xyz"].repeat(num_t, 1),
@@ -683,342 +470,3 @@ class V3DEFHead(nn.Module):
             return roi_scores
         p = torch.sigmoid(logits) * roi_scores
         return torch.sqrt(p) if self.score_fusion == "sqrt" else p
-
-    # -------------------------------------------------------------------------- training
-    def sample_training_rois(
-        self,
-        det_boxes: Sequence[torch.Tensor],
-        det_labels: Sequence[torch.Tensor],
-        gt_boxes: torch.Tensor,
-        gt_obj_ids: torch.Tensor,
-        generator: Optional[torch.Generator] = None,
-    ) -> Dict[str, torch.Tensor]:
-        """Training RoIs per sample: GT_JITTER copies of the t = 0 GT, then the stage-1
-        detections (USE_DETECTIONS) by score, cut / padded to ROI_PER_IMAGE. det_boxes: B of
-        (K_b, 7); gt_boxes (B, G, 8) [box 7, class]; gt_obj_ids (B, G). Returns rois (B, R, 7),
-        roi_labels (B, R) (0 = padding), roi_obj_ids (B, R) (0 = background: matches no GT)."""
-        cap = int(self.target_cfg["ROI_PER_IMAGE"])
-        jit = self.jitter_cfg
-        batch_size = gt_boxes.shape[0]
-        device = gt_boxes.device
-        rois = gt_boxes.new_zeros(batch_size, cap, 7)
-        labels = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
-        obj_ids = torch.zeros(batch_size, cap, dtype=torch.long, device=device)
-        for b in range(batch_size):
-            # the class is the last column, also after TRAIN_WITH_SPEED's (vx, vy)
-            valid = gt_boxes[b, :, -1] > 0
-            gt, gt_cls = gt_boxes[b, valid, :7], gt_boxes[b, valid, -1].long()
-            gt_ids = gt_obj_ids[b, valid]
-            parts, part_labels = [], []
-            for _ in range(int(jit["COPIES"])):
-                if len(gt) == 0:
-                    break
-                noise = torch.randn(len(gt), 7, generator=generator).to(gt)
-                box = gt.clone()
-                box[:, 0:3] += noise[:, 0:3] * float(jit["CENTER_STD"]) * gt[:, 3:6]
-                box[:, 3:6] *= (1 + noise[:, 3:6] * float(jit["SIZE_STD"])).clamp(min=0.5)
-                box[:, 6] += noise[:, 6] * float(jit["HEADING_STD"])
-                parts.append(box)
-                part_labels.append(gt_cls)
-            # The jittered GT first, so the detections (score-ordered) fill the remaining slots.
-            if self.target_cfg["USE_DETECTIONS"] and len(det_boxes[b]):
-                parts.append(det_boxes[b][:, :7].to(gt))
-                part_labels.append(det_labels[b].long().to(device))
-            if not parts:
-                continue
-            boxes, box_labels = torch.cat(parts)[:cap], torch.cat(part_labels)[:cap]
-            n = len(boxes)
-            rois[b, :n], labels[b, :n] = boxes, box_labels
-            if len(gt):
-                iou = boxes_iou3d(boxes, gt)
-                iou = torch.where(box_labels[:, None] == gt_cls[None, :], iou, -1.0)
-                best, arg = iou.max(dim=1)
-                hit = best >= float(self.target_cfg["MATCH_IOU"])
-                obj_ids[b, :n] = torch.where(hit, gt_ids[arg], 0)
-        return {"rois": rois, "roi_labels": labels, "roi_obj_ids": obj_ids}
-
-    def assign_targets(
-        self,
-        rois: torch.Tensor,
-        roi_labels: torch.Tensor,
-        roi_obj_ids: torch.Tensor,
-        codes: torch.Tensor,
-        gt_boxes_seq: Sequence[torch.Tensor],
-        gt_obj_ids_seq: Sequence[torch.Tensor],
-        gt_boxes: Optional[torch.Tensor] = None,
-        gt_obj_ids: Optional[torch.Tensor] = None,
-    ) -> Dict[str, torch.Tensor]:
-        """Targets at each blind time: rois (B, R, 7), roi_obj_ids (B, R), codes (B, T, R, 4)
-        predicted, gt_boxes_seq T of (B, G_t, 8) [box 7, class] (or (B, G_t, 10) with
-        velocity: the class is the last column), gt_obj_ids_seq T of (B, G_t) int64 (0 =
-        padding); gt_boxes (B, G, 8) and gt_obj_ids (B, G) at t = 0 (REG_TARGET motion).
-        Returns gt_of_rois (B, T, R, 7) (the regression target box), reg_valid (B, T, R) (the
-        RoI's object exists at t), conf_target (B, T, R) (the IoU ramp of the moved box against
-        its object's GT at t; for background RoIs against any GT at t), valid (B, T, R) (not
-        padding).
-
-        REG_TARGET ``motion``: the RoI moved rigidly with its object from 0 to t (the object's
-        rotation about its centre and its translation), so the motion at t -> 0 is zero whatever
-        the RoI's own error; ``box``: the object's GT box at t (motion plus refinement)."""
-        batch_size, num_t, num_rois = codes.shape[0], codes.shape[1], codes.shape[2]
-        gt_of_rois = rois.new_zeros(batch_size, num_t, num_rois, 7)
-        reg_valid = torch.zeros(batch_size, num_t, num_rois, dtype=torch.bool, device=rois.device)
-        conf = rois.new_zeros(batch_size, num_t, num_rois)
-        low, high = float(self.target_cfg["CONF_IOU_LOW"]), float(self.target_cfg["CONF_IOU_HIGH"])
-        rigid = self.target_cfg["REG_TARGET"] == "motion"
-        if rigid and (gt_boxes is None or gt_obj_ids is None):
-            raise ValueError(
-                "V3D-EF head: REG_TARGET motion needs gt_boxes and gt_obj_ids at t = 0"
-            )
-        with torch.no_grad():
-            for b in range(batch_size):
-                n = int((roi_labels[b] > 0).sum())
-                if n == 0:
-                    continue
-                ids = roi_obj_ids[b, :n]
-                start = None
-                if rigid:
-                    # each RoI's object at t = 0 (ids are unique per sample)
-                    match0 = (ids[:, None] > 0) & (ids[:, None] == gt_obj_ids[b][None, :])
-                    start = gt_boxes[b, match0.float().argmax(dim=1), :7]
-                for k in range(num_t):
-                    real = gt_boxes_seq[k][b][:, -1] > 0  # padding rows have class 0
-                    gt, gt_ids = gt_boxes_seq[k][b][real], gt_obj_ids_seq[k][b][real]
-                    moved = decode_motion(codes[b, k, :n].detach(), rois[b, :n])
-                    if len(gt) == 0:
-                        continue
-                    # ids are 1-based per sample; a RoI's object present at t is an id match.
-                    match = (ids[:, None] > 0) & (ids[:, None] == gt_ids[None, :])
-                    has = match.any(dim=1)
-                    j = match.float().argmax(dim=1)
-                    target = gt[j, :7]
-                    if rigid:
-                        target = rigid_follow(rois[b, :n], start, target)
-                    gt_of_rois[b, k, :n] = target
-                    reg_valid[b, k, :n] = has
-                    iou = boxes_iou3d(moved, gt[:, :7])
-                    own = iou.gather(1, j[:, None])[:, 0]
-                    iou_t = torch.where(has, own, iou.max(dim=1).values)
-                    conf[b, k, :n] = confidence_target(iou_t, low, high)
-        valid = (roi_labels > 0)[:, None, :].expand(batch_size, num_t, num_rois)
-        return {"gt_of_rois": gt_of_rois, "reg_valid": reg_valid, "conf_target": conf,
-                "valid": valid}  # fmt: skip
-
-    @torch.no_grad()
-    def point_motion_targets(
-        self,
-        ctx: Mapping[str, Any],
-        times: torch.Tensor,
-        gt_boxes: torch.Tensor,
-        gt_obj_ids: torch.Tensor,
-        gt_boxes_seq: Sequence[torch.Tensor],
-        gt_obj_ids_seq: Sequence[torch.Tensor],
-    ) -> List[Dict[str, torch.Tensor]]:
-        """Per pooled level, the motion per period of each voxel centroid over [0, t): times
-        (B, T); gt_boxes (B, G, 8) and gt_obj_ids (B, G) at t = 0; gt_boxes_seq / gt_obj_ids_seq
-        T of (B, G_t, 8) / (B, G_t). A centroid in a GT box at t = 0 moves rigidly with it;
-        one in no box stays. Returns per level {rate (T, M, 3) metres per period, fg (T, M)
-        bool (in a box), valid (T, M) bool (t > 0 and, for fg, its object exists at t)}."""
-        out = []
-        for level in ctx["levels"]:
-            xyz, batch = level["xyz"], level["batch"]
-            num_t, num_pts = times.shape[1], xyz.shape[0]
-            rate = xyz.new_zeros(num_t, num_pts, 3)
-            fg = torch.zeros(num_t, num_pts, dtype=torch.bool, device=xyz.device)
-            valid = torch.zeros_like(fg)
-            for b in range(times.shape[0]):
-                rows = torch.nonzero(batch == b, as_tuple=True)[0]
-                real0 = gt_boxes[b, :, -1] > 0
-                boxes0, ids0 = gt_boxes[b, real0, :7], gt_obj_ids[b, real0]
-                if rows.numel() == 0:
-                    continue
-                pts = xyz[rows]
-                inside = (
-                    points_in_boxes(pts.detach().cpu(), boxes0.detach().cpu()).to(xyz.device)
-                    if len(boxes0)
-                    else torch.full((len(rows),), -1, dtype=torch.long, device=xyz.device)
-                )
-                hit = inside >= 0
-                box_of = inside.clamp(min=0)
-                for k in range(num_t):
-                    t = float(times[b, k])
-                    if t <= 0:
-                        continue
-                    real = gt_boxes_seq[k][b][:, -1] > 0
-                    boxes_t, ids_t = gt_boxes_seq[k][b][real, :7], gt_obj_ids_seq[k][b][real]
-                    match = ids0[:, None] == ids_t[None, :]  # (G, G_t), ids unique per sample
-                    present = match.any(dim=1)
-                    end = boxes_t[match.float().argmax(dim=1)] if len(boxes_t) else boxes0
-                    moved = pts.clone()
-                    if hit.any() and len(boxes_t):
-                        start_of, end_of = boxes0[box_of[hit]], end[box_of[hit]]
-                        local = box_utils.points_to_box_frame(pts[hit][:, None], start_of)
-                        moved[hit] = box_utils.points_from_box_frame(local, end_of)[:, 0]
-                    rate[k, rows] = (moved - pts) / t
-                    fg[k, rows] = hit
-                    kept = torch.zeros_like(hit)
-                    if hit.any():
-                        kept[hit] = present[box_of[hit]]
-                    valid[k, rows] = ~hit | kept
-            out.append({"rate": rate, "fg": fg, "valid": valid})
-        return out
-
-    def point_motion_loss(self) -> torch.Tensor:
-        """Smooth-L1 between the predicted and the target centroid motion per period, the
-        fore- and background points' means weighing half each, summed over the levels."""
-        ret = self.forward_ret_dict
-        total = ret["codes"].sum() * 0.0
-        scale = ret["codes"].new_tensor([50.0, 50.0, 5.0])
-        for level, target, mlp in zip(ret["ctx"]["levels"], ret["point_motion"],
-                                      self.point_motion_fc):  # fmt: skip
-            virtual = level["virtual_events"]  # (T, M, C)
-            num_t = virtual.shape[0]
-            v0 = level["v0"].to(virtual.dtype).detach()
-            where = (level["xyz"] / scale).to(virtual.dtype)
-            inputs = torch.cat((virtual, v0.expand(num_t, -1, -1), where.expand(num_t, -1, -1)),
-                               dim=-1)  # fmt: skip
-            diff = mlp(inputs) - target["rate"]
-            err = loss_utils.WeightedSmoothL1Loss.smooth_l1_loss(diff, 1.0 / 9.0).sum(-1)
-            for part in (target["valid"] & target["fg"], target["valid"] & ~target["fg"]):
-                if part.any():
-                    total = total + 0.5 * err[part].mean()
-        return total
-
-    def get_loss(
-        self, tb_dict: Optional[Dict[str, float]] = None
-    ) -> Tuple[torch.Tensor, Dict[str, float]]:
-        """lambda_1 (smooth-L1 on the motion codes + corner loss) + lambda_2 BCE(confidence)."""
-        tb_dict = {} if tb_dict is None else tb_dict
-        ret = self.forward_ret_dict
-        codes, logits = ret["codes"], ret["logits"]
-        rois = ret["rois"][:, None].expand(-1, codes.shape[1], -1, -1)
-        fg = ret["reg_valid"]
-        weights = codes.new_tensor([float(w) for w in self.loss_cfg["CODE_WEIGHTS"]])
-        num_fg = fg.sum().clamp(min=1).float()
-        zero = codes.sum() * 0.0
-        reg = corner = zero
-        if fg.any():
-            target = encode_motion(ret["gt_of_rois"][fg], rois[fg])
-            diff = codes[fg] - target
-            if self.motion_param == "rate":
-                # the loss is on the rate the head predicts (codes / t); at t = 0 the motion is
-                # zero by construction and nothing is left to learn
-                t = ret["times"][:, :, None].expand_as(fg)[fg]
-                diff = torch.where(t[:, None] > 0, diff / t.clamp(min=1e-6)[:, None], 0.0)
-            reg = (loss_utils.WeightedSmoothL1Loss.smooth_l1_loss(diff, 1.0 / 9.0) * weights).sum()
-            reg = reg / num_fg
-            moved = decode_motion(codes[fg], rois[fg])
-            corner = loss_utils.get_corner_loss_lidar(moved, ret["gt_of_rois"][fg]).sum() / num_fg
-        valid = ret["valid"]
-        score = zero
-        if self.motion_confidence and valid.any():
-            score = F.binary_cross_entropy_with_logits(logits[valid], ret["conf_target"][valid])
-        lw = self.loss_cfg
-        loss = (
-            float(lw["REG_WEIGHT"]) * reg
-            + float(lw["CORNER_WEIGHT"]) * corner
-            + float(lw["SCORE_WEIGHT"]) * score
-        )
-        if "point_motion" in ret:
-            point = self.point_motion_loss()
-            loss = loss + self.point_motion_weight * point
-            tb_dict["ev_loss_point_motion"] = float(point.detach())
-        tb_dict.update(
-            ev_loss_reg=float(reg.detach()), ev_loss_corner=float(corner.detach()),
-            ev_loss_score=float(score.detach()),
-            ev_loss=float(loss.detach()), ev_num_fg=float(fg.sum()),
-        )  # fmt: skip
-        return loss, tb_dict
-
-
-def _repeat_group(
-    idx: torch.Tensor, empty: torch.Tensor, copies: int, num_src: int
-) -> Tuple[torch.Tensor, torch.Tensor]:
-    """A ball query of P queries over M sources, for `copies` stacked copies of both: copy c's
-    rows index copy c's sources; the empty marker M becomes copies * M."""
-    offsets = torch.arange(copies, device=idx.device, dtype=idx.dtype) * num_src
-    rep = idx[None] + offsets[:, None, None]
-    rep = torch.where(idx[None] == num_src, torch.full_like(rep, copies * num_src), rep)
-    return rep.reshape(-1, idx.shape[1]), empty.repeat(copies)
-
-
-def sample_at_points(
-    xyz: torch.Tensor,
-    batch: torch.Tensor,
-    features: torch.Tensor,
-    stride: float,
-    calib_K: torch.Tensor,
-    T_cam_lidar: torch.Tensor,
-    image_shape: torch.Tensor,
-    min_depth: float = 1e-3,
-) -> torch.Tensor:
-    """Bilinear samples (T, M, C) of features (B, T, C, Hf, Wf) at the projections of LiDAR
-    points xyz (M, 3) of samples batch (M,) long with calib_K (B, 3, 3), T_cam_lidar (B, 4, 4),
-    image_shape (B, 2) (H, W); points behind the camera or off the image get zeros (pixel
-    centres at +0.5, as ``roi_grid_pool.sample_image_features``)."""
-    projection = project_to_features(xyz, batch, features.shape, stride, calib_K, T_cam_lidar,
-                                     image_shape, min_depth, features.dtype)  # fmt: skip
-    return sample_projected(projection, features)
-
-
-class PointProjection(NamedTuple):
-    """Where M points fall in a feature map: per sample with points (b, rows (M_b,) long,
-    grid_sample coordinates (M_b, 2), valid (M_b,) bool)."""
-
-    num_points: int
-    parts: List[Tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]]
-
-
-def project_to_features(
-    xyz: torch.Tensor,
-    batch: torch.Tensor,
-    feature_shape: Sequence[int],
-    stride: float,
-    calib_K: torch.Tensor,
-    T_cam_lidar: torch.Tensor,
-    image_shape: torch.Tensor,
-    min_depth: float = 1e-3,
-    dtype: torch.dtype = torch.float32,
-) -> PointProjection:
-    """Where ``sample_at_points`` samples points xyz (M, 3) of samples batch (M,) in feature
-    maps of shape feature_shape (B, T, C, Hf, Wf), computed in dtype. It does not depend on
-    the features, so the blind steps of one active frame share it."""
-    hf, wf = int(feature_shape[3]), int(feature_shape[4])
-    out = []
-    for b in range(int(feature_shape[0])):
-        rows = torch.nonzero(batch == b, as_tuple=True)[0]
-        if rows.numel() == 0:
-            continue
-        pts = xyz[rows].detach().to(dtype)
-        T = T_cam_lidar[b].to(dtype)
-        cam = pts @ T[:3, :3].T + T[:3, 3]
-        depth = cam[:, 2]
-        uvw = cam @ calib_K[b].to(dtype).T
-        safe = torch.where(depth > min_depth, depth, torch.ones_like(depth))
-        u, v = uvw[:, 0] / safe, uvw[:, 1] / safe
-        h, w = float(image_shape[b, 0]), float(image_shape[b, 1])
-        valid = (depth > min_depth) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        grid = torch.stack((2.0 * u / (stride * wf) - 1.0, 2.0 * v / (stride * hf) - 1.0), -1)
-        out.append((b, rows, torch.where(valid[:, None], grid, torch.zeros_like(grid)), valid))
-    return PointProjection(int(xyz.shape[0]), out)
-
-
-def sample_projected(projection: PointProjection, features: torch.Tensor) -> torch.Tensor:
-    """``sample_at_points``'s samples (T, M, C) of features (B, T, C, Hf, Wf) at a
-    ``project_to_features`` projection of M points."""
-    num_t, channels = features.shape[1], features.shape[2]
-    dtype = features.dtype
-
-    def sample(b: int, grid: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:  # (T, M_b, C)
-        grid = grid.to(dtype).view(1, -1, 1, 2).expand(num_t, -1, -1, -1)
-        sampled = F.grid_sample(features[b], grid, mode="bilinear", align_corners=False)
-        return sampled[..., 0].transpose(1, 2) * valid[None, :, None].to(dtype)
-
-    parts = projection.parts
-    if len(parts) == 1 and parts[0][1].numel() == projection.num_points:
-        # One sample holds every point, in order (batch 1): no scatter into rows.
-        return sample(parts[0][0], parts[0][2], parts[0][3]).contiguous()
-    out = features.new_zeros(num_t, projection.num_points, channels)
-    for b, rows, grid, valid in parts:
-        out[:, rows] = sample(b, grid, valid)
-    return out
