@@ -309,3 +309,14 @@ def test_every_import_follows_the_layer_table():
         users = sorted(m for m, ts in graph.items() if _part(m) == "utils" and any(
             _part(t) == "ops" for t in ts))  # fmt: skip
         assert users == ["pcdet_ev.utils.box_utils"], users
+
+
+def test_no_library_file_grows_past_700_lines():
+    """Small modules with one job (docs/ARCHITECTURE.md, Conventions): a file past 700 lines is
+    doing several; split it by job, as V3DEFHead was."""
+    long = sorted(
+        f"{p.relative_to(ROOT)}: {n} lines"
+        for p in (ROOT / "pcdet_ev").rglob("*.py")
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > 700
+    )
+    assert not long, "\n".join(long)
