@@ -75,7 +75,7 @@ def test_frame_helpers_are_one_implementation():
 
 def test_no_module_imports_a_private_name_from_another_module():
     """A leading underscore means "this module only": shared helpers (datasets.sensor_io,
-    models.model_utils.cfg_values, ...) are imported by their public names, in every package."""
+    config.values, ...) are imported by their public names, in every package."""
     import ast
 
     leaks = []
@@ -320,3 +320,11 @@ def test_no_library_file_grows_past_700_lines():
         if (n := len(p.read_text(encoding="utf-8").splitlines())) > 700
     )
     assert not long, "\n".join(long)
+
+
+def test_the_typed_config_reads_sit_at_the_bottom():
+    """config.values and config.keys (what every layer checks its config values with) import
+    nothing of pcdet_ev but config.errors."""
+    graph = _import_graph()
+    for module in ("pcdet_ev.config.values", "pcdet_ev.config.keys"):
+        assert graph[module] <= {"pcdet_ev.config.errors"}, (module, graph[module])

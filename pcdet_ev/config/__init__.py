@@ -6,10 +6,15 @@ the declared keys of every module checked at load.
 
 - ``loader``: YAML in and out (`_BASE_CONFIG_`, duplicate keys, `1e-3` as a float), `--set`
   (``cfg_from_list``), CUSTOM_IMPORTS (``import_custom_modules``), logging and saving;
-- ``errors``: ``ConfigError``, one line naming the file and the key.
+- ``errors``: ``ConfigError``, one line naming the file and the key;
+- ``keys``: the declared keys as data (``Key(type, default, doc)``, ``Section``, ``StepList``,
+  ``MapOf``), ``read(cfg, KEYS, name)`` (a value or its declared default), ``--describe`` lines
+  and the markdown tables of docs/CONFIGS.md;
+- ``values``: the typed reads every module checks its values with (``flag``, ``integer``,
+  ``number``, ``int_list``, ``number_list``, ``check_keys``, ...).
 
-Library modules import those two directly (they sit below everything); ``load_config`` sits
-above the datasets, models and training, whose key checks it runs (imported when it runs).
+Library modules import these directly (they sit below everything); ``load_config`` sits above
+the datasets, models and training, whose key checks it runs (imported when it runs).
 """
 
 from __future__ import annotations
