@@ -4,12 +4,15 @@ a config.
 Every registered dataset class declares the keys it reads, as the model modules do
 (pcdet_ev.models.module_config), in one class attribute:
 
-    CONFIG_KEYS = {"KEY": "one line: type, default, meaning", "EVENTS": Section(...), ...}
+    CONFIG_KEYS = {"KEY": Key(type, default, doc), "EVENTS": Section(...), ...}
 
-A value is either a one-line description (a leaf key), a `Section` (a nested mapping with its
-own keys; `mode=True` for OpenPCDet's mode values: a plain value or `{train: .., test: ..}`) or
-a `StepList` (a list of `{NAME: step, ...}` entries, each step with its own keys: the
-DATA_PROCESSOR and DATA_AUGMENTOR.AUG_CONFIG_LIST queues). `NAME` is always allowed in a step.
+An entry (pcdet_ev.config.keys) is a `Key` (a leaf key: its type, default and meaning; a plain
+one-line string is still accepted), a `Section` (a nested mapping with its own keys;
+`mode=True` for OpenPCDet's mode values: a plain value or `{train: .., test: ..}`), a `MapOf`
+(names the config chooses, each a section with the same keys) or a `StepList` (a list of
+`{NAME: step, ...}` entries, each step with its own keys: the DATA_PROCESSOR and
+DATA_AUGMENTOR.AUG_CONFIG_LIST queues). `NAME` is always allowed in a step. The code reads a
+default from the declaration (`pcdet_ev.config.keys.read`).
 
 `check_dataset_cfg(cls, cfg, key_path, where)` raises one-line ConfigError for the first
 undeclared key, naming the file (`where`, when known), the key path
@@ -17,21 +20,32 @@ undeclared key, naming the file (`where`, when known), the key path
 DATA_CONFIG of a whole config (or a dataset config file's top level) when its DATASET names a
 registered class; a config naming a class pcdet_ev does not have (OpenPCDet's WaymoDataset) is
 left unchecked and fails only when built. `describe_dataset(cls)` prints the declared keys
-(`python -m pcdet_ev.config --describe EvWaymoDataset`).
+(`python tools/print_config.py --describe EvWaymoDataset`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any
 
 from ..config.errors import ConfigError
+from ..config.keys import (
+    MODE_KEYS,
+    OPTIONAL,
+    REQUIRED,
+    Key,
+    MapOf,
+    Section,
+    StepList,
+    describe_keys,
+    mode_section,
+)
 
 __all__ = [
     "GENERATOR_KEYS",
     "MODE_KEYS",
     "OPENPCDET_DATASET_KEYS",
+    "MapOf",
     "Section",
     "StepList",
     "check_config_keys",
@@ -42,67 +56,55 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class Section:
-    """A nested mapping key: `doc` (type, default, meaning) and its own declared `keys`.
-
-    With `mode` the value may also be a plain (non-mapping) value; `None` is always accepted
-    (a section switched off)."""
-
-    doc: str
-    keys: Mapping[str, Any] = field(default_factory=dict)
-    mode: bool = False
-
-
-@dataclass(frozen=True)
-class StepList:
-    """A list of `{NAME: step, ...}` entries; `steps` maps each known NAME to its keys.
-    `disabled_key` names a sibling key listing step NAMEs that are skipped (and not checked)."""
-
-    doc: str
-    steps: Mapping[str, Mapping[str, Any]]
-    disabled_key: Optional[str] = None
-
-
-MODE_KEYS = {"train": "the value in training", "test": "the value in testing"}
-
-
-def mode_section(doc: str) -> Section:
-    """A key whose value is a plain value or OpenPCDet's `{train: .., test: ..}`."""
-    return Section(doc, MODE_KEYS, mode=True)
-
-
 # OpenPCDet keys its dataset configs carry (tools/cfgs/dataset_configs/waymo_dataset.yaml and
 # the KITTI ones): accepted so that such a config loads with DATASET: EvWaymoDataset, not read.
+_NOT_READ = "accepted, not read"
 OPENPCDET_DATASET_KEYS = {
-    "PROCESSED_DATA_TAG": "str: OpenPCDet's processed-data folder name; accepted, not read",
-    "INFO_PATH": "{train: [..], test: [..]}: OpenPCDet's info pickles; accepted, not read "
-    "(the infos are found by DATA_SPLIT)",
-    "SAMPLED_INTERVAL": "{train: int, test: int}: OpenPCDet's frame subsampling; accepted, not "
-    "read (every info is used)",
-    "FILTER_EMPTY_BOXES_FOR_TRAIN": "bool: OpenPCDet key; accepted, not read",
-    "DISABLE_NLZ_FLAG_ON_POINTS": "bool: OpenPCDet key; accepted, not read",
-    "USE_SHARED_MEMORY": "bool: OpenPCDet key; accepted, not read",
-    "SHARED_MEMORY_FILE_LIMIT": "int: OpenPCDet key; accepted, not read",
+    "PROCESSED_DATA_TAG": Key(
+        "str", OPTIONAL, f"OpenPCDet's processed-data folder name; {_NOT_READ}"
+    ),
+    "INFO_PATH": Key(
+        "{train: [..], test: [..]}",
+        OPTIONAL,
+        f"OpenPCDet's info pickles; {_NOT_READ} (the infos are found by DATA_SPLIT)",
+    ),
+    "SAMPLED_INTERVAL": Key(
+        "{train: int, test: int}",
+        OPTIONAL,
+        f"OpenPCDet's frame subsampling; {_NOT_READ} (every info is used)",
+    ),
+    "FILTER_EMPTY_BOXES_FOR_TRAIN": Key("bool", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),
+    "DISABLE_NLZ_FLAG_ON_POINTS": Key("bool", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),
+    "USE_SHARED_MEMORY": Key("bool", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),
+    "SHARED_MEMORY_FILE_LIMIT": Key("int", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),
 }
 
 # GENERATOR (cfgs/dataset_configs/ev_synth_dataset.yaml): how `python -m
-# pcdet_ev.datasets.synthetic --cfg CFG` generates the dataset; its flags override each key.
+# pcdet_ev.datasets.synthetic --cfg CFG` generates the dataset; its flags override each key, and
+# these defaults are the CLI's (a test checks HFOV_DEG and MAX_SUBSTEPS against GeneratorConfig).
 GENERATOR_KEYS = {
     "SEQUENCES": Section(
-        "int or {train: int, val: int}, default 64 (val a quarter): sequences (--sequences is "
-        "the total, --val the val part)",
-        {"train": "int >= 0: train sequences", "val": "int >= 0: val sequences"},
+        Key(
+            "int or {train: int, val: int}",
+            64,
+            "sequences (--sequences is the total, --val the val part)",
+            default_doc="val a quarter",
+        ),
+        {
+            "train": Key("int >= 0", 0, "train sequences"),
+            "val": Key("int >= 0", 0, "val sequences"),
+        },
         mode=True,
     ),
-    "FRAMES": "int >= 1, default 20: active frames (10 Hz) per sequence (--frames)",
-    "SEED": "int, default 0: generator seed (--seed)",
-    "IMAGE_SHAPE": "[H, W] int, default [240, 320]: image_0 and event sensor size in px "
-    "(--height, --width)",
-    "HFOV_DEG": "float in [10, 150], default 70.0: camera horizontal field of view (--hfov-deg)",
-    "MAX_SUBSTEPS": "int >= 1, default 8: renders per 100 ms interval fed to ESIM (--max-substeps)",
-    "ORACLE": "bool, default False: also write sensors at blind times (--oracle)",
-    "VOXELS": "bool, default False: also write voxel/*.npz event grids (--voxels)",
+    "FRAMES": Key("int >= 1", 20, "active frames (10 Hz) per sequence (--frames)"),
+    "SEED": Key("int", 0, "generator seed (--seed)"),
+    "IMAGE_SHAPE": Key(
+        "[H, W] int >= 8", [240, 320], "image_0 and event sensor size in px (--height, --width)"
+    ),
+    "HFOV_DEG": Key("float in [10, 150]", 70.0, "camera horizontal field of view (--hfov-deg)"),
+    "MAX_SUBSTEPS": Key("int >= 1", 8, "renders per 100 ms interval fed to ESIM (--max-substeps)"),
+    "ORACLE": Key("bool", False, "also write sensors at blind times (--oracle)"),
+    "VOXELS": Key("bool", False, "also write voxel/*.npz event grids (--voxels)"),
 }
 
 
@@ -130,7 +132,13 @@ def _check_keys(
 
 
 def _check_value(value: Any, spec: Any, path: str, owner: str, where: str, parent: Mapping) -> None:
-    if value is None or isinstance(spec, str):
+    if value is None or isinstance(spec, (str, Key)):
+        return
+    if isinstance(spec, MapOf):
+        if not isinstance(value, Mapping):
+            raise _fail(where, f"{path}: expected a mapping, got {type(value).__name__}")
+        for name, sub in value.items():
+            _check_value(sub, Section(spec.doc, spec.keys), _join(path, name), owner, where, value)
         return
     if isinstance(spec, Section):
         if isinstance(value, Mapping):
@@ -141,7 +149,10 @@ def _check_value(value: Any, spec: Any, path: str, owner: str, where: str, paren
     if isinstance(spec, StepList):
         _check_steps(value, spec, path, owner, where, parent)
         return
-    raise TypeError(f"{owner}.CONFIG_KEYS[{path}]: expected str, Section or StepList, got {spec!r}")
+    raise TypeError(
+        f"{owner}.CONFIG_KEYS[{path}]: expected a Key, str, Section, MapOf or StepList, "
+        f"got {spec!r}"
+    )
 
 
 def _check_steps(
@@ -160,7 +171,7 @@ def _check_steps(
             continue  # never run, so its keys are not read
         if name not in spec.steps:
             raise _fail(where, f"{at}.NAME: unknown step {name!r} (known: {known})")
-        step_keys = {"NAME": "str: the step", **spec.steps[name]}
+        step_keys = {"NAME": Key("str", REQUIRED, "the step"), **spec.steps[name]}
         _check_keys(entry, step_keys, at, f"{owner} {name}", where)
 
 
@@ -209,35 +220,14 @@ def check_config_keys(cfg: Mapping, where: str = "") -> None:
     check_dataset_cfg(cls, data_cfg, key_path, where)
 
 
-def _describe_keys(declared: Mapping[str, Any], indent: str) -> List[str]:
-    lines = []
-    for key in sorted(declared):
-        spec = declared[key]
-        if isinstance(spec, str):
-            lines.append(f"{indent}{key}: {spec}")
-        elif isinstance(spec, Section):
-            lines.append(f"{indent}{key}: {spec.doc}")
-            if spec.keys is not MODE_KEYS:
-                lines.extend(_describe_keys(spec.keys, indent + "  "))
-        elif isinstance(spec, StepList):
-            lines.append(f"{indent}{key}: {spec.doc}")
-            for step in sorted(spec.steps):
-                lines.append(f"{indent}  - NAME: {step}")
-                keys = spec.steps[step]
-                if not keys:
-                    lines.append(f"{indent}      (no keys besides NAME)")
-                lines.extend(_describe_keys(keys, indent + "      "))
-    return lines
-
-
 def describe_dataset(cls: Any) -> str:
     """The declared keys of dataset class `cls`, nested sections indented, for
-    `python -m pcdet_ev.config --describe NAME`."""
+    `python tools/print_config.py --describe NAME`."""
     name = getattr(cls, "__name__", str(cls))
     doc = (getattr(cls, "__doc__", None) or "").strip().splitlines()
     lines = [f"{name}: {doc[0] if doc else ''}".rstrip()]
     declared = dataset_keys(cls)
     if not declared:
         lines.append("  (no declared config keys)")
-    lines.extend(_describe_keys(declared, "  "))
+    lines.extend(describe_keys(declared, "  "))
     return "\n".join(lines)

@@ -3,14 +3,19 @@
 Every registered model module declares the keys of its `MODEL.<SECTION>` that it reads, as
 class attributes:
 
-    CONFIG_KEYS = {"KEY": "one line: type, default, meaning", ...}
+    CONFIG_KEYS = {"KEY": Key(type, default, doc), "NESTED": Section(...), ...}
     UNSUPPORTED_KEYS = {"KEY": "why not (what to use instead)", ...}   # optional
+
+(`pcdet_ev.config.keys`: a Key carries the key's type, the default the code reads through
+`keys.read` and its meaning; a plain one-line string is still accepted.)
 
 `NAME` is always allowed. `check_module_cfg(cls, cfg, key_path)` (called by the detector builder
 before the constructor) raises one-line ConfigError for a key that is neither declared nor
 `NAME` (naming the section, the key and the allowed keys), and for a key of UNSUPPORTED_KEYS
 (a key OpenPCDet has that pcdet_ev refuses rather than silently ignores). The declared keys are
-the module's config documentation: `describe_module(cls)` prints them.
+the module's config documentation: `describe_module(cls)` prints them (`tools/print_config.py
+--describe NAME`) and docs/CONFIGS.md's key tables are generated from them
+(`tools/gen_config_docs.py`).
 
 A module whose constructor also checks nested keys (a head's LOSS_CONFIG, TARGET_CONFIG, ...)
 exposes that check without building anything as a classmethod
@@ -29,12 +34,14 @@ from collections.abc import Mapping
 from typing import Any, Optional
 
 from ..config.errors import ConfigError
+from ..config.keys import describe_keys
+from ..config.values import check_keys
 from .post_processing_config import check_post_processing_cfg
 
 __all__ = ["check_model_keys", "check_module_cfg", "describe_module", "section_keys"]
 
 
-def section_keys(cls: Any) -> Mapping[str, str]:
+def section_keys(cls: Any) -> Mapping[str, Any]:
     """The CONFIG_KEYS a class declares (an empty mapping when it declares none)."""
     return getattr(cls, "CONFIG_KEYS", None) or {}
 
@@ -45,27 +52,26 @@ def check_module_cfg(cls: Any, cfg: Optional[Mapping], key_path: str) -> None:
         return
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{key_path}: expected a mapping, got {type(cfg).__name__}")
-    declared = section_keys(cls)
-    unsupported = getattr(cls, "UNSUPPORTED_KEYS", None) or {}
-    name = getattr(cls, "__name__", str(cls))
-    for key in cfg:
-        if key in unsupported:
-            raise ConfigError(f"{key_path}.{key}: not supported by {name}: {unsupported[key]}")
-        if key != "NAME" and key not in declared:
-            allowed = ", ".join(sorted(declared)) or "none"
-            raise ConfigError(f"{key_path}: unknown key {key!r} for {name} (allowed: {allowed})")
+    check_keys(
+        cfg,
+        section_keys(cls),
+        key_path,
+        owner=getattr(cls, "__name__", str(cls)),
+        unsupported=getattr(cls, "UNSUPPORTED_KEYS", None) or {},
+        also=("NAME",),
+    )
 
 
 def describe_module(cls: Any) -> str:
-    """The declared keys of `cls`, one per line, for `python -m pcdet_ev.config --describe`."""
+    """The declared keys of `cls`, one per line (nested sections indented), for
+    `tools/print_config.py --describe`."""
     name = getattr(cls, "__name__", str(cls))
     doc = (getattr(cls, "__doc__", None) or "").strip().splitlines()
     lines = [f"{name}: {doc[0] if doc else ''}".rstrip()]
     declared = section_keys(cls)
     if not declared:
         lines.append("  (no config keys besides NAME)")
-    for key in sorted(declared):
-        lines.append(f"  {key}: {declared[key]}")
+    lines.extend(describe_keys(declared, "  "))
     for key, why in sorted((getattr(cls, "UNSUPPORTED_KEYS", None) or {}).items()):
         lines.append(f"  {key}: not supported ({why})")
     return "\n".join(lines)
