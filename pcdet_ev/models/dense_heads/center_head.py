@@ -19,7 +19,9 @@ import torch
 from torch import nn
 from torch.nn.init import kaiming_normal_
 
+from ...config import values
 from ...config.errors import ConfigError
+from ...config.keys import REQUIRED, Key, Section, read, required_keys
 from ...ops.iou3d_nms import nms_normal, nms_rotated
 from ...registry import DENSE_HEAD
 from ...utils import loss_utils
@@ -40,15 +42,98 @@ _NMS_FUNCS: Dict[str, Callable[..., Any]] = {
     "nms_normal_gpu": nms_normal,
     "nms_normal": nms_normal,
 }
-
-_TARGET_KEYS = ("FEATURE_MAP_STRIDE", "NUM_MAX_OBJS", "GAUSSIAN_OVERLAP", "MIN_RADIUS")
-_LOSS_WEIGHT_KEYS = ("cls_weight", "loc_weight", "code_weights")
-_POST_KEYS = ("SCORE_THRESH", "POST_CENTER_LIMIT_RANGE", "MAX_OBJ_PER_SAMPLE", "NMS_CONFIG")
 _POST_UNSUPPORTED = {
     "USE_IOU_TO_RECTIFY_SCORE": "needs the 'iou' head, which CenterHead does not build",
     "IOU_RECTIFIER": "needs the 'iou' head, which CenterHead does not build",
 }
-_NMS_KEYS = ("NMS_TYPE", "NMS_THRESH", "NMS_PRE_MAXSIZE", "NMS_POST_MAXSIZE")
+
+# The declared keys (CONFIG_KEYS below): every nested section's table, the checks and defaults
+# of parse_center_head_cfg. Numbers are Python ints / floats (numpy=False), an int may be
+# written 4.0 (whole_float), as OpenPCDet's YAML sometimes does.
+_HEAD_DICT_KEYS = {
+    name: Section(
+        Key("mapping", REQUIRED, f"the {name} branch"),
+        {
+            "out_channels": Key("int", REQUIRED, f"must be {channels}"),
+            "num_conv": Key("int >= 1", REQUIRED, "convs of the branch (the last one predicts)"),
+        },
+    )
+    for name, channels in _HEAD_CHANNELS.items()
+}
+_SEPARATE_HEAD_KEYS = {
+    "HEAD_ORDER": Key("list of str", REQUIRED, "must be [center, center_z, dim, rot]"),
+    "HEAD_DICT": Section(
+        Key("mapping", REQUIRED, "one branch per head of HEAD_ORDER (no vel / iou)"),
+        _HEAD_DICT_KEYS,
+    ),
+}
+_TARGET_KEYS = {
+    "FEATURE_MAP_STRIDE": Key("number >= 1e-9", REQUIRED, "BEV map stride in voxels"),
+    "NUM_MAX_OBJS": Key("int >= 0", REQUIRED, "targets per sample and head"),
+    "GAUSSIAN_OVERLAP": Key("number in (0, 1)", REQUIRED, "CornerNet min overlap (the radius)"),
+    "MIN_RADIUS": Key("int >= 0", REQUIRED, "smallest Gaussian radius (cells)"),
+}
+_LOSS_WEIGHT_KEYS = {
+    "cls_weight": Key("number >= 0", REQUIRED, "heatmap (focal) loss weight"),
+    "loc_weight": Key("number >= 0", REQUIRED, "box regression loss weight"),
+    "code_weights": Key(
+        f"list of {centernet_utils.NUM_REG_CODES} numbers",
+        REQUIRED,
+        "per regression code [off_x, off_y, z, log dx, log dy, log dz, cos, sin]",
+    ),
+}
+_NMS_KEYS = {
+    "NMS_TYPE": Key(
+        "str", REQUIRED, "nms_gpu / nms_rotated (rotated) or nms_normal_gpu / nms_normal"
+    ),
+    "NMS_THRESH": Key("number >= 0", REQUIRED, "IoU above which the lower box goes"),
+    "NMS_PRE_MAXSIZE": Key("int >= 0", REQUIRED, "boxes into NMS, by score"),
+    "NMS_POST_MAXSIZE": Key("int >= 0", REQUIRED, "boxes kept"),
+    "MULTI_CLASSES_NMS": Key("bool", False, "true: NMS per class within a head"),
+}
+_POST_KEYS = {
+    "SCORE_THRESH": Key("number", REQUIRED, "boxes scoring above it are kept"),
+    "POST_CENTER_LIMIT_RANGE": Key(
+        "list of 6 numbers", REQUIRED, "[x0, y0, z0, x1, y1, z1]: box centres outside are dropped"
+    ),
+    "MAX_OBJ_PER_SAMPLE": Key("int >= 1", REQUIRED, "top-K heatmap peaks per head"),
+    "NMS_CONFIG": Section(Key("mapping", REQUIRED, "NMS within each head"), _NMS_KEYS),
+}
+CONFIG_KEYS = {
+    "CLASS_AGNOSTIC": Key(
+        "bool",
+        False,
+        "read by the detector (num_class 1); true is refused (the heatmaps are per class)",
+    ),
+    "CLASS_NAMES_EACH_HEAD": Key(
+        "list of lists of class names",
+        REQUIRED,
+        "one SeparateHead per group; each class of CLASS_NAMES in exactly one group (other names "
+        "are dropped)",
+    ),
+    "SHARED_CONV_CHANNEL": Key(
+        "int >= 1", REQUIRED, "channels of the shared 3x3 conv (OpenPCDet: 64)"
+    ),
+    "USE_BIAS_BEFORE_NORM": Key("bool", False, "convs followed by BatchNorm have a bias"),
+    "NUM_HM_CONV": Key("int >= 1", REQUIRED, "convs of each heatmap branch"),
+    "BN_EPS": Key("float >= 0", 1e-5, "BatchNorm2d eps of the whole head"),
+    "BN_MOM": Key("float >= 0", 0.1, "BatchNorm2d momentum of the whole head"),
+    "SEPARATE_HEAD_CFG": Section(
+        Key("mapping", REQUIRED, "the box branches (fixed: the regression target layout)"),
+        _SEPARATE_HEAD_KEYS,
+    ),
+    "TARGET_ASSIGNER_CONFIG": Section(
+        Key("mapping", REQUIRED, "heatmap and box targets"), _TARGET_KEYS
+    ),
+    "LOSS_CONFIG": Section(
+        Key("mapping", REQUIRED, "the loss"),
+        {"LOSS_WEIGHTS": Section(Key("mapping", REQUIRED, "loss weights"), _LOSS_WEIGHT_KEYS)},
+    ),
+    "POST_PROCESSING": Section(Key("mapping", REQUIRED, "box decoding"), _POST_KEYS),
+}
+UNSUPPORTED_KEYS = {
+    "IOU_REG_LOSS": "OpenPCDet's IoU branch and losses are not implemented",
+}
 
 
 @dataclass(frozen=True)
@@ -82,52 +167,31 @@ class CenterHeadConfig:
 def _section(
     parent: Mapping,
     key: str,
+    declared: Mapping[str, Any],
     where: str,
-    required: Sequence[str],
-    optional: Sequence[str] = (),
     unsupported: Optional[Mapping[str, str]] = None,
 ) -> Mapping:
-    """parent[key] checked as a mapping with exactly the allowed keys; ConfigError otherwise."""
-    path = f"{where}.{key}"
+    """parent[key] (declared[key], a Section) checked: present, a mapping, only its declared
+    keys, every required one there; ConfigError otherwise."""
     if key not in parent:
         raise ConfigError(f"{where}: missing required key {key!r}")
-    section = parent[key]
-    if not isinstance(section, Mapping):
-        raise ConfigError(f"{path}: expected a mapping, got {type(section).__name__}")
-    allowed = set(required) | set(optional)
-    for sub in section:
-        if unsupported and sub in unsupported:
-            raise ConfigError(f"{path}.{sub}: not supported by CenterHead: {unsupported[sub]}")
-        if sub not in allowed:
-            raise ConfigError(
-                f"{path}: unknown key {sub!r} (allowed: {', '.join(sorted(allowed))})"
-            )
-    missing = [k for k in required if k not in section]
-    if missing:
-        raise ConfigError(f"{path}: missing required key(s) {', '.join(missing)}")
+    path = f"{where}.{key}"
+    section = values.mapping(parent[key], path)
+    table = declared[key].keys
+    values.check_keys(section, table, path, unsupported=unsupported, required=required_keys(table))
     return section
 
 
-def _number(value: Any, path: str, *, integer: bool = False, minimum: float = 0.0) -> Any:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if ok and integer:
-        ok = float(value).is_integer()
-    if not ok or value < minimum:
-        kind = "an int" if integer else "a number"
-        raise ConfigError(f"{path}: expected {kind} >= {minimum:g}, got {value!r}")
-    return int(value) if integer else float(value)
+def _int(value: Any, path: str, low: int = 0) -> int:
+    return values.integer(value, path, low=low, numpy=False, whole_float=True)
 
 
-def _flag(value: Any, path: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{path}: expected true or false, got {value!r}")
-    return value
+def _number(value: Any, path: str, low: Optional[float] = 0.0) -> float:
+    return values.number(value, path, low=low, numpy=False)
 
 
-def _number_list(value: Any, path: str, length: int) -> List[float]:
-    if not isinstance(value, (list, tuple)) or len(value) != length:
-        raise ConfigError(f"{path}: expected a list of {length} numbers, got {value!r}")
-    return [_number(v, path, minimum=-np.inf) for v in value]
+def _numbers(value: Any, path: str, length: int) -> List[float]:
+    return values.number_list(value, path, length=length, numpy=False, lists_only=True)
 
 
 def _head_groups(cfg: Mapping, class_names: Sequence[str]) -> List[List[str]]:
@@ -154,7 +218,7 @@ def _head_groups(cfg: Mapping, class_names: Sequence[str]) -> List[List[str]]:
 
 
 def _head_dict(cfg: Mapping) -> Dict[str, Dict[str, int]]:
-    sep = _section(cfg, "SEPARATE_HEAD_CFG", _SECTION, ("HEAD_ORDER", "HEAD_DICT"))
+    sep = _section(cfg, "SEPARATE_HEAD_CFG", CONFIG_KEYS, _SECTION)
     path = f"{_SECTION}.SEPARATE_HEAD_CFG"
     head_dict = sep["HEAD_DICT"]
     if not isinstance(head_dict, Mapping):
@@ -177,121 +241,88 @@ def _head_dict(cfg: Mapping) -> Dict[str, Dict[str, int]]:
         )
     out: Dict[str, Dict[str, int]] = {}
     for name in HEAD_ORDER:
-        spec = _section(head_dict, name, f"{path}.HEAD_DICT", ("out_channels", "num_conv"))
+        spec = _section(head_dict, name, _HEAD_DICT_KEYS, f"{path}.HEAD_DICT")
         where = f"{path}.HEAD_DICT.{name}"
-        channels = _number(spec["out_channels"], f"{where}.out_channels", integer=True)
+        channels = _int(spec["out_channels"], f"{where}.out_channels")
         if channels != _HEAD_CHANNELS[name]:
             raise ConfigError(
                 f"{where}.out_channels: must be {_HEAD_CHANNELS[name]}, got {channels}"
             )
-        num_conv = _number(spec["num_conv"], f"{where}.num_conv", integer=True, minimum=1)
+        num_conv = _int(spec["num_conv"], f"{where}.num_conv", low=1)
         out[name] = {"out_channels": channels, "num_conv": num_conv}
     return out
 
 
 def parse_center_head_cfg(cfg: Mapping, class_names: Sequence[str]) -> CenterHeadConfig:
-    """Validates a MODEL.DENSE_HEAD section (nested keys included); ConfigError on a missing,
-    unknown, unsupported or ill-typed key."""
+    """Validates a MODEL.DENSE_HEAD section (nested keys included) against CONFIG_KEYS, the
+    absent optional keys at their declared defaults; ConfigError on a missing, unknown,
+    unsupported or ill-typed key."""
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{_SECTION}: expected a mapping, got {type(cfg).__name__}")
-    missing = [k for k in _REQUIRED_TOP_KEYS if k not in cfg]
+    missing = [k for k in required_keys(CONFIG_KEYS) if k not in cfg]
     if missing:
         raise ConfigError(f"{_SECTION}: missing required key(s) {', '.join(missing)}")
-    if _flag(cfg.get("CLASS_AGNOSTIC", False), f"{_SECTION}.CLASS_AGNOSTIC"):
+
+    def top(key: str) -> Any:
+        return read(cfg, CONFIG_KEYS, key)
+
+    if values.flag(top("CLASS_AGNOSTIC"), f"{_SECTION}.CLASS_AGNOSTIC"):
         raise ConfigError(
             f"{_SECTION}.CLASS_AGNOSTIC: true is not supported by CenterHead (its heatmaps are "
             "per class; NMS is already class-agnostic within a head)"
         )
-    target = _section(cfg, "TARGET_ASSIGNER_CONFIG", _SECTION, _TARGET_KEYS)
+    target = _section(cfg, "TARGET_ASSIGNER_CONFIG", CONFIG_KEYS, _SECTION)
     tpath = f"{_SECTION}.TARGET_ASSIGNER_CONFIG"
-    loss = _section(cfg, "LOSS_CONFIG", _SECTION, ("LOSS_WEIGHTS",))
-    weights = _section(loss, "LOSS_WEIGHTS", f"{_SECTION}.LOSS_CONFIG", _LOSS_WEIGHT_KEYS)
+    loss = _section(cfg, "LOSS_CONFIG", CONFIG_KEYS, _SECTION)
+    loss_keys = CONFIG_KEYS["LOSS_CONFIG"].keys
+    weights = _section(loss, "LOSS_WEIGHTS", loss_keys, f"{_SECTION}.LOSS_CONFIG")
     wpath = f"{_SECTION}.LOSS_CONFIG.LOSS_WEIGHTS"
-    post = _section(cfg, "POST_PROCESSING", _SECTION, _POST_KEYS, unsupported=_POST_UNSUPPORTED)
+    post = _section(cfg, "POST_PROCESSING", CONFIG_KEYS, _SECTION, _POST_UNSUPPORTED)
     ppath = f"{_SECTION}.POST_PROCESSING"
-    nms = _section(post, "NMS_CONFIG", ppath, _NMS_KEYS, optional=("MULTI_CLASSES_NMS",))
+    nms = _section(post, "NMS_CONFIG", _POST_KEYS, ppath)
     npath = f"{ppath}.NMS_CONFIG"
     if nms["NMS_TYPE"] not in _NMS_FUNCS:
         raise ConfigError(
             f"{npath}.NMS_TYPE: {nms['NMS_TYPE']!r} not supported (supported: "
             f"{', '.join(sorted(_NMS_FUNCS))}; circle_nms and class_specific_nms are not)"
         )
-    overlap = _number(target["GAUSSIAN_OVERLAP"], f"{tpath}.GAUSSIAN_OVERLAP")
-    if not 0 < overlap < 1:
+    overlap = values.number(target["GAUSSIAN_OVERLAP"], f"{tpath}.GAUSSIAN_OVERLAP", numpy=False)
+    if not values.in_range(overlap, 0, 1, low_open=True, high_open=True):
         raise ConfigError(f"{tpath}.GAUSSIAN_OVERLAP: expected a number in (0, 1), got {overlap}")
     return CenterHeadConfig(
         class_names_each_head=_head_groups(cfg, class_names),
-        shared_conv_channel=_number(
-            cfg["SHARED_CONV_CHANNEL"], f"{_SECTION}.SHARED_CONV_CHANNEL", integer=True, minimum=1
+        shared_conv_channel=_int(top("SHARED_CONV_CHANNEL"), f"{_SECTION}.SHARED_CONV_CHANNEL", 1),
+        use_bias_before_norm=values.flag(
+            top("USE_BIAS_BEFORE_NORM"), f"{_SECTION}.USE_BIAS_BEFORE_NORM"
         ),
-        use_bias_before_norm=_flag(
-            cfg.get("USE_BIAS_BEFORE_NORM", False), f"{_SECTION}.USE_BIAS_BEFORE_NORM"
-        ),
-        num_hm_conv=_number(cfg["NUM_HM_CONV"], f"{_SECTION}.NUM_HM_CONV", integer=True, minimum=1),
-        bn_eps=_number(cfg.get("BN_EPS", 1e-5), f"{_SECTION}.BN_EPS"),
-        bn_momentum=_number(cfg.get("BN_MOM", 0.1), f"{_SECTION}.BN_MOM"),
+        num_hm_conv=_int(top("NUM_HM_CONV"), f"{_SECTION}.NUM_HM_CONV", 1),
+        bn_eps=_number(top("BN_EPS"), f"{_SECTION}.BN_EPS"),
+        bn_momentum=_number(top("BN_MOM"), f"{_SECTION}.BN_MOM"),
         head_dict=_head_dict(cfg),
         feature_map_stride=_number(
-            target["FEATURE_MAP_STRIDE"], f"{tpath}.FEATURE_MAP_STRIDE", minimum=1e-9
+            target["FEATURE_MAP_STRIDE"], f"{tpath}.FEATURE_MAP_STRIDE", low=1e-9
         ),
-        num_max_objs=_number(target["NUM_MAX_OBJS"], f"{tpath}.NUM_MAX_OBJS", integer=True),
+        num_max_objs=_int(target["NUM_MAX_OBJS"], f"{tpath}.NUM_MAX_OBJS"),
         gaussian_overlap=overlap,
-        min_radius=_number(target["MIN_RADIUS"], f"{tpath}.MIN_RADIUS", integer=True),
+        min_radius=_int(target["MIN_RADIUS"], f"{tpath}.MIN_RADIUS"),
         cls_weight=_number(weights["cls_weight"], f"{wpath}.cls_weight"),
         loc_weight=_number(weights["loc_weight"], f"{wpath}.loc_weight"),
-        code_weights=_number_list(
+        code_weights=_numbers(
             weights["code_weights"], f"{wpath}.code_weights", centernet_utils.NUM_REG_CODES
         ),
-        score_thresh=_number(post["SCORE_THRESH"], f"{ppath}.SCORE_THRESH", minimum=-np.inf),
-        post_center_limit_range=_number_list(
+        score_thresh=_number(post["SCORE_THRESH"], f"{ppath}.SCORE_THRESH", low=None),
+        post_center_limit_range=_numbers(
             post["POST_CENTER_LIMIT_RANGE"], f"{ppath}.POST_CENTER_LIMIT_RANGE", 6
         ),
-        max_obj_per_sample=_number(
-            post["MAX_OBJ_PER_SAMPLE"], f"{ppath}.MAX_OBJ_PER_SAMPLE", integer=True, minimum=1
-        ),
+        max_obj_per_sample=_int(post["MAX_OBJ_PER_SAMPLE"], f"{ppath}.MAX_OBJ_PER_SAMPLE", 1),
         nms_type=nms["NMS_TYPE"],
         nms_thresh=_number(nms["NMS_THRESH"], f"{npath}.NMS_THRESH"),
-        nms_pre_maxsize=_number(nms["NMS_PRE_MAXSIZE"], f"{npath}.NMS_PRE_MAXSIZE", integer=True),
-        nms_post_maxsize=_number(
-            nms["NMS_POST_MAXSIZE"], f"{npath}.NMS_POST_MAXSIZE", integer=True
+        nms_pre_maxsize=_int(nms["NMS_PRE_MAXSIZE"], f"{npath}.NMS_PRE_MAXSIZE"),
+        nms_post_maxsize=_int(nms["NMS_POST_MAXSIZE"], f"{npath}.NMS_POST_MAXSIZE"),
+        multi_classes_nms=values.flag(
+            read(nms, _NMS_KEYS, "MULTI_CLASSES_NMS"), f"{npath}.MULTI_CLASSES_NMS"
         ),
-        multi_classes_nms=_flag(nms.get("MULTI_CLASSES_NMS", False), f"{npath}.MULTI_CLASSES_NMS"),
     )
-
-
-_REQUIRED_TOP_KEYS = (
-    "CLASS_NAMES_EACH_HEAD",
-    "SHARED_CONV_CHANNEL",
-    "NUM_HM_CONV",
-    "SEPARATE_HEAD_CFG",
-    "TARGET_ASSIGNER_CONFIG",
-    "LOSS_CONFIG",
-    "POST_PROCESSING",
-)
-CONFIG_KEYS = {
-    "CLASS_AGNOSTIC": "bool, default false: read by the detector (num_class 1); true is refused "
-    "(the heatmaps are per class)",
-    "CLASS_NAMES_EACH_HEAD": "list of lists of class names, required: one SeparateHead per "
-    "group; each class of CLASS_NAMES in exactly one group (other names are dropped)",
-    "SHARED_CONV_CHANNEL": "int, required: channels of the shared 3x3 conv (OpenPCDet: 64)",
-    "USE_BIAS_BEFORE_NORM": "bool, default false: convs followed by BatchNorm have a bias",
-    "NUM_HM_CONV": "int >= 1, required: convs of each heatmap branch",
-    "BN_EPS": "float, default 1e-5: BatchNorm2d eps of the whole head",
-    "BN_MOM": "float, default 0.1: BatchNorm2d momentum of the whole head",
-    "SEPARATE_HEAD_CFG": "required: HEAD_ORDER [center, center_z, dim, rot] and HEAD_DICT "
-    "{center: {out_channels: 2, num_conv}, center_z: 1, dim: 3, rot: 2 channels}",
-    "TARGET_ASSIGNER_CONFIG": "required: FEATURE_MAP_STRIDE (BEV map stride in voxels), "
-    "NUM_MAX_OBJS (targets per sample and head), GAUSSIAN_OVERLAP (CornerNet min overlap), "
-    "MIN_RADIUS (cells)",
-    "LOSS_CONFIG": "required: LOSS_WEIGHTS {cls_weight, loc_weight, code_weights (8 numbers)}",
-    "POST_PROCESSING": "required: SCORE_THRESH (keep > it), POST_CENTER_LIMIT_RANGE (6), "
-    "MAX_OBJ_PER_SAMPLE (top-K per head), NMS_CONFIG {NMS_TYPE nms_gpu / nms_rotated "
-    "(rotated) or nms_normal_gpu / nms_normal, NMS_THRESH, NMS_PRE_MAXSIZE, NMS_POST_MAXSIZE, "
-    "MULTI_CLASSES_NMS (default false; true: NMS per class within a head)}",
-}
-UNSUPPORTED_KEYS = {
-    "IOU_REG_LOSS": "OpenPCDet's IoU branch and losses are not implemented",
-}
 
 
 class SeparateHead(nn.Module):
@@ -389,10 +420,7 @@ class CenterHead(nn.Module):
         super().__init__()
         check_module_cfg(type(self), model_cfg, _SECTION)
         cfg = parse_center_head_cfg(model_cfg, class_names)
-        is_int = isinstance(input_channels, (int, np.integer)) and not isinstance(
-            input_channels, bool
-        )
-        if not is_int or input_channels < 1:
+        if not values.is_int(input_channels) or input_channels < 1:
             raise ValueError(f"input_channels: expected a positive int, got {input_channels!r}")
         self.model_cfg = model_cfg
         self.cfg = cfg
