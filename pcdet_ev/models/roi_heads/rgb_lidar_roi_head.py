@@ -28,12 +28,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from torch import nn
 
+from ...config.keys import Key, MapOf, Section
+from ...config.keys import defaults as declared_defaults
 from ...ops.voxelize import voxel_point_centroids
 from ...registry import ROI_HEAD
 from ...utils.common_utils import get_voxel_centers
@@ -52,37 +55,88 @@ from .roi_head_template import (
     make_fc_layers,
     resolve_section,
     resolve_template_cfg,
+    template_config_keys,
 )
 
 __all__ = ["RGBLiDARRoIHead", "VoxelRCNNHead"]
 
 _PATH = "MODEL.ROI_HEAD"
 
-LAYER_DEFAULTS: Dict[str, Any] = {
-    "MLPS": [[16, 16], [16, 16]],
-    "POOL_RADIUS": [0.8, 1.2],
-    "NSAMPLE": [8, 8],
-    "POOL_METHOD": "max_pool",
-    "QUERY_RANGES": None,
+LAYER_KEYS: Dict[str, Key] = {
+    "MLPS": Key("list of [int, ...], one per radius", [[16, 16], [16, 16]], "MLP widths per ball"),
+    "POOL_RADIUS": Key("list of number > 0", [0.8, 1.2], "ball radii (m)"),
+    "NSAMPLE": Key("list of int >= 1, one per radius", [8, 8], "neighbours per ball"),
+    "POOL_METHOD": Key("str", "max_pool", "max_pool or avg_pool"),
+    "QUERY_RANGES": Key(
+        "list of [z, y, x] per radius or null",
+        None,
+        "OpenPCDet's voxel-query window; accepted when it does not bind",
+    ),
 }
 LAYER_UNSUPPORTED = {"USE_DENSITY": "LoGoHead's KDE density feature is not implemented"}
-GRID_POOL_DEFAULTS: Dict[str, Any] = {
-    "FEATURES_SOURCE": ["x_conv3", "x_conv4"],
-    "GRID_SIZE": 6,
-    "PRE_MLP": False,
-    "QUERY_POINTS": "centroids",
-    "POOL_LAYERS": {
-        "x_conv3": {"MLPS": [[16, 16], [16, 16]], "POOL_RADIUS": [0.8, 1.2], "NSAMPLE": [8, 8]},
-        "x_conv4": {"MLPS": [[32, 32], [32, 32]], "POOL_RADIUS": [1.2, 2.4], "NSAMPLE": [8, 8]},
-    },
+GRID_POOL_KEYS: Dict[str, Any] = {
+    "FEATURES_SOURCE": Key("list of level names", ["x_conv3", "x_conv4"], "backbone levels"),
+    "GRID_SIZE": Key("int >= 1", 6, "grid points per RoI side (GRID_SIZE ** 3 per RoI)"),
+    "PRE_MLP": Key("bool", False, "true: the Voxel R-CNN block (a pre-MLP per level)"),
+    "QUERY_POINTS": Key("str", "centroids", "centroids (voxel-point centroids) or voxel_centers"),
+    "POOL_LAYERS": MapOf(
+        Key(
+            "mapping level -> layer",
+            {
+                "x_conv3": {
+                    "MLPS": [[16, 16], [16, 16]],
+                    "POOL_RADIUS": [0.8, 1.2],
+                    "NSAMPLE": [8, 8],
+                },
+                "x_conv4": {
+                    "MLPS": [[32, 32], [32, 32]],
+                    "POOL_RADIUS": [1.2, 2.4],
+                    "NSAMPLE": [8, 8],
+                },
+            },
+            "one entry per FEATURES_SOURCE level",
+        ),
+        LAYER_KEYS,
+    ),
 }
-IMAGE_DEFAULTS: Dict[str, Any] = {"ENABLED": True, "MLPS": [32], "POOL": "concat"}
-HEAD_DEFAULTS: Dict[str, Any] = {
-    "CLASS_AGNOSTIC": True,
-    "SHARED_FC": [256, 256],
-    "CLS_FC": [256, 256],
-    "REG_FC": [256, 256],
-    "DP_RATIO": 0.3,
+IMAGE_KEYS: Dict[str, Key] = {
+    "ENABLED": Key("bool", True, "used when an image backbone gives image_channels > 0"),
+    "MLPS": Key("list of int >= 1", [32], "per-grid-point MLP on the sampled image features"),
+    "POOL": Key("str", "concat", "concat or max over the grid points"),
+}
+HEAD_KEYS: Dict[str, Key] = {
+    "CLASS_AGNOSTIC": Key("bool", True, "must be true (one class-agnostic score and box)"),
+    "SHARED_FC": Key("list of int >= 1", [256, 256], "Linear+BN+ReLU on the flattened grid"),
+    "CLS_FC": Key("list of int >= 1", [256, 256], "the score branch before its Linear(., 1)"),
+    "REG_FC": Key("list of int >= 1", [256, 256], "the box branch before its Linear(., 7)"),
+    "DP_RATIO": Key("number in [0, 1)", 0.3, "dropout between FC layers"),
+}
+
+
+def _head_config_keys(grid_pool_keys: Mapping[str, Any]) -> Dict[str, Any]:
+    return {
+        **HEAD_KEYS,
+        "ROI_GRID_POOL": Section(
+            Key("mapping", {}, "RoI grid pooling of the voxel features"),
+            grid_pool_keys,
+        ),
+        "IMAGE_FUSION": Section(
+            Key("mapping", {}, "image features at the projected grid points"),
+            IMAGE_KEYS,
+        ),
+        **template_config_keys(),
+    }
+
+
+LAYER_DEFAULTS: Dict[str, Any] = declared_defaults(LAYER_KEYS)
+GRID_POOL_DEFAULTS: Dict[str, Any] = declared_defaults(GRID_POOL_KEYS)
+IMAGE_DEFAULTS: Dict[str, Any] = declared_defaults(IMAGE_KEYS)
+HEAD_DEFAULTS: Dict[str, Any] = declared_defaults(HEAD_KEYS)
+# VoxelRCNNHead: OpenPCDet's Voxel R-CNN defaults (voxel centres, the pre-MLP block).
+VOXEL_RCNN_GRID_POOL_KEYS: Dict[str, Any] = {
+    **GRID_POOL_KEYS,
+    "PRE_MLP": replace(GRID_POOL_KEYS["PRE_MLP"], default=True),
+    "QUERY_POINTS": replace(GRID_POOL_KEYS["QUERY_POINTS"], default="voxel_centers"),
 }
 
 
@@ -90,26 +144,7 @@ HEAD_DEFAULTS: Dict[str, Any] = {
 class RGBLiDARRoIHead(RoIHeadTemplate):
     """RoI grid pooling of voxel(-centroid) features (+ image features) -> IoU score + box."""
 
-    CONFIG_KEYS = {
-        "CLASS_AGNOSTIC": "bool, default True; must be True (one class-agnostic score and box)",
-        "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, PRE_MLP False "
-        "(True: Voxel R-CNN block), QUERY_POINTS centroids|voxel_centers, POOL_LAYERS {name: "
-        "{MLPS, POOL_RADIUS, NSAMPLE, POOL_METHOD max_pool|avg_pool, QUERY_RANGES [z,y,x]}}",
-        "IMAGE_FUSION": "ENABLED True (used when an image backbone gives image_channels > 0), "
-        "MLPS [32] per-grid-point MLP, POOL concat|max over the grid points",
-        "SHARED_FC": "list of int, default [256, 256]: Linear+BN+ReLU on the flattened grid",
-        "CLS_FC": "list of int, default [256, 256]: the score branch before its Linear(., 1)",
-        "REG_FC": "list of int, default [256, 256]: the box branch before its Linear(., 7)",
-        "DP_RATIO": "float, default 0.3: dropout between FC layers",
-        "NMS_CONFIG": "TRAIN/TEST {NMS_TYPE, MULTI_CLASSES_NMS, NMS_PRE_MAXSIZE, "
-        "NMS_POST_MAXSIZE, NMS_THRESH}: proposals when batch_dict has no rois",
-        "TARGET_CONFIG": "BOX_CODER ResidualCoder, ROI_PER_IMAGE 128, FG_RATIO 0.5, "
-        "SAMPLE_ROI_BY_EACH_CLASS, CLS_SCORE_TYPE roi_iou|cls, CLS_FG/BG_THRESH 0.75/0.25, "
-        "CLS_BG_THRESH_LO 0.1, HARD_BG_RATIO 0.8, REG_FG_THRESH 0.55",
-        "LOSS_CONFIG": "CLS_LOSS BinaryCrossEntropy, REG_LOSS smooth-l1, "
-        "CORNER_LOSS_REGULARIZATION True, GRID_3D_IOU_LOSS False, LOSS_WEIGHTS "
-        "{rcnn_cls_weight, rcnn_reg_weight, rcnn_corner_weight, code_weights (7)}",
-    }
+    CONFIG_KEYS = _head_config_keys(GRID_POOL_KEYS)
     GRID_POOL_DEFAULTS = GRID_POOL_DEFAULTS
     # the batch_dict keys forward reads / adds or replaces (docs/BATCH_DICT.md). Training
     # replaces rois / roi_scores / roi_labels with the sampled ones; without rois (no dense head
@@ -535,4 +570,5 @@ class VoxelRCNNHead(RGBLiDARRoIHead):
     a ball holds more than NSAMPLE voxels; QUERY_RANGES is accepted when it does not bind.
     """
 
-    GRID_POOL_DEFAULTS = {**GRID_POOL_DEFAULTS, "PRE_MLP": True, "QUERY_POINTS": "voxel_centers"}
+    CONFIG_KEYS = _head_config_keys(VOXEL_RCNN_GRID_POOL_KEYS)
+    GRID_POOL_DEFAULTS = declared_defaults(VOXEL_RCNN_GRID_POOL_KEYS)

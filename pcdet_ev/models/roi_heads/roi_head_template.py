@@ -16,8 +16,9 @@ OpenPCDet semantics (``roi_heads/roi_head_template.py``):
   heading, add the RoI centre.
 
 Config sections (``resolve_template_cfg``): NMS_CONFIG {TRAIN, TEST}, TARGET_CONFIG, LOSS_CONFIG;
-every missing key takes the default below, an unknown key raises a one-line ConfigError naming
-its path and the allowed keys.
+every missing key takes the default its declaration states (NMS_KEYS, TARGET_KEYS, LOSS_KEYS:
+the *_DEFAULTS are derived from them), an unknown key raises a one-line ConfigError naming its
+path and the allowed keys.
 """
 
 from __future__ import annotations
@@ -31,7 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...config import values
 from ...config.errors import ConfigError
+from ...config.keys import Key, Section
+from ...config.keys import defaults as declared_defaults
 from ...ops.iou3d_nms import nms_normal, nms_rotated
 from ...utils import loss_utils
 from ...utils.box_coder_utils import ResidualCoder
@@ -43,10 +47,14 @@ __all__ = [
     "NMS_DEFAULTS",
     "NMS_FUNCTIONS",
     "RoIHeadTemplate",
+    "LOSS_KEYS",
+    "NMS_KEYS",
     "TARGET_DEFAULTS",
+    "TARGET_KEYS",
     "make_fc_layers",
     "resolve_section",
     "resolve_template_cfg",
+    "template_config_keys",
 ]
 
 # NMS_TYPE -> (rotated?) ; OpenPCDet's names and ours (docs/OPS.md).
@@ -57,35 +65,77 @@ NMS_FUNCTIONS = {
     "nms_normal": nms_normal,
 }
 
-_NMS_COMMON = {"NMS_TYPE": "nms_gpu", "MULTI_CLASSES_NMS": False}
+
+def _nms_keys(pre_maxsize: int, post_maxsize: int, thresh: float) -> Dict[str, Key]:
+    return {
+        "NMS_TYPE": Key(
+            "str", "nms_gpu", "nms_gpu / nms_rotated (rotated) or nms_normal_gpu / nms_normal"
+        ),
+        "MULTI_CLASSES_NMS": Key("bool", False, "true: NMS per class"),
+        "NMS_PRE_MAXSIZE": Key("int >= 0", pre_maxsize, "boxes into NMS, by score"),
+        "NMS_POST_MAXSIZE": Key("int >= 0", post_maxsize, "proposals kept"),
+        "NMS_THRESH": Key("number in [0, 1]", thresh, "IoU above which the lower box goes"),
+    }
+
+
+# The declared keys of NMS_CONFIG, TARGET_CONFIG and LOSS_CONFIG (the RoI heads' CONFIG_KEYS
+# use them); their defaults are the *_DEFAULTS resolve_template_cfg fills in.
+NMS_KEYS: Dict[str, Section] = {
+    "TRAIN": Section(Key("mapping", {}, "training proposals"), _nms_keys(9000, 512, 0.8)),
+    "TEST": Section(Key("mapping", {}, "test proposals"), _nms_keys(1024, 512, 0.7)),
+}
+TARGET_KEYS: Dict[str, Key] = {
+    "BOX_CODER": Key("str", "ResidualCoder", "the only box coder"),
+    "BOX_CODER_CONFIG": Key(
+        "mapping", {}, "only code_size 7 and encode_angle_by_sincos false (the 7-value coder)"
+    ),
+    "ROI_PER_IMAGE": Key("int >= 1", 128, "RoIs sampled per sample in training"),
+    "FG_RATIO": Key("number in [0, 1]", 0.5, "foreground share of the sampled RoIs"),
+    "SAMPLE_ROI_BY_EACH_CLASS": Key("bool", True, "a RoI matches only GT of its own label"),
+    "CLS_SCORE_TYPE": Key("str", "roi_iou", "roi_iou (IoU-interpolated) or cls (0 / 1) targets"),
+    "CLS_FG_THRESH": Key("number in [0, 1]", 0.75, "IoU above which the score target is 1"),
+    "CLS_BG_THRESH": Key("number in [0, 1]", 0.25, "IoU below which it is 0 (< CLS_FG_THRESH)"),
+    "CLS_BG_THRESH_LO": Key("number in [0, 1]", 0.1, "IoU below which a RoI is easy background"),
+    "HARD_BG_RATIO": Key("number in [0, 1]", 0.8, "hard share of the background RoIs"),
+    "REG_FG_THRESH": Key("number in [0, 1]", 0.55, "IoU above which a RoI regresses its box"),
+}
+LOSS_WEIGHT_KEYS: Dict[str, Key] = {
+    "rcnn_cls_weight": Key("number >= 0", 1.0, "score loss weight"),
+    "rcnn_reg_weight": Key("number >= 0", 1.0, "box residual loss weight"),
+    "rcnn_corner_weight": Key("number >= 0", 1.0, "corner loss weight"),
+    "code_weights": Key("list of 7 numbers", [1.0] * 7, "per residual code"),
+}
+LOSS_KEYS: Dict[str, Any] = {
+    "CLS_LOSS": Key("str", "BinaryCrossEntropy", "the only one (one class-agnostic score)"),
+    "REG_LOSS": Key("str", "smooth-l1", "the only one"),
+    "CORNER_LOSS_REGULARIZATION": Key("bool", True, "add the corner loss"),
+    "GRID_3D_IOU_LOSS": Key("bool", False, "only false (not implemented)"),
+    "LOSS_WEIGHTS": Section(Key("mapping", {}, "the weights"), LOSS_WEIGHT_KEYS),
+}
+
+
+def template_config_keys() -> Dict[str, Section]:
+    """The NMS_CONFIG, TARGET_CONFIG and LOSS_CONFIG entries of a RoI head's CONFIG_KEYS."""
+    return {
+        "NMS_CONFIG": Section(
+            Key("mapping", {}, "proposals when batch_dict has no rois"),
+            NMS_KEYS,
+        ),
+        "TARGET_CONFIG": Section(
+            Key("mapping", {}, "training RoI sampling and targets"),
+            TARGET_KEYS,
+        ),
+        "LOSS_CONFIG": Section(Key("mapping", {}, "the losses"), LOSS_KEYS),
+    }
+
+
 NMS_DEFAULTS: Dict[str, Dict[str, Any]] = {
-    "TRAIN": {**_NMS_COMMON, "NMS_PRE_MAXSIZE": 9000, "NMS_POST_MAXSIZE": 512, "NMS_THRESH": 0.8},
-    "TEST": {**_NMS_COMMON, "NMS_PRE_MAXSIZE": 1024, "NMS_POST_MAXSIZE": 512, "NMS_THRESH": 0.7},
+    mode: declared_defaults(section.keys) for mode, section in NMS_KEYS.items()
 }
-TARGET_DEFAULTS: Dict[str, Any] = {
-    "BOX_CODER": "ResidualCoder",
-    "BOX_CODER_CONFIG": {},
-    "ROI_PER_IMAGE": 128,
-    "FG_RATIO": 0.5,
-    "SAMPLE_ROI_BY_EACH_CLASS": True,
-    "CLS_SCORE_TYPE": "roi_iou",
-    "CLS_FG_THRESH": 0.75,
-    "CLS_BG_THRESH": 0.25,
-    "CLS_BG_THRESH_LO": 0.1,
-    "HARD_BG_RATIO": 0.8,
-    "REG_FG_THRESH": 0.55,
-}
+TARGET_DEFAULTS: Dict[str, Any] = declared_defaults(TARGET_KEYS)
 LOSS_DEFAULTS: Dict[str, Any] = {
-    "CLS_LOSS": "BinaryCrossEntropy",
-    "REG_LOSS": "smooth-l1",
-    "CORNER_LOSS_REGULARIZATION": True,
-    "GRID_3D_IOU_LOSS": False,
-    "LOSS_WEIGHTS": {
-        "rcnn_cls_weight": 1.0,
-        "rcnn_reg_weight": 1.0,
-        "rcnn_corner_weight": 1.0,
-        "code_weights": [1.0] * 7,
-    },
+    **declared_defaults(LOSS_KEYS),
+    "LOSS_WEIGHTS": declared_defaults(LOSS_WEIGHT_KEYS),
 }
 
 
@@ -106,14 +156,7 @@ def resolve_section(
         cfg = {}
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{path}: expected a mapping, got {type(cfg).__name__} {cfg!r}")
-    unsupported = unsupported or {}
-    for key in cfg:
-        if key in unsupported:
-            raise ConfigError(f"{path}.{key}: not supported ({unsupported[key]})")
-        if key not in defaults:
-            raise ConfigError(
-                f"{path}: unknown key {key!r} (allowed: {', '.join(sorted(defaults))})"
-            )
+    values.check_keys(cfg, defaults, path, unsupported=unsupported)
     out = copy.deepcopy({k: v for k, v in defaults.items()})
     nested = set(nested)
     for key, value in cfg.items():
@@ -139,20 +182,6 @@ def check(cond: bool, path: str, message: str) -> None:
         raise ConfigError(f"{path}: {message}")
 
 
-def _number(value: Any, path: str, lo: float = -np.inf, hi: float = np.inf) -> float:
-    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-    check(
-        ok and lo <= float(value) <= hi, path, f"expected a number in [{lo}, {hi}], got {value!r}"
-    )
-    return float(value)
-
-
-def _int(value: Any, path: str, lo: int = 0) -> int:
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    check(ok and int(value) >= lo, path, f"expected an int >= {lo}, got {value!r}")
-    return int(value)
-
-
 def resolve_template_cfg(model_cfg: Mapping[str, Any], path: str) -> Dict[str, Any]:
     """NMS_CONFIG, TARGET_CONFIG and LOSS_CONFIG of `model_cfg`, defaults filled in, checked."""
     nms_in = model_cfg.get("NMS_CONFIG", None) or {}
@@ -166,9 +195,9 @@ def resolve_template_cfg(model_cfg: Mapping[str, Any], path: str) -> Dict[str, A
             f"{p}.NMS_TYPE",
             f"expected one of {sorted(NMS_FUNCTIONS)}, got {c['NMS_TYPE']!r}",
         )
-        _int(c["NMS_PRE_MAXSIZE"], f"{p}.NMS_PRE_MAXSIZE")
-        _int(c["NMS_POST_MAXSIZE"], f"{p}.NMS_POST_MAXSIZE")
-        _number(c["NMS_THRESH"], f"{p}.NMS_THRESH", 0.0, 1.0)
+        values.integer(c["NMS_PRE_MAXSIZE"], f"{p}.NMS_PRE_MAXSIZE", low=0)
+        values.integer(c["NMS_POST_MAXSIZE"], f"{p}.NMS_POST_MAXSIZE", low=0)
+        values.number(c["NMS_THRESH"], f"{p}.NMS_THRESH", low=0.0, high=1.0)
 
     tp = f"{path}.TARGET_CONFIG"
     target = resolve_section(model_cfg.get("TARGET_CONFIG", None), TARGET_DEFAULTS, tp)
@@ -187,7 +216,7 @@ def resolve_template_cfg(model_cfg: Mapping[str, Any], path: str) -> Dict[str, A
         f"{tp}.BOX_CODER_CONFIG",
         f"not supported: {coder_cfg} (the RoI heads use the 7-value ResidualCoder)",
     )
-    _int(target["ROI_PER_IMAGE"], f"{tp}.ROI_PER_IMAGE", 1)
+    values.integer(target["ROI_PER_IMAGE"], f"{tp}.ROI_PER_IMAGE", low=1)
     for key in (
         "FG_RATIO",
         "CLS_FG_THRESH",
@@ -196,7 +225,7 @@ def resolve_template_cfg(model_cfg: Mapping[str, Any], path: str) -> Dict[str, A
         "HARD_BG_RATIO",
         "REG_FG_THRESH",
     ):
-        _number(target[key], f"{tp}.{key}", 0.0, 1.0)
+        values.number(target[key], f"{tp}.{key}", low=0.0, high=1.0)
     check(
         target["CLS_BG_THRESH"] < target["CLS_FG_THRESH"],
         tp,
@@ -226,7 +255,7 @@ def resolve_template_cfg(model_cfg: Mapping[str, Any], path: str) -> Dict[str, A
     check(not loss["GRID_3D_IOU_LOSS"], f"{lp}.GRID_3D_IOU_LOSS", "not supported (set False)")
     weights = loss["LOSS_WEIGHTS"]
     for key in ("rcnn_cls_weight", "rcnn_reg_weight", "rcnn_corner_weight"):
-        _number(weights[key], f"{lp}.LOSS_WEIGHTS.{key}", 0.0)
+        values.number(weights[key], f"{lp}.LOSS_WEIGHTS.{key}", low=0.0)
     cw = weights["code_weights"]
     check(
         isinstance(cw, list) and len(cw) == 7,
