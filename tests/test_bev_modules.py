@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from easydict import EasyDict
 
 from pcdet_ev.config import ConfigError
+from pcdet_ev.config.keys import Key
 from pcdet_ev.models.backbones_2d import BaseBEVBackbone
 from pcdet_ev.models.backbones_2d.map_to_bev import PointPillarScatter
 from pcdet_ev.models.backbones_3d.vfe import PillarVFE
@@ -586,8 +587,11 @@ def test_every_registered_backbone_declares_config_keys() -> None:
         for name, cls in registry.items():
             keys = getattr(cls, "CONFIG_KEYS", None)
             assert isinstance(keys, dict), f"{registry.kind} {name}: no CONFIG_KEYS dict"
-            for key, doc in keys.items():
-                assert isinstance(doc, str) and doc.strip() and "\n" not in doc, (name, key)
+            for key, entry in keys.items():
+                # typed: the type, the default the code reads and a one-line meaning
+                assert isinstance(entry, Key), (name, key, entry)
+                assert entry.type.strip() and entry.doc.strip(), (name, key)
+                assert "\n" not in str(entry), (name, key)
             seen += 1
     assert seen >= 8  # MeanVFE, PillarVFE, 2 (+alias) 3D backbones, 2 map-to-BEV, BEV, image
 

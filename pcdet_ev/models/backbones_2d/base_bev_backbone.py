@@ -8,12 +8,13 @@ its checkpoints load.
 
 from __future__ import annotations
 
-import numbers
-from typing import Any, List, Mapping, Sequence
+from typing import Any, List, Mapping
 
 import torch
 from torch import nn
 
+from ...config import values
+from ...config.keys import OPTIONAL, REQUIRED, Key, read
 from ...registry import BACKBONE_2D
 
 __all__ = ["BaseBEVBackbone"]
@@ -21,22 +22,6 @@ __all__ = ["BaseBEVBackbone"]
 
 def _bn(channels: int) -> nn.BatchNorm2d:
     return nn.BatchNorm2d(channels, eps=1e-3, momentum=0.01)
-
-
-def _number_list(model_cfg: Mapping[str, Any], key: str, *, integer: bool) -> List[Any]:
-    value = model_cfg.get(key, None)
-    if value is None:
-        return []
-    kind = "positive ints" if integer else "positive numbers"
-    ok = not isinstance(value, (str, bytes)) and isinstance(value, Sequence)
-    if ok:
-        for v in value:
-            numeric = isinstance(v, (int, float)) and not isinstance(v, bool)
-            if not numeric or v <= 0 or (integer and int(v) != v):
-                ok = False
-    if not ok:
-        raise ValueError(f"BACKBONE_2D.{key}: expected a list of {kind}, got {value!r}")
-    return [int(v) for v in value] if integer else [float(v) for v in value]
 
 
 def _down_factor(stride: float) -> int:
@@ -77,16 +62,34 @@ class BaseBEVBackbone(nn.Module):
     BATCH_WRITES = ("spatial_features_2d",)
 
     CONFIG_KEYS = {
-        "LAYER_NUMS": "list of int, required: extra 3x3 convs per level after its first conv",
-        "LAYER_STRIDES": "list of int, required: stride of each level's first conv, relative to "
-        "the previous level",
-        "NUM_FILTERS": "list of int, required: channels of each level",
-        "UPSAMPLE_STRIDES": "list of number, default none: per level, the deblock's upsampling "
-        "(>= 1: ConvTranspose2d; 1/k: Conv2d with stride k); none: output = last level",
-        "NUM_UPSAMPLE_FILTERS": "list of int, default none: output channels of each deblock "
-        "(required with UPSAMPLE_STRIDES, same length)",
-        "USE_CONV_FOR_NO_STRIDE": "bool, default false: an upsample stride of 1 uses a 1x1 "
-        "Conv2d instead of a 1x1 ConvTranspose2d (OpenPCDet's key)",
+        "LAYER_NUMS": Key(
+            "list of int >= 0", REQUIRED, "extra 3x3 convs per level after its first conv"
+        ),
+        "LAYER_STRIDES": Key(
+            "list of int >= 1",
+            REQUIRED,
+            "stride of each level's first conv, relative to the previous level",
+        ),
+        "NUM_FILTERS": Key("list of int >= 1", REQUIRED, "channels of each level"),
+        "UPSAMPLE_STRIDES": Key(
+            "list of number > 0",
+            OPTIONAL,
+            "per level, the deblock's upsampling (>= 1: ConvTranspose2d; 1/k: Conv2d with stride "
+            "k)",
+            "none (the output is the last level's map)",
+        ),
+        "NUM_UPSAMPLE_FILTERS": Key(
+            "list of int >= 1",
+            OPTIONAL,
+            "output channels of each deblock (required with UPSAMPLE_STRIDES, same length)",
+            "none",
+        ),
+        "USE_CONV_FOR_NO_STRIDE": Key(
+            "bool",
+            False,
+            "an upsample stride of 1 uses a 1x1 Conv2d instead of a 1x1 ConvTranspose2d "
+            "(OpenPCDet's key)",
+        ),
     }
 
     def __init__(self, *, model_cfg: Mapping[str, Any], input_channels: int) -> None:
@@ -96,26 +99,22 @@ class BaseBEVBackbone(nn.Module):
                 "BACKBONE_2D: BaseBEVBackbone needs LAYER_NUMS, LAYER_STRIDES, NUM_FILTERS"
             )
         # Integral: the builder may hand over a numpy int.
-        if (
-            isinstance(input_channels, bool)
-            or not isinstance(input_channels, numbers.Integral)
-            or (input_channels < 1)
-        ):
+        if not values.is_int(input_channels) or input_channels < 1:
             raise ValueError(f"input_channels: expected a positive int, got {input_channels!r}")
         input_channels = int(input_channels)
         self.model_cfg = model_cfg
         self.input_channels = input_channels
-        layer_nums = self._layer_nums(model_cfg)
-        strides = _number_list(model_cfg, "LAYER_STRIDES", integer=True)
-        filters = _number_list(model_cfg, "NUM_FILTERS", integer=True)
-        up_strides = _number_list(model_cfg, "UPSAMPLE_STRIDES", integer=False)
-        up_filters = _number_list(model_cfg, "NUM_UPSAMPLE_FILTERS", integer=True)
-        use_conv_for_one = model_cfg.get("USE_CONV_FOR_NO_STRIDE", False)
-        if not isinstance(use_conv_for_one, bool):
-            raise ValueError(
-                f"BACKBONE_2D.USE_CONV_FOR_NO_STRIDE: expected true or false, got "
-                f"{use_conv_for_one!r}"
-            )
+        # Absent (or null) lists are empty; LAYER_NUMS may hold 0 (no extra conv), the others
+        # are positive; ints may be written 2.0 except in LAYER_NUMS (OpenPCDet's checks).
+        layer_nums = self._list(model_cfg, "LAYER_NUMS", low=0)
+        strides = self._list(model_cfg, "LAYER_STRIDES", low=1, whole_float=True)
+        filters = self._list(model_cfg, "NUM_FILTERS", low=1, whole_float=True)
+        up_strides = self._list(model_cfg, "UPSAMPLE_STRIDES", integer=False)
+        up_filters = self._list(model_cfg, "NUM_UPSAMPLE_FILTERS", low=1, whole_float=True)
+        use_conv_for_one = values.flag(
+            read(model_cfg, self.CONFIG_KEYS, "USE_CONV_FOR_NO_STRIDE"),
+            "BACKBONE_2D.USE_CONV_FOR_NO_STRIDE",
+        )
 
         num_levels = len(layer_nums)
         if num_levels == 0:
@@ -165,20 +164,24 @@ class BaseBEVBackbone(nn.Module):
                 )
         self.num_bev_features = sum(up_filters) if up_strides else filters[-1]
 
-    @staticmethod
-    def _layer_nums(model_cfg: Mapping[str, Any]) -> List[int]:
-        # 0 extra convs is valid for LAYER_NUMS (unlike the other lists): check it separately.
-        value = model_cfg.get("LAYER_NUMS", None)
+    @classmethod
+    def _list(
+        cls,
+        model_cfg: Mapping[str, Any],
+        key: str,
+        *,
+        integer: bool = True,
+        low: int = 0,
+        whole_float: bool = False,
+    ) -> List[Any]:
+        """BACKBONE_2D.<key> as a list ([] when absent or null): ints >= low, or numbers > 0."""
+        value = read(model_cfg, cls.CONFIG_KEYS, key)
+        path = f"BACKBONE_2D.{key}"
         if value is None:
             return []
-        ok = not isinstance(value, (str, bytes)) and isinstance(value, Sequence)
-        if ok:
-            ok = all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value)
-        if not ok:
-            raise ValueError(
-                f"BACKBONE_2D.LAYER_NUMS: expected a list of non-negative ints, got {value!r}"
-            )
-        return [int(v) for v in value]
+        if not integer:
+            return values.number_list(value, path, low=0, low_open=True, numpy=False)
+        return values.int_list(value, path, low=low, numpy=False, whole_float=whole_float)
 
     @staticmethod
     def _deblock(c_in: int, c_out: int, stride: float, use_conv_for_one: bool) -> nn.Sequential:

@@ -21,9 +21,10 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 import numpy as np
 from torch import nn
 
+from ...config import values
+from ...config.keys import OPTIONAL, Key, read
 from ...ops.sparse import SparseConv3d, SparseConvTensor, SparseModule, SparseSequential, SubMConv3d
 from ...registry import BACKBONE_3D
-from ..model_utils.cfg_values import is_positive_int, positive_int
 
 __all__ = [
     "SparseBasicBlock",
@@ -132,16 +133,11 @@ class SparseBasicBlock(SparseModule):
 # --------------------------------------------------------------------------- config parsing
 
 
-def _cfg_get(model_cfg: Optional[Mapping[str, Any]], key: str, default: Any) -> Any:
-    if model_cfg is None:
-        return default
-    return model_cfg.get(key, default)
-
-
-def _channel_list(model_cfg: Optional[Mapping[str, Any]], default: Sequence[int]) -> List[int]:
-    """NUM_FILTERS / CHANNELS -> 4 positive ints (x_conv1..x_conv4)."""
-    filters = _cfg_get(model_cfg, "NUM_FILTERS", None)
-    channels = _cfg_get(model_cfg, "CHANNELS", None)
+def _channel_list(model_cfg: Optional[Mapping[str, Any]], keys: Mapping[str, Any]) -> List[int]:
+    """NUM_FILTERS / CHANNELS -> 4 positive ints (x_conv1..x_conv4); NUM_FILTERS' declared
+    default when neither is given."""
+    given = {} if model_cfg is None else model_cfg
+    filters, channels = given.get("NUM_FILTERS", None), given.get("CHANNELS", None)
     if filters is not None and channels is not None and list(filters) != list(channels):
         raise ValueError(
             f"BACKBONE_3D: NUM_FILTERS {list(filters)} and CHANNELS {list(channels)} disagree "
@@ -150,17 +146,12 @@ def _channel_list(model_cfg: Optional[Mapping[str, Any]], default: Sequence[int]
     value = filters if filters is not None else channels
     key = "NUM_FILTERS" if filters is not None else "CHANNELS"
     if value is None:
-        return list(default)
-    if (
-        isinstance(value, (str, bytes))
-        or not isinstance(value, Sequence)
-        or len(value) != 4
-        or not all(is_positive_int(v) for v in value)
-    ):
-        raise ValueError(
-            f"BACKBONE_3D.{key}: expected 4 positive ints (x_conv1..x_conv4), got {value!r}"
-        )
-    return [int(v) for v in value]
+        return list(read(None, keys, "NUM_FILTERS"))
+    expected = "4 ints >= 1 (x_conv1..x_conv4)"
+    return values.int_list(value, f"BACKBONE_3D.{key}", length=4, low=1, expected=expected)
+
+
+LAST_PAD_KEY = Key("int or list of 3 int", 0, "padding of conv_out (OpenPCDet's key)")
 
 
 def sparse_shape_from_grid(grid_size: Sequence[int]) -> List[int]:
@@ -200,7 +191,7 @@ class _SparseBackbone8xBase(nn.Module):
         input_channels: int,
         grid_size: Sequence[int],
     ) -> None:
-        if not is_positive_int(input_channels):
+        if not (values.is_int(input_channels) and input_channels > 0):
             raise ValueError(f"input_channels: expected a positive int, got {input_channels!r}")
         self.model_cfg = {} if model_cfg is None else model_cfg
         self.input_channels = int(input_channels)
@@ -283,11 +274,15 @@ class VoxelBackBone8x(_SparseBackbone8xBase):
     """
 
     CONFIG_KEYS = {
-        "NUM_FILTERS": "list of 4 int, default [16, 32, 64, 64]: widths of x_conv1..x_conv4",
-        "CHANNELS": "list of 4 int, default none: another name for NUM_FILTERS (LoGoNet / "
-        "Ev-3DOD configs); must agree with it when both are given",
-        "NUM_OUT_FEATURES": "int, default 128: width of conv_out (the encoded tensor)",
-        "last_pad": "int or list of 3 int, default 0: padding of conv_out (OpenPCDet's key)",
+        "NUM_FILTERS": Key("list of 4 int >= 1", [16, 32, 64, 64], "widths of x_conv1..x_conv4"),
+        "CHANNELS": Key(
+            "list of 4 int >= 1",
+            None,
+            "another name for NUM_FILTERS (LoGoNet / Ev-3DOD configs); must agree with it when "
+            "both are given",
+        ),
+        "NUM_OUT_FEATURES": Key("int >= 1", 128, "width of conv_out (the encoded tensor)"),
+        "last_pad": LAST_PAD_KEY,
     }
 
     def __init__(
@@ -299,9 +294,12 @@ class VoxelBackBone8x(_SparseBackbone8xBase):
     ) -> None:
         super().__init__()
         self._init_common(model_cfg, input_channels, grid_size)
-        c1, c2, c3, c4 = _channel_list(model_cfg, (16, 32, 64, 64))
-        c_out = positive_int(model_cfg, "NUM_OUT_FEATURES", 128, "BACKBONE_3D")
-        last_pad = _cfg_get(model_cfg, "last_pad", 0)
+        keys = VoxelBackBone8x.CONFIG_KEYS
+        c1, c2, c3, c4 = _channel_list(model_cfg, keys)
+        c_out = values.integer(
+            read(model_cfg, keys, "NUM_OUT_FEATURES"), "BACKBONE_3D.NUM_OUT_FEATURES", low=1
+        )
+        last_pad = read(model_cfg, keys, "last_pad")
         block = post_act_block
 
         self.conv_input = SparseSequential(
@@ -344,12 +342,18 @@ class VoxelResBackBone8x(_SparseBackbone8xBase):
     """
 
     CONFIG_KEYS = {
-        "NUM_FILTERS": "list of 4 int, default [16, 32, 64, 128]: widths of x_conv1..x_conv4",
-        "CHANNELS": "list of 4 int, default none: another name for NUM_FILTERS (LoGoNet's "
-        "Backbone3D_align); must agree with it when both are given",
-        "NUM_OUT_FEATURES": "int, default = the x_conv4 width: width of conv_out",
-        "last_pad": "int or list of 3 int, default 0: padding of conv_out (OpenPCDet's key)",
-        "USE_BIAS": "bool or null, default null (= true): conv bias of the SparseBasicBlocks",
+        "NUM_FILTERS": Key("list of 4 int >= 1", [16, 32, 64, 128], "widths of x_conv1..x_conv4"),
+        "CHANNELS": Key(
+            "list of 4 int >= 1",
+            None,
+            "another name for NUM_FILTERS (LoGoNet's Backbone3D_align); must agree with it "
+            "when both are given",
+        ),
+        "NUM_OUT_FEATURES": Key("int >= 1", OPTIONAL, "width of conv_out", "the x_conv4 width"),
+        "last_pad": LAST_PAD_KEY,
+        "USE_BIAS": Key(
+            "bool or null", None, "conv bias of the SparseBasicBlocks", default_doc="= true"
+        ),
     }
 
     def __init__(
@@ -361,10 +365,15 @@ class VoxelResBackBone8x(_SparseBackbone8xBase):
     ) -> None:
         super().__init__()
         self._init_common(model_cfg, input_channels, grid_size)
-        c1, c2, c3, c4 = _channel_list(model_cfg, (16, 32, 64, 128))
-        c_out = positive_int(model_cfg, "NUM_OUT_FEATURES", c4, "BACKBONE_3D")
-        last_pad = _cfg_get(model_cfg, "last_pad", 0)
-        use_bias = _cfg_get(model_cfg, "USE_BIAS", None)
+        keys = VoxelResBackBone8x.CONFIG_KEYS
+        c1, c2, c3, c4 = _channel_list(model_cfg, keys)
+        c_out = values.integer(
+            read(model_cfg, keys, "NUM_OUT_FEATURES", default=c4),
+            "BACKBONE_3D.NUM_OUT_FEATURES",
+            low=1,
+        )
+        last_pad = read(model_cfg, keys, "last_pad")
+        use_bias = read(model_cfg, keys, "USE_BIAS")
         block = post_act_block
 
         def res(channels: int, key: str) -> SparseBasicBlock:

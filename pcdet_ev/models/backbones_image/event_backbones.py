@@ -19,8 +19,9 @@ from typing import Any, List, Mapping, Optional
 import torch
 from torch import nn
 
+from ...config import values
+from ...config.keys import Key, read
 from ...registry import EVENT_BACKBONE
-from ..model_utils.cfg_values import int_list, positive_int
 from .resnet_fpn import OUTPUT_STRIDE, ResNetFPN
 
 __all__ = ["EventResNetFPN", "EventSmallConv", "check_event_voxels"]
@@ -72,9 +73,12 @@ class EventSmallConv(nn.Module):
     at stride 1, then a 1x1 Conv + BN + ReLU to OUT_CHANNELS."""
 
     CONFIG_KEYS = {
-        "NUM_FILTERS": "list of int, default [16, 32, 32]: widths of the 3x3 blocks; the first "
-        "two have stride 2 (at least two entries)",
-        "OUT_CHANNELS": "int, default 32: channels of the event features",
+        "NUM_FILTERS": Key(
+            "list of int >= 1",
+            [16, 32, 32],
+            "widths of the 3x3 blocks; the first two have stride 2 (at least two entries)",
+        ),
+        "OUT_CHANNELS": Key("int >= 1", 32, "channels of the event features"),
     }
 
     def __init__(self, *, model_cfg: Optional[Mapping[str, Any]], input_channels: int = 5) -> None:
@@ -82,13 +86,20 @@ class EventSmallConv(nn.Module):
         model_cfg = model_cfg or {}
         self.model_cfg = model_cfg
         self.input_channels = int(input_channels)
-        filters = int_list(model_cfg, "NUM_FILTERS", [16, 32, 32], 1, "EVENT_BACKBONE")
+        filters = values.int_list(
+            read(model_cfg, self.CONFIG_KEYS, "NUM_FILTERS"),
+            "EVENT_BACKBONE.NUM_FILTERS",
+            min_length=1,
+            low=1,
+        )
         if len(filters) < 2:
             raise ValueError(
                 f"EVENT_BACKBONE.NUM_FILTERS: expected at least two widths (the two stride-2 "
                 f"blocks), got {filters}"
             )
-        out = positive_int(model_cfg, "OUT_CHANNELS", 32, "EVENT_BACKBONE")
+        out = values.integer(
+            read(model_cfg, self.CONFIG_KEYS, "OUT_CHANNELS"), "EVENT_BACKBONE.OUT_CHANNELS", low=1
+        )
         layers: List[nn.Module] = []
         c_in = self.input_channels
         for i, width in enumerate(filters):

@@ -9,17 +9,17 @@ names a local state dict of this module (nothing is downloaded).
 
 from __future__ import annotations
 
-import numbers
 from pathlib import Path
-from typing import Any, List, Mapping, Optional, Sequence
+from typing import Any, List, Mapping, Optional
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...config import values
+from ...config.keys import OPTIONAL, Key, read, render_value
 from ...config.loader import ROOT_DIR
 from ...registry import IMAGE_BACKBONE
-from ..model_utils.cfg_values import int_list, positive_int
 
 __all__ = ["BasicBlock", "ResNetFPN"]
 
@@ -62,23 +62,12 @@ class BasicBlock(nn.Module):
         return torch.relu(out + identity)
 
 
-def _float_list(
-    model_cfg: Mapping[str, Any], key: str, default: Optional[Sequence[float]], length: int
-) -> Optional[List[float]]:
-    value = model_cfg.get(key, default)
+def _float_list(value: Any, path: str, length: int) -> Optional[List[float]]:
+    """NORMALIZE_MEAN / NORMALIZE_STD: null, or one number per input channel."""
     if value is None:
         return None
-    ok = not isinstance(value, (str, bytes)) and isinstance(value, Sequence)
-    if ok:
-        ok = len(value) == length and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
-        )
-    if not ok:
-        raise ValueError(
-            f"IMAGE_BACKBONE.{key}: expected {length} numbers (one per input channel) or null, "
-            f"got {value!r}"
-        )
-    return [float(v) for v in value]
+    expected = f"{length} numbers (one per input channel) or null"
+    return values.number_list(value, path, length=length, numpy=False, expected=expected)
 
 
 def resolve_pretrained_path(path: str) -> Path:
@@ -114,38 +103,64 @@ class ResNetFPN(nn.Module):
 
     SECTION = "IMAGE_BACKBONE"  # the MODEL section named in config errors
     CONFIG_KEYS = {
-        "STEM_CHANNELS": "int, default 16: width of the stride-4 stem (two 3x3 stride-2 convs)",
-        "LAYER_NUMS": "list of int, default [1, 1, 1, 1]: BasicBlocks per stage; 1 to 4 stages "
-        "at strides 4, 8, 16, 32",
-        "NUM_FILTERS": "list of int, default [16, 32, 64, 128]: width of each stage (same "
-        "length as LAYER_NUMS)",
-        "FPN_CHANNELS": "int, default 32: width of the FPN lateral convs and its output conv",
-        "OUT_CHANNELS": "int, default 32: channels of image_features (the official 1x1 reduce "
-        "conv's 128 -> 32)",
-        "NORMALIZE_MEAN": "list of float or null, default ImageNet [0.485, 0.456, 0.406] (for 3 "
-        "input channels, else null): subtracted from images in [0, 1]; null: no normalisation",
-        "NORMALIZE_STD": "list of float or null, default ImageNet [0.229, 0.224, 0.225]: divides "
-        "after the mean; null: 1",
-        "PRETRAINED": "str or null, default null: a local state dict (torch.save of this "
-        "module's state_dict()), absolute or relative to the repo root; keys must match exactly",
+        "STEM_CHANNELS": Key("int >= 1", 16, "width of the stride-4 stem (two 3x3 stride-2 convs)"),
+        "LAYER_NUMS": Key(
+            "list of int >= 1",
+            [1, 1, 1, 1],
+            "BasicBlocks per stage; 1 to 4 stages at strides 4, 8, 16, 32",
+        ),
+        "NUM_FILTERS": Key(
+            "list of int >= 1",
+            [16, 32, 64, 128],
+            "width of each stage (same length as LAYER_NUMS)",
+        ),
+        "FPN_CHANNELS": Key("int >= 1", 32, "width of the FPN lateral convs and its output conv"),
+        "OUT_CHANNELS": Key(
+            "int >= 1",
+            32,
+            "channels of image_features (the official 1x1 reduce conv's 128 -> 32)",
+        ),
+        "NORMALIZE_MEAN": Key(
+            "list of float or null",
+            OPTIONAL,
+            "subtracted from images in [0, 1]; null: no normalisation",
+            f"ImageNet {render_value(IMAGENET_MEAN)} for 3 input channels, else null",
+        ),
+        "NORMALIZE_STD": Key(
+            "list of float > 0 or null",
+            OPTIONAL,
+            "divides after the mean; null: 1",
+            f"ImageNet {render_value(IMAGENET_STD)} for 3 input channels, else null",
+        ),
+        "PRETRAINED": Key(
+            "str or null",
+            None,
+            "a local state dict (torch.save of this module's state_dict()), absolute or "
+            "relative to the repo root; keys must match exactly",
+        ),
     }
 
     def __init__(self, *, model_cfg: Optional[Mapping[str, Any]], input_channels: int = 3) -> None:
         super().__init__()
         model_cfg = {} if model_cfg is None else model_cfg
         # Integral: the builder may hand over a numpy int.
-        if (
-            isinstance(input_channels, bool)
-            or not isinstance(input_channels, numbers.Integral)
-            or (input_channels < 1)
-        ):
+        if not values.is_int(input_channels) or input_channels < 1:
             raise ValueError(f"input_channels: expected a positive int, got {input_channels!r}")
         input_channels = int(input_channels)
         self.model_cfg = model_cfg
         self.input_channels = input_channels
-        stem = positive_int(model_cfg, "STEM_CHANNELS", 16, self.SECTION)
-        layer_nums = int_list(model_cfg, "LAYER_NUMS", [1, 1, 1, 1], 1, self.SECTION)
-        filters = int_list(model_cfg, "NUM_FILTERS", [16, 32, 64, 128], 1, self.SECTION)
+        # ResNetFPN's table (a subclass may declare fewer keys, e.g. EventResNetFPN).
+        keys, at = ResNetFPN.CONFIG_KEYS, f"{self.SECTION}."
+
+        def count(key: str) -> int:
+            return values.integer(read(model_cfg, keys, key), at + key, low=1)
+
+        def counts(key: str) -> List[int]:
+            return values.int_list(read(model_cfg, keys, key), at + key, min_length=1, low=1)
+
+        stem = count("STEM_CHANNELS")
+        layer_nums = counts("LAYER_NUMS")
+        filters = counts("NUM_FILTERS")
         if len(layer_nums) > MAX_STAGES:
             raise ValueError(
                 f"{self.SECTION}.LAYER_NUMS: at most {MAX_STAGES} stages (strides 4..32), "
@@ -156,13 +171,13 @@ class ResNetFPN(nn.Module):
                 f"{self.SECTION}.NUM_FILTERS: expected {len(layer_nums)} values (one per "
                 f"LAYER_NUMS stage), got {filters}"
             )
-        fpn = positive_int(model_cfg, "FPN_CHANNELS", 32, self.SECTION)
-        out = positive_int(model_cfg, "OUT_CHANNELS", 32, self.SECTION)
+        fpn = count("FPN_CHANNELS")
+        out = count("OUT_CHANNELS")
         rgb = input_channels == 3
-        mean = _float_list(
-            model_cfg, "NORMALIZE_MEAN", IMAGENET_MEAN if rgb else None, input_channels
-        )
-        std = _float_list(model_cfg, "NORMALIZE_STD", IMAGENET_STD if rgb else None, input_channels)
+        mean = read(model_cfg, keys, "NORMALIZE_MEAN", default=IMAGENET_MEAN if rgb else None)
+        std = read(model_cfg, keys, "NORMALIZE_STD", default=IMAGENET_STD if rgb else None)
+        mean = _float_list(mean, at + "NORMALIZE_MEAN", input_channels)
+        std = _float_list(std, at + "NORMALIZE_STD", input_channels)
         if std is not None and any(s <= 0 for s in std):
             raise ValueError(f"IMAGE_BACKBONE.NORMALIZE_STD: expected positive values, got {std}")
         # Not persistent: normalisation is config, not a learnt weight, so it stays out of
@@ -206,7 +221,7 @@ class ResNetFPN(nn.Module):
         self.feature_stride = OUTPUT_STRIDE
         self._init_weights()
 
-        pretrained = model_cfg.get("PRETRAINED", None)
+        pretrained = read(model_cfg, keys, "PRETRAINED")
         if pretrained is not None:
             if not isinstance(pretrained, (str, Path)):
                 raise ValueError(

@@ -6,6 +6,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 from torch import nn
 
+from ....config import values
+from ....config.keys import REQUIRED, Key, read
 from ....registry import MAP_TO_BEV
 
 
@@ -27,8 +29,12 @@ class HeightCompression(nn.Module):
     BATCH_WRITES = ("spatial_features",)
 
     CONFIG_KEYS = {
-        "NUM_BEV_FEATURES": "int, required: BEV channels = the 3D backbone's output channels x "
-        "its output depth (e.g. 128 * 2 = 256); checked at the first forward",
+        "NUM_BEV_FEATURES": Key(
+            "int >= 1",
+            REQUIRED,
+            "BEV channels = the 3D backbone's output channels x its output depth (e.g. 128 * 2 "
+            "= 256); checked at the first forward",
+        ),
     }
 
     def __init__(
@@ -38,14 +44,13 @@ class HeightCompression(nn.Module):
         **kwargs: Any,
     ) -> None:
         super().__init__()
-        num = None if model_cfg is None else model_cfg.get("NUM_BEV_FEATURES", None)
+        num = read(model_cfg, self.CONFIG_KEYS, "NUM_BEV_FEATURES")
         if num is None:
             raise ValueError(
                 "MAP_TO_BEV.NUM_BEV_FEATURES: required by HeightCompression (the 3D backbone's "
                 "output channels x its output depth, e.g. 128 * 2 = 256)"
             )
-        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
-            raise ValueError(f"MAP_TO_BEV.NUM_BEV_FEATURES: expected a positive int, got {num!r}")
+        num = values.integer(num, "MAP_TO_BEV.NUM_BEV_FEATURES", low=1, numpy=False)
         self.model_cfg = model_cfg
         self.num_bev_features = num
 

@@ -7,6 +7,8 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
+from ....config import values
+from ....config.keys import REQUIRED, Key, read
 from ....registry import MAP_TO_BEV
 
 __all__ = ["PointPillarScatter"]
@@ -32,18 +34,22 @@ class PointPillarScatter(nn.Module):
     BATCH_WRITES = ("spatial_features",)
 
     CONFIG_KEYS = {
-        "NUM_BEV_FEATURES": "int, required: channels of pillar_features and of the canvas "
-        "(= the VFE's last NUM_FILTERS)",
+        "NUM_BEV_FEATURES": Key(
+            "int >= 1",
+            REQUIRED,
+            "channels of pillar_features and of the canvas (= the VFE's last NUM_FILTERS)",
+        ),
     }
 
     def __init__(self, *, model_cfg: Mapping[str, Any], grid_size: Sequence[int]) -> None:
         super().__init__()
-        num = None if model_cfg is None else model_cfg.get("NUM_BEV_FEATURES", None)
-        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
-            raise ValueError(
-                f"MAP_TO_BEV.NUM_BEV_FEATURES: expected a positive int (the VFE's output width), "
-                f"got {num!r}"
-            )
+        num = values.integer(
+            read(model_cfg, self.CONFIG_KEYS, "NUM_BEV_FEATURES"),
+            "MAP_TO_BEV.NUM_BEV_FEATURES",
+            low=1,
+            numpy=False,
+            expected="an int >= 1 (the VFE's output width)",
+        )
         if len(grid_size) != 3:
             raise ValueError(f"grid_size: expected 3 ints in x, y, z order, got {grid_size!r}")
         nx, ny, nz = (int(v) for v in grid_size)

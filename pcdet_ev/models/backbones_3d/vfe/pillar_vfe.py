@@ -14,6 +14,8 @@ from typing import Any, List, Mapping, Sequence
 import torch
 from torch import nn
 
+from ....config import values
+from ....config.keys import Key, read
 from ....registry import VFE
 
 __all__ = ["PFNLayer", "PillarVFE"]
@@ -52,13 +54,6 @@ class PFNLayer(nn.Module):
         return torch.cat([x, x_max.expand(-1, x.shape[1], -1)], dim=2)
 
 
-def _flag(model_cfg: Mapping[str, Any], key: str, default: bool) -> bool:
-    value = model_cfg.get(key, default)
-    if not isinstance(value, bool):
-        raise ValueError(f"VFE.{key}: expected true or false, got {value!r}")
-    return value
-
-
 @VFE.register
 class PillarVFE(nn.Module):
     """OpenPCDet's PillarVFE (PointPillars' pillar feature net).
@@ -84,13 +79,26 @@ class PillarVFE(nn.Module):
     BATCH_WRITES = ("voxel_features", "pillar_features")
 
     CONFIG_KEYS = {
-        "WITH_DISTANCE": "bool, default false: append each point's distance ||xyz|| to the origin",
-        "USE_ABSLOTE_XYZ": "bool, default true (OpenPCDet's spelling): keep the raw xyz as "
-        "features (false: only the extra point features besides the offsets)",
-        "USE_NORM": "bool, default true: BatchNorm1d (eps 1e-3, momentum 0.01) after each "
-        "bias-free Linear (false: Linear with bias, no norm)",
-        "NUM_FILTERS": "list of int, default [64, 64]: PFN layer widths; the last is the output "
-        "dim (a non-last layer computes half its width per point and appends the max)",
+        "WITH_DISTANCE": Key("bool", False, "append each point's distance ||xyz|| to the origin"),
+        "USE_ABSLOTE_XYZ": Key(
+            "bool",
+            True,
+            "keep the raw xyz as features (false: only the extra point features besides the "
+            "offsets)",
+            "OpenPCDet's spelling of the key",
+        ),
+        "USE_NORM": Key(
+            "bool",
+            True,
+            "BatchNorm1d (eps 1e-3, momentum 0.01) after each bias-free Linear (false: Linear "
+            "with bias, no norm)",
+        ),
+        "NUM_FILTERS": Key(
+            "list of int >= 1",
+            [64, 64],
+            "PFN layer widths; the last is the output dim (a non-last layer computes half its "
+            "width per point and appends the max)",
+        ),
     }
 
     def __init__(
@@ -116,20 +124,21 @@ class PillarVFE(nn.Module):
             )
         self.model_cfg = model_cfg
         self.num_point_features = int(num_point_features)
-        self.use_norm = _flag(model_cfg, "USE_NORM", True)
-        self.with_distance = _flag(model_cfg, "WITH_DISTANCE", False)
-        self.use_absolute_xyz = _flag(model_cfg, "USE_ABSLOTE_XYZ", True)
-        filters = model_cfg.get("NUM_FILTERS", [64, 64])
-        if (
-            isinstance(filters, (str, bytes))
-            or not isinstance(filters, Sequence)
-            or len(filters) == 0
-            or not all(isinstance(f, int) and not isinstance(f, bool) and f > 0 for f in filters)
-        ):
-            raise ValueError(
-                f"VFE.NUM_FILTERS: expected a non-empty list of positive ints, got {filters!r}"
-            )
-        self.num_filters: List[int] = [int(f) for f in filters]
+        keys = self.CONFIG_KEYS
+
+        def flag(key: str) -> bool:
+            return values.flag(read(model_cfg, keys, key), f"VFE.{key}")
+
+        self.use_norm = flag("USE_NORM")
+        self.with_distance = flag("WITH_DISTANCE")
+        self.use_absolute_xyz = flag("USE_ABSLOTE_XYZ")
+        self.num_filters: List[int] = values.int_list(
+            read(model_cfg, keys, "NUM_FILTERS"),
+            "VFE.NUM_FILTERS",
+            min_length=1,
+            low=1,
+            numpy=False,
+        )
 
         # +3 for f_cluster and +3 for f_center; the raw xyz (3 of the point features) are
         # dropped without USE_ABSLOTE_XYZ.
