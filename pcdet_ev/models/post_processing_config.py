@@ -3,37 +3,51 @@ their check at config load (``module_config.check_model_keys``) and at build."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Dict, Optional, Sequence
+from typing import Any, Dict, Optional
 
-from ..config.errors import ConfigError
+from ..config.keys import OPTIONAL, Key, Section
+from ..config.values import check_keys
 
-__all__ = ["NMS_KEYS", "NMS_TYPES", "POST_PROCESSING_KEYS", "check_post_processing_cfg"]
+__all__ = [
+    "NMS_CONFIG_KEYS",
+    "NMS_KEYS",
+    "NMS_TYPES",
+    "POST_PROCESSING_KEYS",
+    "check_post_processing_cfg",
+]
 
-POST_PROCESSING_KEYS: Dict[str, str] = {
-    "RECALL_THRESH_LIST": "list of float: 3D IoU thresholds of the recall report",
-    "SCORE_THRESH": "float (0.1): RoI-head predictions below this score are dropped",
-    "OUTPUT_RAW_SCORE": "bool (False): RoI head: report the logit instead of the sigmoid",
-    "EVAL_METRIC": "str: kept for OpenPCDet configs; pcdet_ev evaluates with the Waymo metric",
-    "NMS_CONFIG": "mapping: MULTI_CLASSES_NMS, NMS_TYPE, NMS_THRESH, NMS_PRE_MAXSIZE, "
-    "NMS_POST_MAXSIZE (RoI-head predictions)",
-    "ROI_SCORE_FUSION": "'none' (OpenPCDet: the head's score) or 'sqrt' (LoGoNet / Ev-3DOD: "
-    "sqrt(sigmoid(cls) * roi_score))",
-}
-NMS_KEYS = ("MULTI_CLASSES_NMS", "NMS_TYPE", "NMS_THRESH", "NMS_PRE_MAXSIZE", "NMS_POST_MAXSIZE")
 NMS_TYPES = ("nms_gpu", "nms_rotated", "nms_normal_gpu", "nms_normal")
+# Read by Detector3DTemplate.post_processing / _nms (RoI-head predictions).
+NMS_CONFIG_KEYS: Dict[str, Key] = {
+    "MULTI_CLASSES_NMS": Key("bool", False, "true: NMS per class"),
+    "NMS_TYPE": Key("str", "nms_gpu", f"one of {', '.join(NMS_TYPES)} (normal: axis-aligned)"),
+    "NMS_THRESH": Key("float", 0.7, "IoU above which the lower box goes"),
+    "NMS_PRE_MAXSIZE": Key("int or null", None, "boxes into NMS, by score (null: all)"),
+    "NMS_POST_MAXSIZE": Key("int or null", None, "boxes kept (null: all)"),
+}
+NMS_KEYS = tuple(NMS_CONFIG_KEYS)
+POST_PROCESSING_KEYS: Dict[str, Any] = {
+    "RECALL_THRESH_LIST": Key(
+        "list of float", [0.3, 0.5, 0.7], "3D IoU thresholds of the recall report"
+    ),
+    "SCORE_THRESH": Key("float", 0.1, "RoI-head predictions below this score are dropped"),
+    "OUTPUT_RAW_SCORE": Key("bool", False, "RoI head: report the logit instead of the sigmoid"),
+    "EVAL_METRIC": Key(
+        "str", OPTIONAL, "kept for OpenPCDet configs; pcdet_ev evaluates with the Waymo metric"
+    ),
+    "NMS_CONFIG": Section(Key("mapping", {}, "NMS of the RoI-head predictions"), NMS_CONFIG_KEYS),
+    "ROI_SCORE_FUSION": Key(
+        "str",
+        "none",
+        "none (OpenPCDet: the head's score) or sqrt (LoGoNet / Ev-3DOD: sqrt(sigmoid(cls) * "
+        "roi_score))",
+    ),
+}
 
 
-def _check_section(cfg: Mapping, allowed: Sequence[str], where: str) -> None:
-    for key in cfg:
-        if key not in allowed:
-            raise ConfigError(
-                f"{where}: unknown key {key!r} (allowed: {', '.join(sorted(allowed))})"
-            )
-
-
-def check_post_processing_cfg(post: Optional[Mapping]) -> None:
+def check_post_processing_cfg(post: Optional[Dict[str, Any]]) -> None:
     """MODEL.POST_PROCESSING's keys and its NMS_CONFIG's; ConfigError naming the key."""
     post = post or {}
-    _check_section(post, list(POST_PROCESSING_KEYS), "MODEL.POST_PROCESSING")
-    _check_section(post.get("NMS_CONFIG", None) or {}, NMS_KEYS, "MODEL.POST_PROCESSING.NMS_CONFIG")
+    check_keys(post, POST_PROCESSING_KEYS, "MODEL.POST_PROCESSING")
+    nms = post.get("NMS_CONFIG", None) or {}
+    check_keys(nms, NMS_CONFIG_KEYS, "MODEL.POST_PROCESSING.NMS_CONFIG")

@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from ...config.errors import ConfigError
+from ...config.keys import OPTIONAL, REQUIRED, Key, Section, read
 from ...ops.iou3d_nms import boxes_iou3d, nms_rotated
 from ...registry import (
     BACKBONE_2D,
@@ -43,7 +44,9 @@ from ...registry import (
 from ...utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..module_config import check_module_cfg
 from ..post_processing_config import (
+    NMS_CONFIG_KEYS,
     NMS_TYPES,
+    POST_PROCESSING_KEYS,
     check_post_processing_cfg,
 )
 
@@ -64,13 +67,15 @@ MODULE_TOPOLOGY: Tuple[Tuple[str, str, Registry], ...] = (
     ("roi_head", "ROI_HEAD", ROI_HEAD),
 )
 
-MODEL_KEYS: Dict[str, str] = {
-    "NAME": "str: the DETECTOR",
+MODEL_KEYS: Dict[str, Any] = {
+    "NAME": Key("str", REQUIRED, "the DETECTOR"),
     **{
-        section: f"mapping: the {section} module (its NAME and keys)"
+        section: Key("mapping", OPTIONAL, f"the {section} module (its NAME and keys)", "none")
         for _, section, _ in MODULE_TOPOLOGY
     },
-    "POST_PROCESSING": "mapping: detector-level post-processing (POST_PROCESSING_KEYS)",
+    "POST_PROCESSING": Section(
+        Key("mapping", {}, "detector-level post-processing"), POST_PROCESSING_KEYS
+    ),
 }
 UNSUPPORTED_MODEL_KEYS: Dict[str, str] = {
     "PFE": "point feature extraction (PV-RCNN's VoxelSetAbstraction) is not implemented",
@@ -256,7 +261,7 @@ class Detector3DTemplate(nn.Module):
         pred_labels (K,) 1-based}, recall_dict), with MODEL.POST_PROCESSING's NMS and
         score threshold; without a RoI head, the dense head's `final_box_dicts`."""
         post = self.model_cfg.get("POST_PROCESSING", None) or {}
-        thresholds = list(post.get("RECALL_THRESH_LIST", [0.3, 0.5, 0.7]))
+        thresholds = list(read(post, POST_PROCESSING_KEYS, "RECALL_THRESH_LIST"))
         recall_dict: Dict[str, Any] = {}
         if "batch_box_preds" not in batch_dict:
             pred_dicts = batch_dict["final_box_dicts"]
@@ -266,13 +271,13 @@ class Detector3DTemplate(nn.Module):
                 )
             return pred_dicts, recall_dict
         nms_cfg = post.get("NMS_CONFIG", None) or {}
-        nms_type = nms_cfg.get("NMS_TYPE", "nms_gpu")
+        nms_type = read(nms_cfg, NMS_CONFIG_KEYS, "NMS_TYPE")
         if nms_type not in NMS_TYPES:
             raise ConfigError(
                 f"MODEL.POST_PROCESSING.NMS_CONFIG.NMS_TYPE: {nms_type!r} is not supported "
                 f"(known: {', '.join(NMS_TYPES)})"
             )
-        fusion = str(post.get("ROI_SCORE_FUSION", "none"))
+        fusion = str(read(post, POST_PROCESSING_KEYS, "ROI_SCORE_FUSION"))
         if fusion not in ("none", "sqrt"):
             raise ConfigError(
                 f"MODEL.POST_PROCESSING.ROI_SCORE_FUSION: expected 'none' or 'sqrt', got {fusion!r}"
@@ -288,14 +293,15 @@ class Detector3DTemplate(nn.Module):
             valid = labels > 0  # padded RoIs carry label 0
             box_preds, cls_logits, labels = box_preds[valid], cls_logits[valid], labels[valid]
             raw = cls_logits.max(dim=-1).values if cls_logits.shape[-1] > 1 else cls_logits[:, 0]
-            if batch_dict.get("cls_preds_normalized", False) or post.get("OUTPUT_RAW_SCORE"):
+            raw_score = read(post, POST_PROCESSING_KEYS, "OUTPUT_RAW_SCORE")
+            if batch_dict.get("cls_preds_normalized", False) or raw_score:
                 scores = raw
             else:
                 scores = torch.sigmoid(raw)
             if fusion == "sqrt":
                 roi_scores = batch_dict["roi_scores"][b][valid].clamp_min(0)
                 scores = torch.sqrt(scores.clamp_min(0) * roi_scores)
-            keep = scores >= float(post.get("SCORE_THRESH", 0.1))
+            keep = scores >= float(read(post, POST_PROCESSING_KEYS, "SCORE_THRESH"))
             box_preds, scores, labels = box_preds[keep], scores[keep], labels[keep]
             kept = self._nms(box_preds, scores, labels, nms_cfg, nms_type)
             pred_dicts.append(
@@ -326,9 +332,9 @@ class Detector3DTemplate(nn.Module):
         if boxes.shape[0] == 0:
             return torch.zeros(0, dtype=torch.long, device=boxes.device)
         fn = nms_normal if "normal" in nms_type else nms_rotated
-        thresh = float(nms_cfg.get("NMS_THRESH", 0.7))
-        pre = nms_cfg.get("NMS_PRE_MAXSIZE", None)
-        post = nms_cfg.get("NMS_POST_MAXSIZE", None)
+        thresh = float(read(nms_cfg, NMS_CONFIG_KEYS, "NMS_THRESH"))
+        pre = read(nms_cfg, NMS_CONFIG_KEYS, "NMS_PRE_MAXSIZE")
+        post = read(nms_cfg, NMS_CONFIG_KEYS, "NMS_POST_MAXSIZE")
 
         def run(idx: torch.Tensor) -> torch.Tensor:
             keep = fn(
@@ -340,7 +346,7 @@ class Detector3DTemplate(nn.Module):
             )
             return idx[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
 
-        if not nms_cfg.get("MULTI_CLASSES_NMS", False):
+        if not read(nms_cfg, NMS_CONFIG_KEYS, "MULTI_CLASSES_NMS"):
             return run(torch.arange(boxes.shape[0], device=boxes.device))
         kept = [run(torch.nonzero(labels == c).flatten()) for c in torch.unique(labels)]
         kept_all = torch.cat(kept)

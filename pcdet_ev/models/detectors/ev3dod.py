@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from ...config.errors import ConfigError
+from ...config.keys import OPTIONAL, REQUIRED, Key, Section
 from ...registry import DETECTOR, EVENT_BACKBONE, ROI_HEAD
 from ..model_utils.motion_coding import decode_motion, prior_codes
 from ..model_utils.track_fusion import TrackFusion
@@ -41,12 +42,26 @@ class Ev3DOD(CenterPoint):
     BLIND_TIME_METHOD = "ev3dod"
     CONFIG_KEYS = {
         **MODEL_KEYS,
-        "EVENT_BACKBONE": "mapping: the event encoder (EVENT_BACKBONE registry: EventResNetFPN, "
-        "EventSmallConv)",
-        "EVENT_ROI_HEAD": "mapping: the blind-time head (ROI_HEAD registry: V3DEFHead)",
-        "TRACK_FUSION": "mapping, default none (the paper): at test, blend the head's motion "
-        "with each box's Kalman-track motion (batch_dict['track_prior']) per class and track "
-        "age (model_utils.track_fusion; weights from tools/fit_track_fusion.py)",
+        "EVENT_BACKBONE": Key(
+            "mapping",
+            OPTIONAL,
+            "the event encoder (EVENT_BACKBONE registry: EventResNetFPN, EventSmallConv)",
+            "none (only for a head that uses no events, FUSION lidar_only)",
+        ),
+        "EVENT_ROI_HEAD": Key(
+            "mapping", REQUIRED, "the blind-time head (ROI_HEAD registry: V3DEFHead)"
+        ),
+        "TRACK_FUSION": Section(
+            Key(
+                "mapping",
+                None,
+                "at test, blend the head's motion with each box's Kalman-track motion "
+                "(batch_dict['track_prior']) per class and track age (model_utils.track_fusion; "
+                "weights from tools/fit_track_fusion.py)",
+                "the paper",
+            ),
+            TrackFusion.CONFIG_KEYS,
+        ),
     }
     MODULE_SECTIONS = {
         **CenterPoint.MODULE_SECTIONS,

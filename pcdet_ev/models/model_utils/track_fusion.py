@@ -32,17 +32,32 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
+from ...config import values
 from ...config.errors import ConfigError
+from ...config.keys import REQUIRED, Key, read
 
 __all__ = ["TRACK_FUSION_KEYS", "TrackFusion"]
 
 TRACK_FUSION_KEYS = {
-    "HITS_EDGES": "list of increasing ints >= 1: the track-age buckets' lower edges (updates); "
-    "bucket 0 is below the first edge (a tentative track)",
-    "EVENT_WEIGHT": "mapping class name -> {TRANSLATION: [w per bucket], HEADING: [w per "
-    "bucket]}: the event motion's share, in [0, 1] (1 = the event head alone)",
-    "SCORE_DECAY": "optional mapping class name -> a >= 0 (per metre): scores times exp(-a * "
-    "BEV distance between the head's and the track's displacement); absent: scores unchanged",
+    "HITS_EDGES": Key(
+        "list of increasing int >= 1",
+        REQUIRED,
+        "the track-age buckets' lower edges (updates); bucket 0 is below the first edge (a "
+        "tentative track)",
+    ),
+    "EVENT_WEIGHT": Key(
+        "mapping class name -> {TRANSLATION: [w per bucket], HEADING: [w per bucket]}",
+        REQUIRED,
+        "the event motion's share, in [0, 1] (1 = the event head alone); every class of "
+        "CLASS_NAMES",
+    ),
+    "SCORE_DECAY": Key(
+        "mapping class name -> a >= 0 (per metre)",
+        None,
+        "scores times exp(-a * BEV distance between the head's and the track's displacement); "
+        "every class of CLASS_NAMES",
+        "scores unchanged",
+    ),
 }
 _PARTS = ("TRANSLATION", "HEADING")
 
@@ -50,24 +65,21 @@ _PARTS = ("TRANSLATION", "HEADING")
 class TrackFusion:
     """The TRACK_FUSION section, checked: per (class, bucket) weights for the blend."""
 
+    CONFIG_KEYS = TRACK_FUSION_KEYS
+
     def __init__(self, cfg: Mapping[str, Any], class_names: Sequence[str], where: str) -> None:
-        for key in cfg:
-            if key not in TRACK_FUSION_KEYS:
-                raise ConfigError(f"{where}: unknown key {key!r} (allowed: "
-                                  f"{', '.join(sorted(TRACK_FUSION_KEYS))})")  # fmt: skip
-        edges = cfg.get("HITS_EDGES")
+        values.check_keys(cfg, TRACK_FUSION_KEYS, where)
+        edges = read(cfg, TRACK_FUSION_KEYS, "HITS_EDGES")
         if (
-            not isinstance(edges, (list, tuple))
+            not values.is_list(edges)
             or not edges
-            or not all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in edges)
+            or not all(values.is_int(e, numpy=False) and e >= 1 for e in edges)
             or any(b <= a for a, b in zip(edges, edges[1:]))
         ):
-            raise ConfigError(
-                f"{where}.HITS_EDGES: expected a list of increasing ints >= 1, got {edges!r}"
-            )
+            raise values.fail(f"{where}.HITS_EDGES", "a list of increasing ints >= 1", edges)
         self.hits_edges: List[int] = [int(e) for e in edges]
         num_buckets = len(edges) + 1
-        weights = cfg.get("EVENT_WEIGHT")
+        weights = read(cfg, TRACK_FUSION_KEYS, "EVENT_WEIGHT")
         if not isinstance(weights, Mapping):
             raise ConfigError(f"{where}.EVENT_WEIGHT: expected a mapping class -> weights")
         unknown = [c for c in weights if c not in class_names]
@@ -86,19 +98,21 @@ class TrackFusion:
                     f"[...]}}, got {entry!r}"
                 )
             for j, part in enumerate(_PARTS):
-                values = entry[part]
+                weight_list = entry[part]
                 if (
-                    not isinstance(values, (list, tuple))
-                    or len(values) != num_buckets
-                    or not all(_is_number_in(v, 0.0, 1.0) for v in values)
+                    not values.is_list(weight_list)
+                    or len(weight_list) != num_buckets
+                    or not all(_is_number_in(v, 0.0, 1.0) for v in weight_list)
                 ):
                     raise ConfigError(
                         f"{where}.EVENT_WEIGHT.{name}.{part}: expected {num_buckets} weights in "
-                        f"[0, 1] (one per HITS_EDGES bucket), got {values!r}"
+                        f"[0, 1] (one per HITS_EDGES bucket), got {weight_list!r}"
                     )
-                table[label, :, j] = torch.tensor([float(v) for v in values])
+                table[label, :, j] = torch.tensor([float(v) for v in weight_list])
         self.table = table  # (1 + classes, buckets, 2)
-        self.score_decay = _score_decay(cfg.get("SCORE_DECAY"), class_names, where)
+        self.score_decay = _score_decay(
+            read(cfg, TRACK_FUSION_KEYS, "SCORE_DECAY"), class_names, where
+        )
 
     @property
     def decays_scores(self) -> bool:
@@ -183,5 +197,5 @@ def _score_decay(decay: Any, class_names: Sequence[str], where: str) -> Optional
 
 
 def _is_number_in(value: Any, low: float, high: float) -> bool:
-    """A real number (not a bool) in [low, high]."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
+    """A Python int or float (not a bool) in [low, high]."""
+    return values.is_number(value, numpy=False) and values.in_range(value, low, high)
