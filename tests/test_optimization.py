@@ -357,7 +357,7 @@ def test_openpcdet_config_block_passes_and_every_openpcdet_key_is_documented() -
         "LOSS_SCALE_FP16 BETAS WARMUP_ITER USE_AMP"
     ).split()
     assert sorted(OPTIMIZATION_KEYS) == sorted(openpcdet_keys)
-    assert all(OPTIMIZATION_KEYS[key].strip() for key in openpcdet_keys)
+    assert all(OPTIMIZATION_KEYS[key].doc.strip() for key in openpcdet_keys)
 
 
 def test_unknown_key_is_one_line_naming_the_key_and_the_allowed_ones() -> None:

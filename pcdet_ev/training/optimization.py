@@ -47,14 +47,15 @@ LR_DECAY and LR_CLIP are accepted with any optimizer, as every OpenPCDet config 
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Mapping
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import nn
 
+from ..config import values
 from ..config.errors import ConfigError
+from ..config.keys import OPTIONAL, REQUIRED, Key, read
 
 __all__ = [
     "OPTIMIZATION_KEYS",
@@ -73,32 +74,93 @@ __all__ = [
 OPTIMIZERS: Tuple[str, ...] = ("adam", "adam_cosineanneal", "adam_onecycle", "sgd")
 _ONE_CYCLE_FAMILY = ("adam_cosineanneal", "adam_onecycle")
 
-OPTIMIZATION_KEYS: Dict[str, str] = {
-    "BATCH_SIZE_PER_GPU": "int >= 1; read by the training tool: samples per device per iteration",
-    "NUM_EPOCHS": "int >= 1; read by the training tool: epochs (total_epochs of build_scheduler)",
-    "OPTIMIZER": f"str, required; one of {', '.join(OPTIMIZERS)}",
-    "LR": "number > 0, required; base lr (adam, sgd), peak lr (adam_onecycle, adam_cosineanneal)",
-    "WEIGHT_DECAY": "number >= 0, required; L2 in the gradient (adam, sgd), decoupled "
-    "p *= 1 - lr * wd on every parameter incl. BatchNorm (adam_onecycle, adam_cosineanneal)",
-    "MOMENTUM": "number in [0, 1); sgd momentum (required for sgd; others ignore it)",
-    "BETAS": "2 numbers in [0, 1), default [0.9, 0.99]; Adam betas of adam_onecycle and "
-    "adam_cosineanneal, whose beta1 the schedule then overwrites with MOMS (so only beta2 acts)",
-    "MOMS": "2 numbers in [0, 1), e.g. [0.95, 0.85]; beta1 cosine-annealed MOMS[0] -> MOMS[1] "
-    "over the first PCT_START of the steps and back (adam_onecycle, adam_cosineanneal)",
-    "PCT_START": "number in (0, 1); fraction of the steps spent rising to the peak lr "
-    "(adam_onecycle) or lowering the momentum (adam_onecycle, adam_cosineanneal)",
-    "DIV_FACTOR": "number > 0; one-cycle start lr = LR / DIV_FACTOR, end lr = LR / DIV_FACTOR / 1e4"
-    " (adam_onecycle); warm-up start lr = LR / DIV_FACTOR (adam, sgd with LR_WARMUP)",
-    "DECAY_STEP_LIST": "list of epochs (numbers >= 0); lr *= LR_DECAY from each (adam, sgd)",
-    "LR_DECAY": "number > 0; step-decay factor (adam, sgd)",
-    "LR_CLIP": "number >= 0; floor of the step-decayed lr (adam, sgd)",
-    "LR_WARMUP": "bool, default False; cosine warm-up LR / DIV_FACTOR -> LR over WARMUP_EPOCH "
-    "epochs before the step decay (adam, sgd; True is an error with the one-cycle optimizers)",
-    "WARMUP_EPOCH": "number >= 0 (> 0 with LR_WARMUP); warm-up length in epochs",
-    "WARMUP_ITER": "int >= 0; linear warm-up iterations LR / 3 -> LR (adam_cosineanneal only)",
-    "GRAD_NORM_CLIP": "number > 0; read by the training tool: clip_grad_norm_ max norm",
-    "LOSS_SCALE_FP16": "number > 0; read by the training tool: initial GradScaler scale (AMP)",
-    "USE_AMP": "bool; read by the training tool: train with automatic mixed precision",
+_ONE_CYCLE = "adam_onecycle, adam_cosineanneal"
+_STEP = "adam, sgd"
+OPTIMIZATION_KEYS: Dict[str, Key] = {
+    "BATCH_SIZE_PER_GPU": Key(
+        "int >= 1",
+        OPTIONAL,
+        "read by the training tool: samples per device per iteration",
+        "none (tools/train.py requires it, tools/test.py uses 1)",
+    ),
+    "NUM_EPOCHS": Key(
+        "int >= 1",
+        OPTIONAL,
+        "read by the training tool: epochs (total_epochs of build_scheduler)",
+        "none (tools/train.py requires it unless --epochs)",
+    ),
+    "OPTIMIZER": Key("str", REQUIRED, f"one of {', '.join(OPTIMIZERS)}"),
+    "LR": Key(
+        "number > 0",
+        REQUIRED,
+        f"base lr ({_STEP}), peak lr (adam_onecycle, adam_cosineanneal)",
+    ),
+    "WEIGHT_DECAY": Key(
+        "number >= 0",
+        REQUIRED,
+        f"L2 in the gradient ({_STEP}), decoupled p *= 1 - lr * wd on every parameter incl. "
+        f"BatchNorm ({_ONE_CYCLE})",
+    ),
+    "MOMENTUM": Key(
+        "number in [0, 1)", OPTIONAL, "sgd momentum (required for sgd; others ignore it)"
+    ),
+    "BETAS": Key(
+        "2 numbers in [0, 1)",
+        (0.9, 0.99),
+        "Adam betas of adam_onecycle and adam_cosineanneal, whose beta1 the schedule then "
+        "overwrites with MOMS (so only beta2 acts)",
+    ),
+    "MOMS": Key(
+        "2 numbers in [0, 1)",
+        OPTIONAL,
+        "beta1 cosine-annealed MOMS[0] -> MOMS[1] over the first PCT_START of the steps and "
+        f"back, e.g. [0.95, 0.85] (required by {_ONE_CYCLE})",
+    ),
+    "PCT_START": Key(
+        "number in (0, 1)",
+        OPTIONAL,
+        "fraction of the steps spent rising to the peak lr (adam_onecycle) or lowering the "
+        f"momentum ({_ONE_CYCLE}; required by both)",
+    ),
+    "DIV_FACTOR": Key(
+        "number > 0",
+        OPTIONAL,
+        "one-cycle start lr = LR / DIV_FACTOR, end lr = LR / DIV_FACTOR / 1e4 (adam_onecycle, "
+        f"required); warm-up start lr = LR / DIV_FACTOR ({_STEP} with LR_WARMUP)",
+    ),
+    "DECAY_STEP_LIST": Key(
+        "list of number >= 0",
+        OPTIONAL,
+        f"epochs at which lr *= LR_DECAY ({_STEP}, required)",
+    ),
+    "LR_DECAY": Key("number > 0", OPTIONAL, f"step-decay factor ({_STEP}, required)"),
+    "LR_CLIP": Key("number >= 0", OPTIONAL, f"floor of the step-decayed lr ({_STEP}, required)"),
+    "LR_WARMUP": Key(
+        "bool",
+        False,
+        f"cosine warm-up LR / DIV_FACTOR -> LR over WARMUP_EPOCH epochs before the step decay "
+        f"({_STEP}; true is an error with the one-cycle optimizers)",
+    ),
+    "WARMUP_EPOCH": Key(
+        "number >= 0 (> 0 with LR_WARMUP)", OPTIONAL, "warm-up length in epochs (LR_WARMUP)"
+    ),
+    "WARMUP_ITER": Key(
+        "int >= 0",
+        OPTIONAL,
+        "linear warm-up iterations LR / 3 -> LR (adam_cosineanneal only, required)",
+    ),
+    "GRAD_NORM_CLIP": Key(
+        "number > 0",
+        None,
+        "read by the training loop: clip_grad_norm_ max norm",
+        "no clipping",
+    ),
+    "LOSS_SCALE_FP16": Key(
+        "number > 0", OPTIONAL, "OpenPCDet's AMP loss scale; accepted, not read (fp32 training)"
+    ),
+    "USE_AMP": Key(
+        "bool", OPTIONAL, "OpenPCDet's mixed-precision switch; accepted, not read (fp32 training)"
+    ),
 }
 
 # Keys each OPTIMIZER reads; OpenPCDet fails with an AttributeError when one is missing.
@@ -109,58 +171,51 @@ _REQUIRED: Dict[str, Tuple[str, ...]] = {
     "adam_cosineanneal": ("LR", "WEIGHT_DECAY", "MOMS", "PCT_START", "WARMUP_ITER"),
 }
 
-_DEFAULT_BETAS = (0.9, 0.99)
+
+def _count(low: int) -> Callable[[Any, str], Any]:
+    return lambda v, path: values.integer(v, path, low=low)
 
 
-def _is_number(value: Any) -> bool:
-    # bool is an int to Python, but `LR: True` is a typo, not 1.0.
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+def _positive(v: Any, path: str) -> Any:
+    return values.number(v, path, low=0, low_open=True)
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+def _non_negative(v: Any, path: str) -> Any:
+    return values.number(v, path, low=0)
 
 
-def _in_unit(value: Any) -> bool:
-    return _is_number(value) and 0 <= value < 1
-
-
-def _pair_in_unit(value: Any) -> bool:
-    return (
-        isinstance(value, Sequence)
-        and not isinstance(value, str)
-        and len(value) == 2
-        and all(_in_unit(v) for v in value)
+def _pair(example: str) -> Callable[[Any, str], Any]:
+    expected = f"2 numbers in [0, 1), e.g. {example}"
+    return lambda v, path: values.number_list(
+        v, path, length=2, low=0, high=1, high_open=True, expected=expected
     )
 
 
-# key -> (predicate, what was expected); checked for every key present, whatever the OPTIMIZER.
-_VALUE_RULES: Dict[str, Tuple[Callable[[Any], bool], str]] = {
-    "BATCH_SIZE_PER_GPU": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "NUM_EPOCHS": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "LR": (lambda v: _is_number(v) and v > 0, "a number > 0"),
-    "WEIGHT_DECAY": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
-    "MOMENTUM": (_in_unit, "a number in [0, 1)"),
-    "BETAS": (_pair_in_unit, "2 numbers in [0, 1), e.g. [0.9, 0.99]"),
-    "MOMS": (_pair_in_unit, "2 numbers in [0, 1), e.g. [0.95, 0.85]"),
-    "PCT_START": (lambda v: _is_number(v) and 0 < v < 1, "a number in (0, 1)"),
-    "DIV_FACTOR": (lambda v: _is_number(v) and v > 0, "a number > 0"),
-    "DECAY_STEP_LIST": (
-        lambda v: (
-            isinstance(v, Sequence)
-            and not isinstance(v, str)
-            and all(_is_number(x) and x >= 0 for x in v)
-        ),
-        "a list of epochs (numbers >= 0)",
+# key -> its check (a pcdet_ev.config.values read: ConfigError `<path>: expected ...`); run for
+# every key present, whatever the OPTIMIZER (OPTIMIZER itself is checked against OPTIMIZERS).
+_VALUE_RULES: Dict[str, Callable[[Any, str], Any]] = {
+    "BATCH_SIZE_PER_GPU": _count(1),
+    "NUM_EPOCHS": _count(1),
+    "LR": _positive,
+    "WEIGHT_DECAY": _non_negative,
+    "MOMENTUM": lambda v, path: values.number(v, path, low=0, high=1, high_open=True),
+    "BETAS": _pair("[0.9, 0.99]"),
+    "MOMS": _pair("[0.95, 0.85]"),
+    "PCT_START": lambda v, path: values.number(
+        v, path, low=0, high=1, low_open=True, high_open=True
     ),
-    "LR_DECAY": (lambda v: _is_number(v) and v > 0, "a number > 0"),
-    "LR_CLIP": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
-    "LR_WARMUP": (lambda v: isinstance(v, bool), "true or false"),
-    "WARMUP_EPOCH": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
-    "WARMUP_ITER": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
-    "GRAD_NORM_CLIP": (lambda v: _is_number(v) and v > 0, "a number > 0"),
-    "LOSS_SCALE_FP16": (lambda v: _is_number(v) and v > 0, "a number > 0"),
-    "USE_AMP": (lambda v: isinstance(v, bool), "true or false"),
+    "DIV_FACTOR": _positive,
+    "DECAY_STEP_LIST": lambda v, path: values.number_list(
+        v, path, low=0, expected="a list of epochs (numbers >= 0)"
+    ),
+    "LR_DECAY": _positive,
+    "LR_CLIP": _non_negative,
+    "LR_WARMUP": values.flag,
+    "WARMUP_EPOCH": _non_negative,
+    "WARMUP_ITER": _count(0),
+    "GRAD_NORM_CLIP": _positive,
+    "LOSS_SCALE_FP16": _positive,
+    "USE_AMP": values.flag,
 }
 
 
@@ -174,10 +229,7 @@ def check_optimization_cfg(optim_cfg: Mapping, where: str = "") -> None:
     prefix = f"{where}: OPTIMIZATION" if where else "OPTIMIZATION"
     if not isinstance(optim_cfg, Mapping):
         raise ConfigError(f"{prefix}: expected a mapping, got {type(optim_cfg).__name__}")
-    for key in optim_cfg:
-        if key not in OPTIMIZATION_KEYS:
-            allowed = ", ".join(OPTIMIZATION_KEYS)
-            raise ConfigError(f"{prefix}: unknown key {key!r} (allowed: {allowed})")
+    values.check_keys(optim_cfg, OPTIMIZATION_KEYS, prefix)
     if "OPTIMIZER" not in optim_cfg:
         raise ConfigError(f"{prefix}: missing key 'OPTIMIZER' (one of {', '.join(OPTIMIZERS)})")
     name = optim_cfg["OPTIMIZER"]
@@ -186,17 +238,12 @@ def check_optimization_cfg(optim_cfg: Mapping, where: str = "") -> None:
             f"{prefix}.OPTIMIZER: unknown optimizer {name!r} (known: {', '.join(OPTIMIZERS)})"
         )
     for key, value in optim_cfg.items():
-        if key not in _VALUE_RULES:
-            continue
-        ok, expected = _VALUE_RULES[key]
-        if not ok(value):
-            # PyYAML reads `1e-7` (no dot) as a string; say so, it is the usual cause.
-            hint = "; YAML reads 1e-7 as a string, write 1.0e-7" if isinstance(value, str) else ""
-            raise ConfigError(f"{prefix}.{key}: expected {expected}, got {value!r}{hint}")
+        if key in _VALUE_RULES:
+            _VALUE_RULES[key](value, f"{prefix}.{key}")
     for key in _REQUIRED[name]:
         if key not in optim_cfg:
             raise ConfigError(f"{prefix}: missing key {key!r} (OPTIMIZER {name} reads it)")
-    if optim_cfg.get("LR_WARMUP", False):
+    if read(optim_cfg, OPTIMIZATION_KEYS, "LR_WARMUP"):
         if name in _ONE_CYCLE_FAMILY:
             raise ConfigError(
                 f"{prefix}.LR_WARMUP: true has no effect with OPTIMIZER {name} "
@@ -237,7 +284,7 @@ def build_optimizer(model: nn.Module, optim_cfg: Mapping) -> torch.optim.Optimiz
     if name == "sgd":
         momentum = float(optim_cfg["MOMENTUM"])
         return torch.optim.SGD(params, lr=lr, momentum=momentum, weight_decay=weight_decay)
-    betas = tuple(float(b) for b in optim_cfg.get("BETAS", _DEFAULT_BETAS))
+    betas = tuple(float(b) for b in read(optim_cfg, OPTIMIZATION_KEYS, "BETAS"))
     return torch.optim.AdamW(params, lr=lr, betas=betas, weight_decay=weight_decay)
 
 
@@ -270,7 +317,7 @@ class IterationScheduler:
 
     def step(self, step: int) -> None:
         """Writes the values of iteration `step` (>= 0); call before that iteration's update."""
-        if not _is_int(step) or step < 0:
+        if not values.is_int(step) or step < 0:
             name = type(self).__name__
             raise ValueError(f"{name}.step: expected an iteration index >= 0, got {step!r}")
         lr, momentum = self.values(int(step))
@@ -445,7 +492,7 @@ def build_scheduler(
         ("total_epochs", total_epochs, 1),
         ("last_epoch", last_epoch, -1),
     ):
-        if not _is_int(value) or value < low:
+        if not values.is_int(value) or value < low:
             raise ValueError(f"build_scheduler: {arg} must be an integer >= {low}, got {value!r}")
     name = optim_cfg["OPTIMIZER"]
     lr = float(optim_cfg["LR"])
@@ -477,7 +524,7 @@ def build_scheduler(
             lr_decay=float(optim_cfg["LR_DECAY"]),
             lr_clip=float(optim_cfg["LR_CLIP"]),
         )
-        if optim_cfg.get("LR_WARMUP", False):
+        if read(optim_cfg, OPTIMIZATION_KEYS, "LR_WARMUP"):
             warmup = CosineWarmup(
                 optimizer,
                 lr=lr,

@@ -18,9 +18,11 @@ from typing import Any, Callable, Dict, Mapping, Optional
 import torch
 from torch.nn.utils import clip_grad_norm_
 
+from ..config.keys import read
 from ..models.builder import load_data_to_gpu
 from .checkpoint import checkpoint_state, list_epoch_checkpoints, save_checkpoint
 from .distributed import unwrap_model
+from .optimization import OPTIMIZATION_KEYS
 from .scalar_log import ScalarLog
 
 __all__ = ["train_model"]
@@ -60,7 +62,7 @@ def train_one_epoch(
         leave=False,
         disable=not show_progress or rank != 0,
     )
-    clip = optim_cfg.get("GRAD_NORM_CLIP", None)
+    clip = read(optim_cfg, OPTIMIZATION_KEYS, "GRAD_NORM_CLIP")
     last_save = time.time()
     t_prev = time.time()
     model.train()
