@@ -314,3 +314,27 @@ def test_generator_without_a_section_is_an_error(tmp_path):
     path = ROOT_DIR / "cfgs" / "dataset_configs" / "ev_waymo_dataset.yaml"
     with pytest.raises(ConfigError, match="no GENERATOR section"):
         synth_main(["--cfg", str(path), "--out", str(tmp_path / "never"), "--quiet"])
+
+
+def test_generator_defaults_are_the_declared_ones():
+    """The CLI's DEFAULTS come from GENERATOR_KEYS; HFOV_DEG and MAX_SUBSTEPS are also
+    GeneratorConfig's own defaults (the library's), so the two must agree."""
+    from pcdet_ev.config.keys import read
+    from pcdet_ev.datasets.dataset_config import GENERATOR_KEYS
+    from pcdet_ev.datasets.synthetic.__main__ import DEFAULTS
+    from pcdet_ev.datasets.synthetic.generate import GeneratorConfig
+
+    assert read(None, GENERATOR_KEYS, "HFOV_DEG") == GeneratorConfig.hfov_deg
+    assert read(None, GENERATOR_KEYS, "MAX_SUBSTEPS") == GeneratorConfig.max_substeps
+    assert DEFAULTS == {
+        "sequences": 64,
+        "val": None,
+        "frames": 20,
+        "seed": 0,
+        "height": 240,
+        "width": 320,
+        "hfov_deg": GeneratorConfig.hfov_deg,
+        "max_substeps": GeneratorConfig.max_substeps,
+        "oracle": False,
+        "voxels": False,
+    }

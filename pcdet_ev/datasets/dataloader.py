@@ -19,8 +19,10 @@ from typing import Any, Iterator, Mapping, Optional, Sequence, Tuple
 import torch
 from torch.utils.data import DataLoader, Sampler
 
+from ..config.keys import read
 from ..registry import DATASET
 from ..utils.common_utils import worker_init_fn
+from .pipeline import SamplePipeline
 
 __all__ = ["DistributedEvalSampler", "TrainingSampler", "build_dataloader"]
 
@@ -116,7 +118,7 @@ def build_dataloader(
             f"DATA_CONFIG: the {'training' if training else 'test'} split of "
             f"{dataset.root_path} has no samples"
         )
-    seed = int(dataset_cfg.get("SEED", 0) if seed is None else seed)
+    seed = int(read(dataset_cfg, SamplePipeline.CONFIG_KEYS, "SEED") if seed is None else seed)
     sampler: Optional[Sampler]
     rank, world = (
         (torch.distributed.get_rank(), torch.distributed.get_world_size()) if dist else (0, 1)

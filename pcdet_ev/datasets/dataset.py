@@ -37,11 +37,10 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
+from ..config.keys import OPTIONAL, REQUIRED, Key
 from ..tracking.track_prior import TRACK_PRIOR_WIDTH
-from .augmentor import DataAugmentor
-from .dataset_config import OPENPCDET_DATASET_KEYS, Section, StepList, check_dataset_cfg
+from .dataset_config import OPENPCDET_DATASET_KEYS, check_dataset_cfg
 from .pipeline import SamplePipeline, collate_batch
-from .processor import DataProcessor, PointFeatureEncoder
 
 __all__ = ["DatasetTemplate", "REPO_ROOT"]
 
@@ -58,31 +57,20 @@ class DatasetTemplate(torch.utils.data.Dataset):
     """
 
     CONFIG_KEYS = {
-        "DATASET": "str: the registered dataset class (DATASET registry)",
-        "DATA_PATH": "str, required unless root_path is given: the dataset root; relative to "
-        "the repository root",
-        "CLASS_NAMES": "list of str: carried by the dataset configs for the model config's "
-        "top-level CLASS_NAMES (the dataset takes class_names from its caller)",
-        "POINT_CLOUD_RANGE": "[x0, y0, z0, x1, y1, z1] float, required (m)",
-        "POINT_FEATURE_ENCODING": Section(
-            "mapping, required: the point columns", PointFeatureEncoder.CONFIG_KEYS
+        "DATASET": Key("str", REQUIRED, "the registered dataset class (DATASET registry)"),
+        "DATA_PATH": Key(
+            "str",
+            OPTIONAL,
+            "the dataset root; relative to the repository root",
+            "none (root_path must be given)",
         ),
-        "DATA_AUGMENTOR": Section(
-            "mapping or null, default none: training augmentations, in order",
-            {
-                "DISABLE_AUG_LIST": "list of str, default []: step NAMEs skipped",
-                "AUG_CONFIG_LIST": StepList(
-                    "list of {NAME: step, ...}, default []",
-                    DataAugmentor.STEP_KEYS,
-                    disabled_key="DISABLE_AUG_LIST",
-                ),
-            },
+        "CLASS_NAMES": Key(
+            "list of str",
+            OPTIONAL,
+            "carried by the dataset configs for the model config's top-level CLASS_NAMES (the "
+            "dataset takes class_names from its caller)",
         ),
-        "DATA_PROCESSOR": StepList(
-            "list of {NAME: step, ...}, default []: processing steps, in order",
-            DataProcessor.STEP_KEYS,
-        ),
-        "SEED": "int, default 0: per-sample random streams (SEED, epoch, index)",
+        **SamplePipeline.CONFIG_KEYS,
         **OPENPCDET_DATASET_KEYS,
     }
 

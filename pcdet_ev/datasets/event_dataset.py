@@ -13,10 +13,12 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..config import values
+from ..config.keys import OPTIONAL, Key, Section, mode_section, read
 from ..utils.frames import frame_id_of, time_to_index
 from ..utils.safe_pickle import load_pickle
 from .dataset import DatasetTemplate
-from .dataset_config import GENERATOR_KEYS, Section, mode_section
+from .dataset_config import GENERATOR_KEYS
 from .events import (
     NPY_LOAD_ERRORS,
     Events,
@@ -57,41 +59,67 @@ class EventDataset(DatasetTemplate):
     """
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
-    DEFAULT_IMAGE_SCALE = 1.0  # the official Ev-Waymo configs use 0.5 on the 1920 x 1280 camera
 
     # EVENTS keys (DSEC3DODDataset adds its own).
     EVENTS_KEYS = {
-        "NUM_BINS": "int, default 5: time bins of the event voxel grid",
-        "NORMALIZE": "bool, default True: normalise each grid (mean / std of non-zero cells)",
-        "SOURCE": "str, default raw: raw (raw_events/*.npz, gridded on the fly) or voxel "
-        "(voxel/*.npz)",
-        "OUTPUT": "list of voxels / events, default [voxels]: what samples carry ([] for none)",
-        "PERIOD_US": "float, default 100000: active period (us)",
-        "TIME_REFERENCE": "str, default time_stamp: time_stamp (absolute event t), interval (t "
-        "from 0 per file) or auto",
-        "HISTORY": "float >= 0, default 0 (the paper: windows [0, t)): periods of events before "
-        "the active frame each window also holds, [-HISTORY, t), read from the previous frames' "
-        "files of the sequence (none before its first frame); SOURCE raw only",
+        "NUM_BINS": Key("int", 5, "time bins of the event voxel grid"),
+        "NORMALIZE": Key("bool", True, "normalise each grid (mean / std of non-zero cells)"),
+        "SOURCE": Key(
+            "str", "raw", "raw (raw_events/*.npz, gridded on the fly) or voxel (voxel/*.npz)"
+        ),
+        "OUTPUT": Key("list of voxels / events", ["voxels"], "what samples carry ([] for none)"),
+        "PERIOD_US": Key("float", 100000, "active period (us)"),
+        "TIME_REFERENCE": Key(
+            "str",
+            "time_stamp",
+            "time_stamp (absolute event t), interval (t from 0 per file) or auto",
+        ),
+        "HISTORY": Key(
+            "float >= 0",
+            0.0,
+            "periods of events before the active frame each window also holds, [-HISTORY, t), "
+            "read from the previous frames' files of the sequence (none before its first "
+            "frame); SOURCE raw only",
+            "the paper: windows [0, t)",
+        ),
     }
     CONFIG_KEYS = {
         **DatasetTemplate.CONFIG_KEYS,
-        "DATA_SPLIT": mode_section("str or {train, test}, default {train: train, test: val}"),
-        "EVENTS": Section("mapping, default all defaults: event input", EVENTS_KEYS),
-        "BLIND_TIMES": mode_section(
-            "all, an int k (k random), a list of t in [0, 1) or {train, test}, default all"
+        "DATA_SPLIT": mode_section(
+            Key("str or {train, test}", {"train": "train", "test": "val"}, "the split read")
         ),
-        "DROP_LAST_FRAME": "bool, default True: drop each sequence's last info (official)",
-        "MAX_RESAMPLE": "int, default 100: draws for a training sample with a box at t = 0",
-        "INFO_PATHS": "bool, default True: file paths from the infos (else from frame ids)",
-        "TRAIN_WITH_SPEED": "bool, default False: boxes carry (vx, vy) in columns 7:9",
-        "EGO_MOTION": "bool, default False: samples carry ego_motion (T, 3), the LiDAR's "
-        "odometry over [0, t) from the 100 FPS file's pose_at_t (read by a V3D-EF head with "
-        "EGO_MOTION_INPUT)",
-        "LABEL_STEPS": "int >= 1, default 10: label times per 100 FPS info (checked)",
-        "IMAGE_SCALE": "float > 0, default 1.0: image resize factor (K scaled)",
+        "EVENTS": Section(Key("mapping", {}, "event input"), EVENTS_KEYS),
+        "BLIND_TIMES": mode_section(
+            Key(
+                "all, an int k (k random), a list of t in [0, 1) or {train, test}",
+                "all",
+                "the blind times a sample carries",
+            )
+        ),
+        "DROP_LAST_FRAME": Key("bool", True, "drop each sequence's last info (official)"),
+        "MAX_RESAMPLE": Key("int", 100, "draws for a training sample with a box at t = 0"),
+        "INFO_PATHS": Key("bool", True, "file paths from the infos (else from frame ids)"),
+        "TRAIN_WITH_SPEED": Key("bool", False, "boxes carry (vx, vy) in columns 7:9"),
+        "EGO_MOTION": Key(
+            "bool",
+            False,
+            "samples carry ego_motion (T, 3), the LiDAR's odometry over [0, t) from the 100 FPS "
+            "file's pose_at_t (read by a V3D-EF head with EGO_MOTION_INPUT)",
+        ),
+        "LABEL_STEPS": Key("int >= 1", 10, "label times per 100 FPS info (checked)"),
+        "IMAGE_SCALE": Key(
+            "float > 0",
+            1.0,
+            "image resize factor (K scaled)",
+            "the official Ev-Waymo configs use 0.5 on the 1920 x 1280 camera",
+        ),
         "GENERATOR": Section(
-            "mapping: how the synthetic generator makes this dataset (python -m "
-            "pcdet_ev.datasets.synthetic --cfg CFG); not read by the dataset",
+            Key(
+                "mapping",
+                OPTIONAL,
+                "how the synthetic generator makes this dataset (python -m "
+                "pcdet_ev.datasets.synthetic --cfg CFG); not read by the dataset",
+            ),
             GENERATOR_KEYS,
         ),
     }
@@ -126,16 +154,23 @@ class EventDataset(DatasetTemplate):
     def configure(self, dataset_cfg: Mapping) -> None:
         """Reads this class's DATA_CONFIG keys into attributes (hook: runs after
         DatasetTemplate.__init__, before any info is read; a subclass calls super() first)."""
-        self.split = mode_value(
-            dataset_cfg.get("DATA_SPLIT", {"train": "train", "test": "val"}), self.training
-        )
-        ev_cfg = dataset_cfg.get("EVENTS", {}) or {}
-        self.num_bins = int(ev_cfg.get("NUM_BINS", 5))
-        self.normalize_events = bool(ev_cfg.get("NORMALIZE", True))
-        self.event_source = str(ev_cfg.get("SOURCE", "raw"))
-        self.period_us = float(ev_cfg.get("PERIOD_US", 100000))
-        self.time_reference = str(ev_cfg.get("TIME_REFERENCE", "time_stamp"))
-        outputs = ev_cfg.get("OUTPUT", ["voxels"])
+        keys, ev_keys = self.CONFIG_KEYS, self.EVENTS_KEYS
+
+        def key(name: str) -> Any:
+            return read(dataset_cfg, keys, name)
+
+        self.split = mode_value(key("DATA_SPLIT"), self.training)
+        ev_cfg = key("EVENTS") or {}
+
+        def event_key(name: str) -> Any:
+            return read(ev_cfg, ev_keys, name)
+
+        self.num_bins = int(event_key("NUM_BINS"))
+        self.normalize_events = bool(event_key("NORMALIZE"))
+        self.event_source = str(event_key("SOURCE"))
+        self.period_us = float(event_key("PERIOD_US"))
+        self.time_reference = str(event_key("TIME_REFERENCE"))
+        outputs = event_key("OUTPUT")
         self.event_outputs = tuple([outputs] if isinstance(outputs, str) else outputs)
         # An empty list reads no events at all: the stage-1 (active-time) detector needs none.
         if outputs is None or not set(self.event_outputs) <= {"voxels", "events"}:
@@ -155,25 +190,26 @@ class EventDataset(DatasetTemplate):
                 f"EVENTS.TIME_REFERENCE: expected 'time_stamp', 'interval' or 'auto', got "
                 f"{self.time_reference!r}"
             )
-        self.event_history = history_periods(ev_cfg.get("HISTORY", 0.0), "EVENTS.HISTORY")
+        self.event_history = history_periods(event_key("HISTORY"), "EVENTS.HISTORY")
         if self.event_history > 0 and self.event_source != "raw":
             raise ValueError(
                 f"EVENTS.HISTORY {self.event_history}: needs EVENTS.SOURCE raw (the event files "
                 f"of the previous frames), got {self.event_source!r}"
             )
-        self.blind_times_cfg = mode_value(dataset_cfg.get("BLIND_TIMES", "all"), self.training)
-        self.drop_last_frame = bool(dataset_cfg.get("DROP_LAST_FRAME", True))
-        self.max_resample = int(dataset_cfg.get("MAX_RESAMPLE", 100))
-        self.use_info_paths = bool(dataset_cfg.get("INFO_PATHS", True))
-        self.train_with_speed = bool(dataset_cfg.get("TRAIN_WITH_SPEED", False))
-        self.ego_motion = bool(dataset_cfg.get("EGO_MOTION", False))
-        steps = dataset_cfg.get("LABEL_STEPS", 10)
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-            raise ValueError(f"LABEL_STEPS: expected an int >= 1 (10 for 100 FPS), got {steps!r}")
-        self.label_steps = steps
-        self.image_scale = positive_scale(
-            dataset_cfg.get("IMAGE_SCALE", self.DEFAULT_IMAGE_SCALE), "IMAGE_SCALE"
+        self.blind_times_cfg = mode_value(key("BLIND_TIMES"), self.training)
+        self.drop_last_frame = bool(key("DROP_LAST_FRAME"))
+        self.max_resample = int(key("MAX_RESAMPLE"))
+        self.use_info_paths = bool(key("INFO_PATHS"))
+        self.train_with_speed = bool(key("TRAIN_WITH_SPEED"))
+        self.ego_motion = bool(key("EGO_MOTION"))
+        self.label_steps = values.integer(
+            key("LABEL_STEPS"),
+            "LABEL_STEPS",
+            low=1,
+            numpy=False,
+            expected="an int >= 1 (10 for 100 FPS)",
         )
+        self.image_scale = positive_scale(key("IMAGE_SCALE"), "IMAGE_SCALE")
         self.pipeline.image_scale = self.image_scale
         self.src_features = list(dataset_cfg["POINT_FEATURE_ENCODING"]["src_feature_list"])
 

@@ -17,6 +17,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ..config.keys import REQUIRED, Key, Section, StepList, read
 from ..utils.calibration import Calibration
 from ..utils.common_utils import limit_period
 from .augmentor import DataAugmentor
@@ -112,6 +113,25 @@ class SamplePipeline:
     """The processing a DATA_CONFIG states: point cloud range, point feature encoder,
     augmentor (training only), data processor, class names, SEED and the image scale."""
 
+    # The DATA_CONFIG keys the pipeline reads (DatasetTemplate.CONFIG_KEYS declares them).
+    CONFIG_KEYS = {
+        "POINT_CLOUD_RANGE": Key(
+            "[x0, y0, z0, x1, y1, z1] float", REQUIRED, "the point and box range (m)"
+        ),
+        "POINT_FEATURE_ENCODING": Section(
+            Key("mapping", REQUIRED, "the point columns"), PointFeatureEncoder.CONFIG_KEYS
+        ),
+        "DATA_AUGMENTOR": Section(
+            Key("mapping or null", None, "training augmentations, in order"),
+            DataAugmentor.CONFIG_KEYS,
+        ),
+        "DATA_PROCESSOR": StepList(
+            Key("list of {NAME: step, ...}", [], "processing steps, in order"),
+            DataProcessor.STEP_KEYS,
+        ),
+        "SEED": Key("int", 0, "per-sample random streams (SEED, epoch, index)"),
+    }
+
     def __init__(
         self,
         dataset_cfg: Mapping,
@@ -122,17 +142,18 @@ class SamplePipeline:
         self.class_names = list(class_names)
         self.training = bool(training)
         self.image_scale = float(image_scale)
-        self.seed = int(dataset_cfg.get("SEED", 0))
+        keys = self.CONFIG_KEYS
+        self.seed = int(read(dataset_cfg, keys, "SEED"))
         self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float32)
         self.point_feature_encoder = PointFeatureEncoder(
             dataset_cfg["POINT_FEATURE_ENCODING"], point_cloud_range=self.point_cloud_range
         )
-        aug_cfg = dataset_cfg.get("DATA_AUGMENTOR")
+        aug_cfg = read(dataset_cfg, keys, "DATA_AUGMENTOR")
         self.data_augmentor = (
             DataAugmentor(aug_cfg, self.class_names) if self.training and aug_cfg else None
         )
         self.data_processor = DataProcessor(
-            dataset_cfg.get("DATA_PROCESSOR", []),
+            read(dataset_cfg, keys, "DATA_PROCESSOR"),
             point_cloud_range=self.point_cloud_range,
             training=self.training,
             num_point_features=self.point_feature_encoder.num_point_features,

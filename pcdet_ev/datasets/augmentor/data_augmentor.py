@@ -20,10 +20,13 @@ first step). No step drops, adds or reorders box rows, so the row-aligned `gt_na
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
+
+from ...config.keys import OPTIONAL, Key, StepList, read
 
 __all__ = ["DataAugmentor", "apply_world_transform"]
 
@@ -70,29 +73,50 @@ def apply_world_transform(
 class DataAugmentor:
     """Runs the DATA_AUGMENTOR.AUG_CONFIG_LIST steps (skipping DISABLE_AUG_LIST) in order."""
 
-    # The keys of DATA_AUGMENTOR and of each step besides NAME (pcdet_ev.datasets.dataset_config
+    # The keys of each step besides NAME and of DATA_AUGMENTOR (pcdet_ev.datasets.dataset_config
     # checks them; entries named in DISABLE_AUG_LIST are skipped unchecked).
     STEP_KEYS = {
         "random_world_flip": {
-            "ALONG_AXIS_LIST": "list of 'x' / 'y', default [x]: mirror axes (each p = 0.5)",
+            "ALONG_AXIS_LIST": Key("list of 'x' / 'y'", ["x"], "mirror axes (each p = 0.5)"),
         },
         "random_world_rotation": {
-            "WORLD_ROT_ANGLE": "[lo, hi] or a number a (= [-a, a]) rad, default [-pi/4, pi/4]",
+            "WORLD_ROT_ANGLE": Key(
+                "[lo, hi] or a number a (= [-a, a]) rad",
+                [-math.pi / 4, math.pi / 4],
+                "the rotation is uniform in it",
+                "[-pi/4, pi/4]",
+            ),
         },
         "random_world_scaling": {
-            "WORLD_SCALE_RANGE": "[lo, hi] float, default [0.95, 1.05]",
+            "WORLD_SCALE_RANGE": Key(
+                "[lo, hi] float", [0.95, 1.05], "the scale is uniform in it (none below 1e-3 wide)"
+            ),
         },
         "random_world_translation": {
-            "NOISE_TRANSLATE_STD": "number or [sx, sy, sz] m: N(0, std) shift (OpenPCDet)",
-            "STD": "number m: the official Ev-3DOD name of NOISE_TRANSLATE_STD",
+            "NOISE_TRANSLATE_STD": Key(
+                "number or [sx, sy, sz] m",
+                OPTIONAL,
+                "N(0, std) shift per axis (OpenPCDet)",
+                "STD's value",
+            ),
+            "STD": Key("number m", OPTIONAL, "the official Ev-3DOD name of NOISE_TRANSLATE_STD"),
         },
+    }
+    CONFIG_KEYS = {
+        "DISABLE_AUG_LIST": Key("list of str", [], "step NAMEs skipped"),
+        "AUG_CONFIG_LIST": StepList(
+            Key("list of {NAME: step, ...}", [], "the augmentations, in order"),
+            STEP_KEYS,
+            disabled_key="DISABLE_AUG_LIST",
+        ),
     }
 
     def __init__(self, augmentor_configs: Mapping, class_names: Sequence[str]) -> None:
         self.class_names = list(class_names)
-        disabled = set(augmentor_configs.get("DISABLE_AUG_LIST", []) or [])
+        disabled = set(read(augmentor_configs, self.CONFIG_KEYS, "DISABLE_AUG_LIST") or [])
         self.data_augmentor_queue: List[Callable] = []
-        for i, cur_cfg in enumerate(augmentor_configs.get("AUG_CONFIG_LIST", []) or []):
+        steps = read(augmentor_configs, self.CONFIG_KEYS, "AUG_CONFIG_LIST") or []
+        for i, cur_cfg in enumerate(steps):
             name = cur_cfg.get("NAME")
             if name in disabled:
                 continue
@@ -102,6 +126,11 @@ class DataAugmentor:
                     f"(known: {sorted(_STEPS)})"
                 )
             self.data_augmentor_queue.append(getattr(self, name)(config=cur_cfg))
+
+    @classmethod
+    def _step(cls, config: Mapping, step: str, key: str) -> Any:
+        """A key of a step's config, or its declared default (STEP_KEYS)."""
+        return read(config, cls.STEP_KEYS[step], key)
 
     @staticmethod
     def _rng(data_dict: Dict[str, Any]) -> np.random.Generator:
@@ -114,12 +143,12 @@ class DataAugmentor:
         self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
     ) -> Any:
         if data_dict is None:
-            axes = list(config.get("ALONG_AXIS_LIST", ["x"]))
+            axes = list(self._step(config, "random_world_flip", "ALONG_AXIS_LIST"))
             if not set(axes) <= {"x", "y"}:
                 raise ValueError(f"random_world_flip.ALONG_AXIS_LIST: x and/or y, got {axes}")
             return partial(self.random_world_flip, config=config)
         rng = self._rng(data_dict)
-        for axis in config.get("ALONG_AXIS_LIST", ["x"]):
+        for axis in self._step(config, "random_world_flip", "ALONG_AXIS_LIST"):
             if rng.random() >= 0.5:
                 continue
             if axis == "x":  # mirror across the x axis: y -> -y
@@ -135,7 +164,7 @@ class DataAugmentor:
     ) -> Any:
         if data_dict is None:
             return partial(self.random_world_rotation, config=config)
-        rot = config.get("WORLD_ROT_ANGLE", [-np.pi / 4, np.pi / 4])
+        rot = self._step(config, "random_world_rotation", "WORLD_ROT_ANGLE")
         if not isinstance(rot, (list, tuple)):
             rot = [-rot, rot]
         angle = float(self._rng(data_dict).uniform(rot[0], rot[1]))
@@ -149,7 +178,7 @@ class DataAugmentor:
     ) -> Any:
         if data_dict is None:
             return partial(self.random_world_scaling, config=config)
-        lo, hi = config.get("WORLD_SCALE_RANGE", [0.95, 1.05])
+        lo, hi = self._step(config, "random_world_scaling", "WORLD_SCALE_RANGE")
         if hi - lo < 1e-3:
             return data_dict
         scale = float(self._rng(data_dict).uniform(lo, hi))

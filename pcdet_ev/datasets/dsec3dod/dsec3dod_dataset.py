@@ -44,13 +44,13 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
+from ...config.keys import Key, Section, read
 from ...registry import DATASET
 from ...utils.calibration import Calibration
-from ..dataset_config import Section
 from ..event_dataset import EventDataset
 from ..events import Events, cumulative_windows, read_dsec3dod_events
 from ..image_resize import positive_scale, resize_bilinear, resize_nearest
@@ -85,30 +85,36 @@ class DSEC3DODDataset(EventDataset):
     """DSEC-3DOD samples in EvWaymoDataset's contract (layout and keys in the module docstring)."""
 
     EVENT_SOURCES = ("raw", "voxel", "h5")
-    DEFAULT_IMAGE_SCALE = 0.5  # the official DSEC-3DOD configs
 
     EVENTS_KEYS = {
         **EventDataset.EVENTS_KEYS,
-        "SOURCE": "str, default raw: raw (raw_events/*.npy), voxel (voxel/{M}_{j}.npz, "
-        "official) or h5 (the raw DSEC events.h5)",
-        "SENSOR_SIZE": "[H, W] int, default [480, 640]: the event camera",
-        "FILE_INDEX_OFFSET": "int, default 2: M = int(event_0_path basename[:6]) + offset",
-        "H5_PATH": "str, default '{seq}/events/left/events.h5': SOURCE h5 file under DATA_PATH",
-        "RECTIFY_MAP_PATH": "str or null, default null: SOURCE h5 rectify map under DATA_PATH",
-        "H5_TIME_OFFSET_US": "int, default 0: added to the info time_stamp (DSEC clock)",
+        "SOURCE": Key(
+            "str",
+            "raw",
+            "raw (raw_events/*.npy), voxel (voxel/{M}_{j}.npz, official) or h5 (the raw DSEC "
+            "events.h5)",
+        ),
+        "SENSOR_SIZE": Key("[H, W] int", [DSEC_EVENT_HEIGHT, DSEC_EVENT_WIDTH], "the event camera"),
+        "FILE_INDEX_OFFSET": Key("int", 2, "M = int(event_0_path basename[:6]) + offset"),
+        "H5_PATH": Key("str", "{seq}/events/left/events.h5", "SOURCE h5 file under DATA_PATH"),
+        "RECTIFY_MAP_PATH": Key("str or null", None, "SOURCE h5 rectify map under DATA_PATH"),
+        "H5_TIME_OFFSET_US": Key("int", 0, "added to the info time_stamp (DSEC clock)"),
     }
     CONFIG_KEYS = {
         # GENERATOR stays allowed (not read): cfgs/dsec_models/stage1_rcnn.yaml is based on
         # the ev_synth one, whose DATA_CONFIG carries it.
         **EventDataset.CONFIG_KEYS,
-        "EVENTS": Section("mapping, default all defaults: event input", EVENTS_KEYS),
-        "IMAGE_SCALE": "float > 0, default 0.5: image resize factor (K scaled)",
-        "SPLIT_FILE": "str, default detection_{split}_sample_new.txt: the split list",
-        "INFO_SUFFIX": "str, default _interpolate_lidar_check.pkl: 100 FPS infos "
-        "({seq}/{seq}<suffix>)",
-        "PCD_SOURCE": "str, default both: disparity, lidar or both point sources",
-        "MAX_DIST": "float > 0 or null, default null: xy-norm cut of the points (m)",
-        "EVENT_SCALE": "float > 0, default 0.5: event grid resize factor (nearest)",
+        "EVENTS": Section(Key("mapping", {}, "event input"), EVENTS_KEYS),
+        "IMAGE_SCALE": Key(
+            "float > 0", 0.5, "image resize factor (K scaled)", "the official DSEC-3DOD configs"
+        ),
+        "SPLIT_FILE": Key("str", "detection_{split}_sample_new.txt", "the split list"),
+        "INFO_SUFFIX": Key(
+            "str", "_interpolate_lidar_check.pkl", "100 FPS infos ({seq}/{seq}<suffix>)"
+        ),
+        "PCD_SOURCE": Key("str", "both", "disparity, lidar or both point sources"),
+        "MAX_DIST": Key("float > 0 or null", None, "xy-norm cut of the points (m)"),
+        "EVENT_SCALE": Key("float > 0", 0.5, "event grid resize factor (nearest)"),
     }
 
     def configure(self, dataset_cfg: Mapping) -> None:
@@ -125,24 +131,33 @@ class DSEC3DODDataset(EventDataset):
                 "POINT_FEATURE_ENCODING.src_feature_list: DSEC-3DOD points have 4 features "
                 f"[x, y, z, intensity (= source flag)], got {self.src_features}"
             )
-        self.split_pattern = str(dataset_cfg.get("SPLIT_FILE", "detection_{split}_sample_new.txt"))
-        self.info_suffix = str(dataset_cfg.get("INFO_SUFFIX", "_interpolate_lidar_check.pkl"))
-        self.pcd_source = str(dataset_cfg.get("PCD_SOURCE", "both"))
+        keys, ev_keys = self.CONFIG_KEYS, self.EVENTS_KEYS
+
+        def key(name: str) -> Any:
+            return read(dataset_cfg, keys, name)
+
+        self.split_pattern = str(key("SPLIT_FILE"))
+        self.info_suffix = str(key("INFO_SUFFIX"))
+        self.pcd_source = str(key("PCD_SOURCE"))
         if self.pcd_source not in PCD_SOURCES:
             raise ValueError(f"PCD_SOURCE: expected one of {PCD_SOURCES}, got {self.pcd_source!r}")
-        max_dist = dataset_cfg.get("MAX_DIST", None)
+        max_dist = key("MAX_DIST")
         self.max_dist = None if max_dist is None else positive_scale(max_dist, "MAX_DIST")
-        self.event_scale = positive_scale(dataset_cfg.get("EVENT_SCALE", 0.5), "EVENT_SCALE")
-        ev_cfg = dataset_cfg.get("EVENTS", {}) or {}
-        size = ev_cfg.get("SENSOR_SIZE", [DSEC_EVENT_HEIGHT, DSEC_EVENT_WIDTH])
+        self.event_scale = positive_scale(key("EVENT_SCALE"), "EVENT_SCALE")
+        ev_cfg = key("EVENTS") or {}
+
+        def event_key(name: str) -> Any:
+            return read(ev_cfg, ev_keys, name)
+
+        size = event_key("SENSOR_SIZE")
         if len(size) != 2 or any(int(v) < 1 for v in size):
             raise ValueError(f"EVENTS.SENSOR_SIZE: expected [height, width], got {size!r}")
         self.sensor_size = (int(size[0]), int(size[1]))
-        self.file_index_offset = int(ev_cfg.get("FILE_INDEX_OFFSET", 2))
-        self.h5_pattern = str(ev_cfg.get("H5_PATH", "{seq}/events/left/events.h5"))
-        rect = ev_cfg.get("RECTIFY_MAP_PATH", None)
+        self.file_index_offset = int(event_key("FILE_INDEX_OFFSET"))
+        self.h5_pattern = str(event_key("H5_PATH"))
+        rect = event_key("RECTIFY_MAP_PATH")
         self.rectify_pattern = None if rect in (None, "") else str(rect)
-        self.h5_time_offset_us = int(ev_cfg.get("H5_TIME_OFFSET_US", 0))
+        self.h5_time_offset_us = int(event_key("H5_TIME_OFFSET_US"))
         # per-sequence caches: an h5 file and its rectify map are opened once per worker
         self._slicers: Dict[str, DSECEventSlicer] = {}
         self._rectify_maps: Dict[str, np.ndarray] = {}

@@ -26,6 +26,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
+from ...config import values
+from ...config.keys import REQUIRED, Key, read
 from ...ops.voxelize import VoxelGenerator, compute_grid_size
 from ...utils.box_utils import mask_boxes_outside_range_numpy
 from ..dataset_config import mode_section
@@ -57,28 +59,33 @@ class DataProcessor:
     # The keys each step reads besides NAME (checked by pcdet_ev.datasets.dataset_config).
     STEP_KEYS = {
         "mask_points_and_boxes_outside_range": {
-            "REMOVE_OUTSIDE_BOXES": "bool, default True: drop boxes whose centre is outside "
-            "the range (training only)",
-            "min_num_corners": "int, default 1: corners inside the range to keep a box "
-            "(USE_CENTER_TO_FILTER False)",
-            "USE_CENTER_TO_FILTER": "bool, default True: keep a box by its centre",
-            "FILTER_Z": "bool, default False: OpenPCDet key; only False (x, y masking) is "
-            "implemented",
+            "REMOVE_OUTSIDE_BOXES": Key(
+                "bool", True, "drop boxes whose centre is outside the range (training only)"
+            ),
+            "min_num_corners": Key(
+                "int", 1, "corners inside the range to keep a box (USE_CENTER_TO_FILTER false)"
+            ),
+            "USE_CENTER_TO_FILTER": Key("bool", True, "keep a box by its centre"),
+            "FILTER_Z": Key(
+                "bool", False, "OpenPCDet key; only false (x, y masking) is implemented"
+            ),
         },
         "shuffle_points": {
             "SHUFFLE_ENABLED": mode_section(
-                "bool or {train, test}, default False: shuffle the point order"
+                Key("bool or {train, test}", False, "shuffle the point order")
             ),
         },
         "transform_points_to_voxels": {
-            "VOXEL_SIZE": "[3] float, required: voxel size (m)",
-            "MAX_POINTS_PER_VOXEL": "int, required: points kept per voxel",
+            "VOXEL_SIZE": Key("[3] float", REQUIRED, "voxel size (m)"),
+            "MAX_POINTS_PER_VOXEL": Key("int", REQUIRED, "points kept per voxel"),
             "MAX_NUMBER_OF_VOXELS": mode_section(
-                "int or {train, test}, required: voxels kept per sample"
+                Key("int or {train, test}", REQUIRED, "voxels kept per sample")
             ),
         },
         "pad_image": {
-            "TARGET_SHAPE": "[W, H] int, required: zero-pad images / event grids to this size",
+            "TARGET_SHAPE": Key(
+                "[W, H] int >= 1", REQUIRED, "zero-pad images / event grids to this size"
+            ),
         },
     }
 
@@ -104,11 +111,16 @@ class DataProcessor:
                 )
             self.data_processor_queue.append(getattr(self, name)(config=cur_cfg))
 
+    @classmethod
+    def _step(cls, config: Optional[Mapping], step: str, key: str) -> Any:
+        """A key of a step's config, or its declared default (STEP_KEYS)."""
+        return read(config, cls.STEP_KEYS[step], key)
+
     def mask_points_and_boxes_outside_range(
         self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
     ) -> Any:
         if data_dict is None:
-            if config.get("FILTER_Z", False):
+            if self._step(config, "mask_points_and_boxes_outside_range", "FILTER_Z"):
                 raise ValueError(
                     "DATA_PROCESSOR mask_points_and_boxes_outside_range.FILTER_Z: only False "
                     "(x, y masking, OpenPCDet's default) is implemented"
@@ -117,9 +129,10 @@ class DataProcessor:
         pcr = self.point_cloud_range
         points = data_dict["points"]
         data_dict["points"] = points[mask_points_by_range(points, pcr)]
-        if config.get("REMOVE_OUTSIDE_BOXES", True) and self.training:
-            min_corners = config.get("min_num_corners", 1)
-            use_center = config.get("USE_CENTER_TO_FILTER", True)
+        step = "mask_points_and_boxes_outside_range"
+        if self._step(config, step, "REMOVE_OUTSIDE_BOXES") and self.training:
+            min_corners = self._step(config, step, "min_num_corners")
+            use_center = self._step(config, step, "USE_CENTER_TO_FILTER")
             if "gt_boxes" in data_dict:
                 keep = mask_boxes_outside_range_numpy(
                     data_dict["gt_boxes"], pcr, min_corners, use_center
@@ -141,7 +154,7 @@ class DataProcessor:
     ) -> Any:
         if data_dict is None:
             return partial(self.shuffle_points, config=config)
-        if mode_value(config.get("SHUFFLE_ENABLED", False), self.training):
+        if mode_value(self._step(config, "shuffle_points", "SHUFFLE_ENABLED"), self.training):
             rng = data_dict.get("rng") or np.random.default_rng()
             points = data_dict["points"]
             data_dict["points"] = points[rng.permutation(points.shape[0])]
@@ -171,16 +184,15 @@ class DataProcessor:
 
     def pad_image(self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None) -> Any:
         if data_dict is None:
-            target = config.get("TARGET_SHAPE") if config else None
-            if (
-                not isinstance(target, (list, tuple))
-                or len(target) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in target)
-            ):
-                raise ValueError(
-                    f"DATA_PROCESSOR pad_image.TARGET_SHAPE: expected [W, H] positive ints, "
-                    f"got {target!r}"
-                )
+            values.int_list(
+                self._step(config, "pad_image", "TARGET_SHAPE"),
+                "DATA_PROCESSOR pad_image.TARGET_SHAPE",
+                length=2,
+                low=1,
+                numpy=False,
+                lists_only=True,
+                expected="[W, H] positive ints",
+            )
             return partial(self.pad_image, config=config)
         width, height = config["TARGET_SHAPE"]
         for key in ("images", "event_voxels"):

@@ -10,6 +10,8 @@ from typing import Any, Dict, Mapping
 
 import numpy as np
 
+from ...config.keys import REQUIRED, Key, read
+
 __all__ = ["PointFeatureEncoder"]
 
 
@@ -18,15 +20,15 @@ class PointFeatureEncoder:
 
     # POINT_FEATURE_ENCODING keys (checked by pcdet_ev.datasets.dataset_config).
     CONFIG_KEYS = {
-        "encoding_type": "str, default absolute_coordinates_encoding (the only one)",
-        "src_feature_list": "list of str, required: the raw point columns, x, y, z first",
-        "used_feature_list": "list of str, required: the columns kept, x, y, z first",
+        "encoding_type": Key("str", "absolute_coordinates_encoding", "the only one"),
+        "src_feature_list": Key("list of str", REQUIRED, "the raw point columns, x, y, z first"),
+        "used_feature_list": Key("list of str", REQUIRED, "the columns kept, x, y, z first"),
     }
 
     def __init__(self, config: Mapping, point_cloud_range: Any = None) -> None:
         self.src_feature_list = list(config["src_feature_list"])
         self.used_feature_list = list(config["used_feature_list"])
-        encoding = config.get("encoding_type", "absolute_coordinates_encoding")
+        encoding = read(config, self.CONFIG_KEYS, "encoding_type")
         if encoding != "absolute_coordinates_encoding":
             raise ValueError(
                 f"POINT_FEATURE_ENCODING.encoding_type: only 'absolute_coordinates_encoding' "

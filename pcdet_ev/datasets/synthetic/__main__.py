@@ -20,25 +20,32 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any, Dict, List, Optional
 
-from ...config import load_config
+from ...config import load_config, values
 from ...config.errors import ConfigError
+from ...config.keys import read
 from ...utils.cli import add_debug_argument, run_cli
 from ..dataset_config import GENERATOR_KEYS, check_section
 from .generate import GeneratorConfig
 from .writer import write_dataset
 
-# Built-in settings (used when neither a flag nor GENERATOR states one): the default dataset.
+
+def _default(key: str) -> Any:
+    return read(None, GENERATOR_KEYS, key)
+
+
+# Built-in settings (used when neither a flag nor GENERATOR states one): the default dataset,
+# GENERATOR_KEYS' defaults (HFOV_DEG and MAX_SUBSTEPS are GeneratorConfig's; a test checks).
 DEFAULTS = {
-    "sequences": 64,
+    "sequences": _default("SEQUENCES"),
     "val": None,  # a quarter of the sequences
-    "frames": 20,
-    "seed": 0,
-    "height": 240,
-    "width": 320,
-    "hfov_deg": GeneratorConfig.hfov_deg,
-    "max_substeps": GeneratorConfig.max_substeps,
-    "oracle": False,
-    "voxels": False,
+    "frames": _default("FRAMES"),
+    "seed": _default("SEED"),
+    "height": _default("IMAGE_SHAPE")[0],
+    "width": _default("IMAGE_SHAPE")[1],
+    "hfov_deg": _default("HFOV_DEG"),
+    "max_substeps": _default("MAX_SUBSTEPS"),
+    "oracle": _default("ORACLE"),
+    "voxels": _default("VOXELS"),
 }
 
 
@@ -108,14 +115,6 @@ def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
     return p
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def generator_settings(cfg_file: str) -> Dict[str, Any]:
     """The settings (DEFAULTS' names) the GENERATOR section of `cfg_file` states; ConfigError
     (one line naming the file and key) for an unknown key, a bad value or no GENERATOR."""
@@ -130,48 +129,45 @@ def generator_settings(cfg_file: str) -> Dict[str, Any]:
         raise ConfigError(f"{where}: no GENERATOR section (at the top level or in DATA_CONFIG)")
     check_section(gen, GENERATOR_KEYS, path, "the generator", where)
 
-    def bad(key: str, expected: str) -> ConfigError:
-        return ConfigError(f"{where}: {path}.{key}: expected {expected}, got {gen[key]!r}")
-
+    at = f"{where}: {path}."
     out: Dict[str, Any] = {}
     if "SEQUENCES" in gen:
         seq = gen["SEQUENCES"]
         if isinstance(seq, Mapping):
-            parts = [seq.get("train", 0), seq.get("val", 0)]
-            if not all(_is_int(v) and v >= 0 for v in parts) or sum(parts) < 1:
-                raise bad("SEQUENCES", "{train: int >= 0, val: int >= 0}, at least 1 in all")
+            split_keys = GENERATOR_KEYS["SEQUENCES"].keys
+            parts = [read(seq, split_keys, "train"), read(seq, split_keys, "val")]
+            if not all(values.is_int(v, numpy=False) and v >= 0 for v in parts) or sum(parts) < 1:
+                expected = "{train: int >= 0, val: int >= 0}, at least 1 in all"
+                raise values.fail(at + "SEQUENCES", expected, seq)
             out["sequences"], out["val"] = sum(parts), parts[1]
-        elif _is_int(seq) and seq >= 1:
+        elif values.is_int(seq, numpy=False) and seq >= 1:
             out["sequences"] = seq
         else:
-            raise bad("SEQUENCES", "an int >= 1 or {train: int, val: int}")
+            raise values.fail(at + "SEQUENCES", "an int >= 1 or {train: int, val: int}", seq)
     for key, name in (("FRAMES", "frames"), ("MAX_SUBSTEPS", "max_substeps")):
         if key in gen:
-            if not _is_int(gen[key]) or gen[key] < 1:
-                raise bad(key, "an int >= 1")
-            out[name] = gen[key]
+            out[name] = values.integer(gen[key], at + key, low=1, numpy=False)
     if "SEED" in gen:
-        if not _is_int(gen["SEED"]):
-            raise bad("SEED", "an int")
-        out["seed"] = gen["SEED"]
+        out["seed"] = values.integer(gen["SEED"], at + "SEED", numpy=False)
     if "IMAGE_SHAPE" in gen:
-        shape = gen["IMAGE_SHAPE"]
-        if (
-            not isinstance(shape, (list, tuple))
-            or len(shape) != 2
-            or not all(_is_int(v) and v >= 8 for v in shape)
-        ):
-            raise bad("IMAGE_SHAPE", "[H, W] ints >= 8")
-        out["height"], out["width"] = int(shape[0]), int(shape[1])
+        out["height"], out["width"] = values.int_list(
+            gen["IMAGE_SHAPE"],
+            at + "IMAGE_SHAPE",
+            length=2,
+            low=8,
+            numpy=False,
+            lists_only=True,
+            expected="[H, W] ints >= 8",
+        )
     if "HFOV_DEG" in gen:
-        if not _is_number(gen["HFOV_DEG"]):
-            raise bad("HFOV_DEG", "a number in [10, 150]")
-        out["hfov_deg"] = float(gen["HFOV_DEG"])
+        # the range is GeneratorConfig's check
+        expected = "a number in [10, 150]"
+        out["hfov_deg"] = values.number(
+            gen["HFOV_DEG"], at + "HFOV_DEG", numpy=False, expected=expected
+        )
     for key, name in (("ORACLE", "oracle"), ("VOXELS", "voxels")):
         if key in gen:
-            if not isinstance(gen[key], bool):
-                raise bad(key, "true or false")
-            out[name] = gen[key]
+            out[name] = values.flag(gen[key], at + key)
     return out
 
 
