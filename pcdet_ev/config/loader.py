@@ -36,6 +36,7 @@ import yaml
 from easydict import EasyDict
 
 from .errors import ConfigError, ConfigFileNotFoundError
+from .values import is_int, is_number
 
 __all__ = [
     "BASE_KEY",
@@ -315,26 +316,23 @@ def _mismatch(key: str, current: Any, raw: Any, note: str = "") -> ConfigError:
     )
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def _number_list(items: Sequence[Tuple[Any, Optional[str]]], current: Sequence, key: str) -> list:
-    """A numeric list's new elements (ints and floats in any order): all float when the current
-    list or the new one holds a float (an int list widens), else ints."""
-    values = []
+    """--set's rule for a numeric list's new elements (Python ints and floats in any order):
+    all float when the current list or the new one holds a float (an int list widens), else
+    ints."""
+    new = []
     for i, (v, r) in enumerate(items):
-        if not _is_number(v):
+        if not is_number(v, numpy=False):
             shown = r if r is not None else repr(v)
             kind = "float" if any(isinstance(c, float) for c in current) else "int or float"
             raise ConfigError(
                 f"--set {key}[{i}]: expected {kind} (current value of {key}: {list(current)!r}),"
                 f" got '{shown}'"
             )
-        values.append(v)
-    if any(isinstance(v, float) for v in list(current) + values):
-        return [float(v) for v in values]
-    return values
+        new.append(v)
+    if any(isinstance(v, float) for v in list(current) + new):
+        return [float(v) for v in new]
+    return new
 
 
 def _find_key(d: Mapping, name: str) -> Any:
@@ -368,11 +366,11 @@ def _convert(value: Any, raw: Optional[str], current: Any, key: str) -> Any:
             return value.lower() == "true"
         raise _mismatch(key, current, shown, " (use True or False)")
     if isinstance(current, float):
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if is_number(value, numpy=False):
             return float(value)
         raise _mismatch(key, current, shown)
     if isinstance(current, int):
-        if isinstance(value, int) and not isinstance(value, bool):
+        if is_int(value, numpy=False):
             return value
         raise _mismatch(key, current, shown)
     if isinstance(current, str):
@@ -410,7 +408,7 @@ def _convert(value: Any, raw: Optional[str], current: Any, key: str) -> Any:
             raise _mismatch(key, current, shown)
         if len(current) == 0:
             return [v for v, _ in items]
-        if all(_is_number(c) for c in current):  # unlike OpenPCDet: see cfg_from_list
+        if all(is_number(c, numpy=False) for c in current):  # unlike OpenPCDet: cfg_from_list
             return _number_list(items, current, key)
         # OpenPCDet casts every element to the type of the existing element 0.
         return [_convert(v, r, current[0], f"{key}[{i}]") for i, (v, r) in enumerate(items)]
