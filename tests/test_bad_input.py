@@ -643,11 +643,10 @@ def test_visualize_bad_argument(dataset, tmp_path, capsys):
 
 
 def test_print_config_bad_set_value(capsys):
-    from pcdet_ev.config import main
+    from pcdet_ev.utils.cli import run_cli
 
-    with pytest.raises(SystemExit) as info:
-        main([str(CFG), "--set", "POINT_CLOUD_RANGE", "0,a"])
-    assert info.value.code == 2
+    code = run_cli(_tool("print_config").main, [str(CFG), "--set", "POINT_CLOUD_RANGE", "0,a"])
+    assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         "error: --set POINT_CLOUD_RANGE[1]: expected float (current value of POINT_CLOUD_RANGE: "

@@ -3,7 +3,7 @@
 ``resolve_v3d_ef_config`` is the one place that knows the head's keys, their defaults and
 which values and combinations are allowed (a one-line ConfigError naming the key otherwise);
 it builds nothing, so ``V3DEFHead.check_config`` runs it at load time. What each key means is
-``V3DEFHead.CONFIG_KEYS`` (``python -m pcdet_ev.config --describe V3DEFHead``).
+``V3DEFHead.CONFIG_KEYS`` (``tools/print_config.py --describe V3DEFHead``).
 """
 
 from __future__ import annotations
