@@ -53,7 +53,7 @@ from ..model_utils.motion_coding import (
 )
 from ..model_utils.roi_grid_pool import StackSAModuleMSG, get_global_grid_points_of_roi
 from .roi_head_template import make_fc_layers
-from .v3d_ef_config import resolve_v3d_ef_config
+from .v3d_ef_config import CONFIG_KEYS, resolve_v3d_ef_config
 from .v3d_ef_targets import V3DEFTargetsMixin
 
 __all__ = ["V3DEFHead"]
@@ -70,58 +70,7 @@ class V3DEFHead(V3DEFTargetsMixin, nn.Module):
     BATCH_READS = ("voxel_centroids", "multi_scale_3d_features", "track_prior")
     BATCH_WRITES = ()
 
-    CONFIG_KEYS = {
-        "FUSION": "after (ours: pool V0 and events separately, concat after) | before | "
-        "lidar_only | event_only",
-        "NONEMPTY_MASK": "bool, default True: sample events at the non-empty voxels' centroids "
-        "(False: at the RoI grid points)",
-        "MOTION_CONFIDENCE": "bool, default True: p_t = p0 * p_{0->t} (False: p_t = p0)",
-        "SCORE_FUSION": "product (the paper: p0 * p) | sqrt (the official: sqrt(p0 * p)) | none "
-        "(p_t = p0: the confidence head trains but does not rescore)",
-        "TIME_INPUT": "bool, default False (the paper): add a learned term of the window length t "
-        "to the first shared FC layer (the voxel grid normalises time over [0, t), so the "
-        "events alone do not say how long the window is)",
-        "MOTION_PARAM": "window (default, the paper: the head predicts the motion of [0, t)) | "
-        "rate (it predicts a motion per period, scaled by t: M = t * rate, zero at t = 0; the "
-        "regression loss is on the rate, one target for every t of a constant-velocity object)",
-        "ROI_GEOMETRY_INPUT": "bool, default False (the paper): add a learned term of the RoI's "
-        "own box (position, size, heading) to the first shared FC layer (the pooled features are "
-        "box-local, so the head cannot tell where the box is, and the image motion of an object "
-        "depends on its depth, bearing and heading)",
-        "SCENE_CONTEXT": "null or [] (default, the paper) | [rows, cols]: add a learned term of "
-        "the whole window's event features, average-pooled to a rows x cols grid, to the first "
-        "shared FC layer (labels at t are in the active frame, so the head must tell the ego's "
-        "motion, which moves every event, from the object's)",
-        "EGO_MOTION_INPUT": "bool, default False (the paper): add a learned term of the ego's "
-        "odometry over [0, t) (batch_dict['ego_motion'] (B, T, 3) [dx, dy, dyaw] in the t = 0 "
-        "LiDAR frame, as a rate per period) to the first shared FC layer (the labels at t are in "
-        "the active frame, and an object's events show its motion relative to the moving ego)",
-        "MOTION_PRIOR": "bool, default False (the paper): a tracker's motion as a prior. Each "
-        "RoI takes the Kalman track velocity and yaw rate of its nearest stage-1 detection "
-        "(batch_dict['track_prior'], built online from the past active frames by "
-        "pcdet_ev.training.track_prior); as a motion code per period it is added to the "
-        "first shared FC layer and to the predicted motion (the head predicts the "
-        "correction)",
-        "ROI_GRID_POOL": "FEATURES_SOURCE [x_conv3, x_conv4], GRID_SIZE 6, POOL_LAYERS {name: "
-        "{MLPS, POOL_RADIUS, NSAMPLE}} (V0 and event blocks alike), EVENT_MLPS [32] "
-        "(NONEMPTY_MASK False: per grid point)",
-        "SHARED_FC": "list of int, default [128, 128]",
-        "REG_FC": "list of int, default [128, 128]: motion branch before Linear(., 4)",
-        "CLS_FC": "list of int, default [128, 128]: confidence branch before Linear(., 1)",
-        "DP_RATIO": "float, default 0.3",
-        "TARGET_CONFIG": "ROI_PER_IMAGE 96, REG_TARGET motion (the RoI moved rigidly with its "
-        "object) | box (the object's GT box at t: motion and refinement), USE_DETECTIONS True "
-        "(stage-1 boxes as training RoIs), MATCH_IOU 0.3 (3D IoU to a t = 0 GT of the same "
-        "class), GT_JITTER {COPIES 1, "
-        "CENTER_STD 0.1, SIZE_STD 0.05 (fractions of the size), HEADING_STD 0.05 rad}, "
-        "CONF_IOU_LOW 0.25 (theta_L), CONF_IOU_HIGH 0.75 (theta_H)",
-        "LOSS_CONFIG": "REG_WEIGHT 1.0 (lambda_1, smooth-L1), CORNER_WEIGHT 1.0, SCORE_WEIGHT 1.0 "
-        "(lambda_2, BCE), CODE_WEIGHTS [1, 1, 1, 1], POINT_MOTION_WEIGHT 0.0 (the paper: none; > 0 "
-        "adds a dense training-only loss: a small MLP per pooled level regresses each non-empty "
-        "voxel centroid's motion per period in the active frame, from its virtual event "
-        "feature, its V0 feature and its position; the target is its GT box's rigid motion, "
-        "zero off the objects; fore- and background points weigh half each)",
-    }
+    CONFIG_KEYS = CONFIG_KEYS  # declared in v3d_ef_config (type, default, meaning)
 
     def __init__(
         self,
