@@ -24,9 +24,10 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PY) tools/demo.py
 
-# pytest exits 5 when it collects no test: that is not a failure of the suite.
+# pytest exits 5 when it collects no test: that is not a failure of the suite. --durations=15
+# lists the 15 slowest tests at the end, so the slow ones stay visible in every CI log.
 test: $(STAMP)
-	$(PY) -m pytest -q tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(PY) -m pytest -q tests --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: $(STAMP)
 	$(PY) -m pip install --quiet ruff

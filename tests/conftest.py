@@ -2,18 +2,32 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from pcdet_ev.datasets.synthetic.generate import GeneratorConfig
+# One OpenMP / torch thread for the whole session and for the tools it starts (set here, before
+# any test module imports torch). The suite's tensors are tiny: on a 2-core machine a second
+# intra-op thread only adds contention (the tiny dataset below takes 20 s with two threads, 6 s
+# with one), and no result depends on it. Several test files set one thread for themselves and
+# leave it so, which made a test's thread count depend on the files run before it; an inherited
+# empty OMP_NUM_THREADS also made libgomp print a warning into every tool's stderr.
+os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def pytest_configure(config) -> None:
+    import torch
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
 def tiny_synth_root(tmp_path_factory) -> Path:
     """A tiny synthetic Ev-Waymo dataset: 2 train + 1 val sequences x 4 frames, 60 x 80 px,
-    with the oracle/ sensors at every blind time, written once per test session (about 15 s)."""
+    with the oracle/ sensors at every blind time, written once per test session (about 6 s)."""
+    from pcdet_ev.datasets.synthetic.generate import GeneratorConfig
     from pcdet_ev.datasets.synthetic.writer import write_dataset
 
     root = tmp_path_factory.mktemp("tiny_synth")
