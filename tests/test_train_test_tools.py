@@ -25,25 +25,31 @@ from helpers import (
 
 from pcdet_ev.config import ROOT_DIR
 
-STAGE1_CONFIGS = sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("centerpoint*.yaml"))
-STAGE1_CONFIGS += sorted((ROOT_DIR / "cfgs" / "ev_synth_models").glob("stage1*rcnn*.yaml"))
-CENTERPOINT_VOXEL = ROOT_DIR / "cfgs" / "ev_synth_models" / "centerpoint_voxel.yaml"
+SYNTH_MODELS = ROOT_DIR / "cfgs" / "ev_synth_models"
+STAGE1_CONFIGS = sorted(SYNTH_MODELS.glob("centerpoint*.yaml"))
+STAGE1_CONFIGS += sorted(SYNTH_MODELS.glob("stage1*rcnn*.yaml"))
+# One config per tool chain: a one-stage detector (the default) and the two-stage one with its
+# RoI head and image encoder. The other stage-1 configs go through the same train.py / test.py
+# code; test_each_stage1_config_builds_trains_and_predicts builds each of them.
+TOOL_CHAIN_CONFIGS = [SYNTH_MODELS / "centerpoint_res.yaml", SYNTH_MODELS / "stage1_rcnn.yaml"]
+CENTERPOINT_RES = SYNTH_MODELS / "centerpoint_res.yaml"
+CENTERPOINT_VOXEL = SYNTH_MODELS / "centerpoint_voxel.yaml"
 
 
 @pytest.fixture(scope="module")
 def stage1_training(
     tiny_synth_root, oracle_cache, tmp_path_factory
 ) -> Callable[[Path], TrainedRun]:
-    """One epoch of train.py per stage-1 config, with its end-of-training evaluation: the
-    per-config test checks it and runs test.py on its checkpoint; the resume test continues
-    centerpoint_voxel's from a copy of its ckpt/ (one training less)."""
+    """One epoch of train.py per tool-chain config, with its end-of-training evaluation: the
+    per-chain test checks it and runs test.py on its checkpoint; the resume test continues
+    centerpoint_res's from a copy of its ckpt/ (one training less)."""
     return train_once_per_config(
         tmp_path_factory, tiny_synth_root, ["--epochs", "1", "--oracle_cache", str(oracle_cache)]
     )
 
 
-@pytest.mark.parametrize("cfg", STAGE1_CONFIGS, ids=lambda p: p.stem)
-def test_train_then_test_each_shipped_stage1_config(
+@pytest.mark.parametrize("cfg", TOOL_CHAIN_CONFIGS, ids=lambda p: p.stem)
+def test_train_then_test_each_stage1_chain(
     cfg, stage1_training, tiny_synth_root, oracle_cache, tmp_path
 ):
     out, res = stage1_training(cfg)
@@ -91,12 +97,40 @@ def test_train_then_test_each_shipped_stage1_config(
     assert set(test_doc["methods"]) == set(doc["methods"])
 
 
+@pytest.mark.parametrize("cfg", STAGE1_CONFIGS, ids=lambda p: p.stem)
+def test_each_stage1_config_builds_trains_and_predicts(cfg, tiny_synth_root):
+    """Every shipped stage-1 config on its own dataset section: the network builds, one
+    training step reaches every trainable parameter, an eval forward gives 7-DoF boxes (the
+    tool chain around it is test_train_then_test_each_stage1_chain's)."""
+    from pcdet_ev.config import load_config
+    from pcdet_ev.datasets import build_dataloader
+    from pcdet_ev.models import build_network, load_data_to_gpu
+
+    config = load_config(cfg, ["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)])
+    torch.manual_seed(0)
+    batches = {}
+    for training in (True, False):
+        ds, loader, _ = build_dataloader(
+            config.DATA_CONFIG, config.CLASS_NAMES, 1, False, workers=0, training=training, seed=0
+        )
+        batches[training] = load_data_to_gpu(next(iter(loader)), "cpu")
+    model = build_network(config.MODEL, len(config.CLASS_NAMES), ds).train()
+    ret, _, _ = model(batches[True])
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"])
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+    with torch.no_grad():
+        preds, _ = model.eval()(batches[False])
+    assert preds[0]["pred_boxes"].shape[1] == 7
+
+
 def test_resume_continues_where_training_stopped(stage1_training, tiny_synth_root, tmp_path):
-    first = stage1_training(CENTERPOINT_VOXEL)  # epoch 1, as train.py left it
+    first = stage1_training(CENTERPOINT_RES)  # epoch 1, as train.py left it
     assert first.result.returncode == 0, first.result.stderr[-3000:]
     out = tmp_path / "exp"
     shutil.copytree(first.out / "ckpt", out / "ckpt")
-    base = tiny_tool_args(CENTERPOINT_VOXEL, tiny_synth_root, out)
+    base = tiny_tool_args(CENTERPOINT_RES, tiny_synth_root, out)
     base += ["--skip_eval", "--fix_random_seed"]
     res = run_tool("train.py", base + ["--epochs", "2"] + data_path_args(tiny_synth_root), tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
