@@ -53,3 +53,22 @@ def oracle_cache(tmp_path_factory) -> Path:
     on the same data (train.py's evaluation and test.py of one checkpoint, or two Ev3DOD configs
     on the frozen stage1_rcnn) compute oracle_sensor once, as a user's runs do."""
     return tmp_path_factory.mktemp("oracle_cache")
+
+
+@pytest.fixture(scope="session")
+def tiny_ev3dod_run(tiny_synth_root, tmp_path_factory):
+    """The session's tiny trained Ev-3DOD checkpoint: one epoch (3 steps) of train.py on
+    ev3dod_small.yaml from the shipped frozen stage 1, made once and shared by the end-to-end
+    tests (test.py on it, the track-fusion config on it, ablate's `after` variant, which only
+    sets FUSION to its default on a view of the same data). A helpers.TrainedRun."""
+    from helpers import TrainedRun, data_path_args, run_tool, tiny_tool_args
+
+    from pcdet_ev.config import ROOT_DIR
+
+    models = ROOT_DIR / "cfgs" / "ev_synth_models"
+    stage1 = ROOT_DIR / "checkpoints" / "ev_synth_models" / "stage1_rcnn.pth"
+    out = tmp_path_factory.mktemp("train_ev3dod_small") / "exp"
+    args = tiny_tool_args(models / "ev3dod_small.yaml", tiny_synth_root, out)
+    args += ["--epochs", "1", "--pretrained_model", str(stage1), "--skip_eval"]
+    args += data_path_args(tiny_synth_root) + ["OPTIMIZATION.PCT_START", "0.4"]  # 3 steps
+    return TrainedRun(out, run_tool("train.py", args, cwd=out.parent))

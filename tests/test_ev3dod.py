@@ -8,20 +8,16 @@ import copy
 import json
 import math
 import shutil
-from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
 import torch
 from helpers import (
-    TrainedRun,
     data_path_args,
     gt_track_prior,
     oracle_cache_use,
     run_tool,
     tiny_tool_args,
-    train_once_per_config,
 )
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
@@ -36,7 +32,7 @@ from pcdet_ev.training.optimization import build_optimizer
 
 CFG_DIR = ROOT_DIR / "cfgs" / "ev_synth_models"
 STAGE1_CKPT = ROOT_DIR / "checkpoints" / "ev_synth_models" / "stage1_rcnn.pth"
-EV3DOD_CONFIGS = [CFG_DIR / "ev3dod.yaml", CFG_DIR / "ev3dod_small.yaml"]
+EV3DOD_SMALL = CFG_DIR / "ev3dod_small.yaml"
 
 
 # ---------------------------------------------------------------------------------- g()
@@ -151,7 +147,7 @@ def _batch(cfg, training: bool, batch_size: int = 2):
     return ds, batch
 
 
-@pytest.mark.parametrize("name", ["ev3dod_small.yaml"])
+@pytest.mark.parametrize("name", ["ev3dod.yaml", "ev3dod_small.yaml"])
 def test_training_step_trains_events_not_stage1(name, tiny_synth_root):
     torch.manual_seed(0)
     cfg = _tiny_cfg(name, tiny_synth_root)
@@ -272,24 +268,11 @@ def test_score_fusion_none_keeps_p0_and_product_lowers_it(tiny_synth_root):
 
 
 # ---------------------------------------------------------------------------------- tools
-@pytest.fixture(scope="module")
-def ev3dod_training(tiny_synth_root, tmp_path_factory) -> Callable[[Path], TrainedRun]:
-    """One epoch (3 steps) of train.py per Ev3DOD config from the frozen stage 1, made once:
-    the tool test checks each; the ablation test reuses ev3dod_small's as its `after` variant,
-    the same run (ablate's `after` only sets FUSION to its default, on a view of this data)."""
-    return train_once_per_config(
-        tmp_path_factory,
-        tiny_synth_root,
-        ["--epochs", "1", "--pretrained_model", str(STAGE1_CKPT), "--skip_eval"],
-        ["OPTIMIZATION.PCT_START", "0.4"],  # 3 steps
-    )
-
-
-@pytest.mark.parametrize("cfg", EV3DOD_CONFIGS, ids=lambda p: p.stem)
-def test_train_then_test_each_ev3dod_config(
-    cfg, ev3dod_training, tiny_synth_root, oracle_cache, tmp_path
-):
-    out, res = ev3dod_training(cfg)
+def test_train_then_test_ev3dod(tiny_ev3dod_run, tiny_synth_root, oracle_cache, tmp_path):
+    # One Ev3DOD config through the tools: ev3dod.yaml differs from it in the event encoder only
+    # (test_training_step_trains_events_not_stage1 trains both in process)
+    cfg = EV3DOD_SMALL
+    out, res = tiny_ev3dod_run
     assert res.returncode == 0, res.stderr[-3000:]
     common = tiny_tool_args(cfg, tiny_synth_root, out)
     ckpt = out / "ckpt" / "checkpoint_epoch_1.pth"
@@ -297,7 +280,7 @@ def test_train_then_test_each_ev3dod_config(
     ref = torch.load(STAGE1_CKPT, map_location="cpu", weights_only=False)["model_state"]
     key = "backbone_3d.conv_input.0.weight"
     assert torch.equal(state["model_state"][key], ref[key].float())  # stage 1 frozen
-    # the session's cache: both configs share the frozen stage 1, so one computes oracle_sensor
+    # the session's cache (also the track-fusion test's, which tests the same frozen stage 1)
     res = run_tool(
         "test.py",
         common + ["--ckpt", str(ckpt), "--oracle_cache", str(oracle_cache)]
@@ -318,17 +301,17 @@ def test_train_then_test_each_ev3dod_config(
     }
     per_t = doc["methods"]["ev3dod"]
     assert np.isfinite(per_t["pooled"]["mAPH_L2"])
-    # oracle_sensor cached for the next run (or read from the other config's)
+    # oracle_sensor cached for the next run (or read from the track-fusion test's)
     _, cached = oracle_cache_use(out)
     assert cached.parent == oracle_cache and cached.is_file()
 
 
 def test_track_fusion_config_tests_the_small_checkpoint(
-    ev3dod_training, tiny_synth_root, oracle_cache, tmp_path
+    tiny_ev3dod_run, tiny_synth_root, oracle_cache, tmp_path
 ):
     # ev3dod_small_track_fusion.yaml reuses ev3dod_small.yaml's checkpoint: test.py builds the
     # val split's track table (stage 1 + the tracker) and blends the motions
-    trained = ev3dod_training(CFG_DIR / "ev3dod_small.yaml")
+    trained = tiny_ev3dod_run
     assert trained.result.returncode == 0, trained.result.stderr[-3000:]
     out = tmp_path / "fused"
     cfg = CFG_DIR / "ev3dod_small_track_fusion.yaml"
@@ -346,10 +329,10 @@ def test_track_fusion_config_tests_the_small_checkpoint(
     assert np.isfinite(doc["methods"]["ev3dod"]["pooled"]["mAPH_L2"])
 
 
-def test_ablate_tool_writes_the_table(ev3dod_training, tiny_synth_root, tmp_path):
+def test_ablate_tool_writes_the_table(tiny_ev3dod_run, tiny_synth_root, tmp_path):
     # `after` is the tool test's ev3dod_small run: with its checkpoint in place ablate only
     # tests it (a variant whose checkpoint exists is not retrained) and trains mce_off
-    trained = ev3dod_training(CFG_DIR / "ev3dod_small.yaml")
+    trained = tiny_ev3dod_run
     assert trained.result.returncode == 0, trained.result.stderr[-3000:]
     shutil.copytree(trained.out / "ckpt", tmp_path / "abl" / "after" / "ckpt")
     out_md = tmp_path / "ABLATIONS.md"
