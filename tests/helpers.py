@@ -370,6 +370,17 @@ def dsec_model_cfg(path, root, score_thresh: float | None = 0.0):
     return cfg
 
 
+def small_training_step(cfg) -> None:
+    """An Ev3DOD config's training step at test size: 2 random blind times per sample and 32 RoIs
+    (the shipped 10 x 128 cost 10 s a step here and take the same code path); the network is
+    built from the config unchanged. Other configs are left as they are."""
+    head = cfg.MODEL.get("EVENT_ROI_HEAD")
+    if head is None:
+        return
+    cfg.DATA_CONFIG.BLIND_TIMES.train = 2
+    head.TARGET_CONFIG.ROI_PER_IMAGE = 32
+
+
 # -------------------------------------------- blind-time scenes with known kinematics (baselines)
 SCENE_BOX_SIZES = {
     "Vehicle": (4.5, 1.9, 1.6),

@@ -20,7 +20,7 @@ from typing import Any, Dict, Set
 import numpy as np
 import pytest
 import torch
-from helpers import WHOLE_BATCH_KINDS, dsec_model_cfg, write_dsec_fixture
+from helpers import WHOLE_BATCH_KINDS, dsec_model_cfg, small_training_step, write_dsec_fixture
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
 from pcdet_ev.datasets import build_dataloader
@@ -114,9 +114,7 @@ def _cases(synth_root, dsec_root):
     rcnn = _synth_cfg("stage1_rcnn.yaml", synth_root, **voxel_rcnn)
     rcnn.MODEL.BACKBONE_3D.NUM_OUT_FEATURES = 64  # HeightCompression's 128 = 64 x depth 2
     dsec = dsec_model_cfg(DSEC / "ev3dod_small.yaml", dsec_root)
-    # The paper's 10 training blind times x 128 RoIs cost 30 s here; the keys are the same.
-    dsec.DATA_CONFIG.BLIND_TIMES.train = 2
-    dsec.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
+    small_training_step(dsec)  # the paper's 10 training blind times x 128 RoIs cost 30 s here
     prior = _synth_cfg("ev3dod_small.yaml", synth_root)
     prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
     fusion = _synth_cfg("ev3dod_small_track_fusion.yaml", synth_root)  # Ev3DOD reads the table

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import dsec_model_cfg, write_dsec_fixture
+from helpers import dsec_model_cfg, small_training_step, write_dsec_fixture
 
 from pcdet_ev.config import ROOT_DIR
 from pcdet_ev.datasets import DatasetTemplate
@@ -30,6 +30,7 @@ def test_dsec_model_configs_build_train_and_predict(path, dsec_root):
     torch.set_num_threads(1)
     # The fixture's sensor size, scales 1.0 (why: dsec_model_cfg); the shipped SCORE_THRESH.
     cfg = dsec_model_cfg(path, dsec_root, score_thresh=None)
+    small_training_step(cfg)
     train_set = DSEC3DODDataset(
         dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True
     )

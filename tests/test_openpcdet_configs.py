@@ -13,6 +13,7 @@ import pytest
 import torch
 import yaml
 from easydict import EasyDict
+from helpers import small_training_step
 
 from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_list, cfg_from_yaml_file
 from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
@@ -180,6 +181,7 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     torch.set_num_threads(1)
     cfg = cfg_from_yaml_file(path)
     cfg_from_list(["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)], cfg)
+    small_training_step(cfg)
     train_set = EvWaymoDataset(
         dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True
     )
