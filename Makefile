@@ -24,10 +24,14 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(PY) tools/demo.py
 
-# pytest exits 5 when it collects no test: that is not a failure of the suite. --durations=15
-# lists the 15 slowest tests at the end, so the slow ones stay visible in every CI log.
+# pytest exits 5 when it collects no test: that is not a failure of the suite. -n runs the test
+# files on TEST_WORKERS processes (pytest-xdist; --dist loadfile keeps each file's tests, and its
+# module-scoped fixtures, on one process); the suite's tensors are tiny and each process uses one
+# thread (tests/conftest.py), so two processes fill the 2-core CI machine. --durations=15 lists
+# the 15 slowest tests at the end, so the slow ones stay visible in every CI log.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(PY) -m pytest -q tests -n $(TEST_WORKERS) --dist loadfile --durations=15; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: $(STAMP)
 	$(PY) -m pip install --quiet ruff

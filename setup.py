@@ -40,7 +40,7 @@ setup(
     extras_require={
         "dsec": ["h5py>=3.8", "hdf5plugin>=4.0"],
         "viz": ["matplotlib>=3.6"],
-        "test": ["pytest>=7.0", "shapely>=2.0", "hypothesis>=6.0"],
+        "test": ["pytest>=7.0", "pytest-xdist>=3.0", "shapely>=2.0", "hypothesis>=6.0"],
     },
     include_package_data=True,
     zip_safe=False,
