@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...config.keys import Key, MapOf, Section
+from ...config.keys import Key, Section
 from ...config.keys import defaults as declared_defaults
 from ...ops.voxelize import voxel_point_centroids
 from ...registry import ROI_HEAD
@@ -52,6 +52,7 @@ from ..module_config import check_module_cfg
 from .roi_head_template import (
     RoIHeadTemplate,
     check,
+    grid_level_keys,
     make_fc_layers,
     resolve_section,
     resolve_template_cfg,
@@ -74,30 +75,12 @@ LAYER_KEYS: Dict[str, Key] = {
     ),
 }
 LAYER_UNSUPPORTED = {"USE_DENSITY": "LoGoHead's KDE density feature is not implemented"}
+_GRID_LEVELS = grid_level_keys(LAYER_KEYS, "one entry per FEATURES_SOURCE level")
 GRID_POOL_KEYS: Dict[str, Any] = {
-    "FEATURES_SOURCE": Key("list of level names", ["x_conv3", "x_conv4"], "backbone levels"),
-    "GRID_SIZE": Key("int >= 1", 6, "grid points per RoI side (GRID_SIZE ** 3 per RoI)"),
+    **{k: v for k, v in _GRID_LEVELS.items() if k != "POOL_LAYERS"},
     "PRE_MLP": Key("bool", False, "true: the Voxel R-CNN block (a pre-MLP per level)"),
     "QUERY_POINTS": Key("str", "centroids", "centroids (voxel-point centroids) or voxel_centers"),
-    "POOL_LAYERS": MapOf(
-        Key(
-            "mapping level -> layer",
-            {
-                "x_conv3": {
-                    "MLPS": [[16, 16], [16, 16]],
-                    "POOL_RADIUS": [0.8, 1.2],
-                    "NSAMPLE": [8, 8],
-                },
-                "x_conv4": {
-                    "MLPS": [[32, 32], [32, 32]],
-                    "POOL_RADIUS": [1.2, 2.4],
-                    "NSAMPLE": [8, 8],
-                },
-            },
-            "one entry per FEATURES_SOURCE level",
-        ),
-        LAYER_KEYS,
-    ),
+    "POOL_LAYERS": _GRID_LEVELS["POOL_LAYERS"],
 }
 IMAGE_KEYS: Dict[str, Key] = {
     "ENABLED": Key("bool", True, "used when an image backbone gives image_channels > 0"),

@@ -34,7 +34,7 @@ from torch import nn
 
 from ...config import values
 from ...config.errors import ConfigError
-from ...config.keys import Key, Section
+from ...config.keys import Key, MapOf, Section
 from ...config.keys import defaults as declared_defaults
 from ...ops.iou3d_nms import nms_normal, nms_rotated
 from ...utils import loss_utils
@@ -51,6 +51,7 @@ __all__ = [
     "NMS_KEYS",
     "TARGET_DEFAULTS",
     "TARGET_KEYS",
+    "grid_level_keys",
     "make_fc_layers",
     "resolve_section",
     "resolve_template_cfg",
@@ -126,6 +127,21 @@ def template_config_keys() -> Dict[str, Section]:
             TARGET_KEYS,
         ),
         "LOSS_CONFIG": Section(Key("mapping", {}, "the losses"), LOSS_KEYS),
+    }
+
+
+def grid_level_keys(layer_keys: Mapping[str, Any], pool_layers_doc: str) -> Dict[str, Any]:
+    """FEATURES_SOURCE, GRID_SIZE and POOL_LAYERS (one ``layer_keys`` section per level) of a
+    RoI grid pool: the RGB-LiDAR and the V3D-EF heads pool the same two levels by default."""
+    layer = {"MLPS": [[16, 16], [16, 16]], "POOL_RADIUS": [0.8, 1.2], "NSAMPLE": [8, 8]}
+    wide = {"MLPS": [[32, 32], [32, 32]], "POOL_RADIUS": [1.2, 2.4], "NSAMPLE": [8, 8]}
+    return {
+        "FEATURES_SOURCE": Key("list of level names", ["x_conv3", "x_conv4"], "backbone levels"),
+        "GRID_SIZE": Key("int >= 1", 6, "grid points per RoI side (GRID_SIZE ** 3 per RoI)"),
+        "POOL_LAYERS": MapOf(
+            Key("mapping level -> layer", {"x_conv3": layer, "x_conv4": wide}, pool_layers_doc),
+            layer_keys,
+        ),
     }
 
 

@@ -14,9 +14,9 @@ from collections.abc import Mapping
 from typing import Any, Dict, Sequence
 
 from ...config.errors import ConfigError
-from ...config.keys import Key, MapOf, Section
+from ...config.keys import Key, Section
 from ...config.keys import defaults as declared_defaults
-from .roi_head_template import resolve_section
+from .roi_head_template import grid_level_keys, resolve_section
 
 __all__ = [
     "CONFIG_KEYS",
@@ -126,26 +126,8 @@ LAYER_KEYS: Dict[str, Key] = {
     "NSAMPLE": Key("list of int >= 1, one per radius", doc="neighbours per ball"),
 }
 GRID_KEYS: Dict[str, Any] = {
-    "FEATURES_SOURCE": Key("list of level names", ["x_conv3", "x_conv4"], "backbone levels"),
-    "GRID_SIZE": Key("int >= 1", 6, "grid points per RoI side (GRID_SIZE ** 3 per RoI)"),
-    "POOL_LAYERS": MapOf(
-        Key(
-            "mapping level -> layer",
-            {
-                "x_conv3": {
-                    "MLPS": [[16, 16], [16, 16]],
-                    "POOL_RADIUS": [0.8, 1.2],
-                    "NSAMPLE": [8, 8],
-                },
-                "x_conv4": {
-                    "MLPS": [[32, 32], [32, 32]],
-                    "POOL_RADIUS": [1.2, 2.4],
-                    "NSAMPLE": [8, 8],
-                },
-            },
-            "one entry per FEATURES_SOURCE level (V0 and event blocks alike)",
-        ),
-        LAYER_KEYS,
+    **grid_level_keys(
+        LAYER_KEYS, "one entry per FEATURES_SOURCE level (V0 and event blocks alike)"
     ),
     "EVENT_MLPS": Key(
         "list of int",
