@@ -234,7 +234,7 @@ def test_ablation_variants_build_and_step(fusion, tiny_synth_root):
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds).train()
     ret, _, _ = model(batch)
     ret["loss"].backward()
-    assert math.isfinite(float(ret["loss"]))
+    assert math.isfinite(ret["loss"].item())
 
 
 def test_nonempty_mask_off_and_no_confidence(tiny_synth_root):
