@@ -466,15 +466,19 @@ def test_processor_steps_and_encoder():
         enc.forward({"points": np.zeros((2, 4))})
 
 
-def test_info_paths(tmp_path):
+def test_info_paths_give_the_file_name_in_the_sequences_own_folder(tmp_path):
+    """INFO_PATHS: the stored file name, in the sequence's lidar_fov/ (the stored folder is
+    never read, as in the official loader); INFO_PATHS False: NNNN from sample_idx."""
     write_ev_waymo_fixture(tmp_path, frames=2)
     pkl = tmp_path / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
     infos = pickle.loads(pkl.read_bytes())
     ref = EvWaymoDataset(
         dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
     )[0]
+    fov = tmp_path / EV_WAYMO_SEQ / "lidar_fov"
+    (fov / "0000.npy").rename(fov / "pts.npy")
     (tmp_path / "moved").mkdir()
-    (tmp_path / EV_WAYMO_SEQ / "lidar_fov" / "0000.npy").rename(tmp_path / "moved" / "pts.npy")
+    np.save(tmp_path / "moved" / "pts.npy", np.zeros((5, 4), np.float32))  # not this one
     infos[0]["lidar_path"] = "moved/pts.npy"
     pkl.write_bytes(pickle.dumps(infos))
     s = EvWaymoDataset(
@@ -488,6 +492,60 @@ def test_info_paths(tmp_path):
     )
     with pytest.raises(FileNotFoundError, match="lidar_fov/0000.npy"):
         fixed[0]
+
+
+def test_absolute_preprocessing_paths_never_read_the_sweep(tmp_path):
+    """The LoGoNet preprocessing stores absolute paths: `lidar_path` <save>/<seq>/NNNN.npy (the
+    360-degree sweep) and `image_NNNN_path` <save>/<seq>/image_0/NNNN.png. Where those files
+    exist (the preprocessing ran on this machine) the loader still reads lidar_fov/ and image_0/
+    of DATA_PATH, as the official loader does."""
+    data = tmp_path / "data"
+    write_ev_waymo_fixture(data, frames=2)
+    pkl = data / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    infos = pickle.loads(pkl.read_bytes())
+    ref = EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(data), class_names=CLASSES,
+                         training=False)[0]  # fmt: skip
+    save = tmp_path / "authors" / "waymo_processed_data_v4" / EV_WAYMO_SEQ
+    (save / "image_0").mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    for info in infos:
+        n = int(info["sample_idx"])
+        sweep = rng.uniform(-70, 70, (400, 4)).astype(np.float32)  # behind the camera too
+        np.save(save / f"{n:04d}.npy", sweep)
+        h, w = info["image"]["image_shape_0"]
+        Image.fromarray(np.zeros((h, w, 3), np.uint8)).save(save / "image_0" / f"{n:04d}.png")
+        info["lidar_path"] = str(save / f"{n:04d}.npy")
+        info["image"]["image_0_path"] = str(save / "image_0" / f"{n:04d}.png")
+    pkl.write_bytes(pickle.dumps(infos))
+    got = EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(data), class_names=CLASSES,
+                         training=False)[0]  # fmt: skip
+    np.testing.assert_array_equal(got["points"], ref["points"])
+    np.testing.assert_array_equal(got["images"], ref["images"])
+    assert got["images"].any()  # image_0/ of DATA_PATH, not the black decoy
+
+
+def test_annos_stored_as_an_object_array_load_as_a_list(tmp_path):
+    """The official loaders wrap `annos` with np.array themselves: a pkl holding it as a 1-D
+    object array of anno dicts loads like the list."""
+    write_ev_waymo_fixture(tmp_path, frames=2)
+    pkl = tmp_path / EV_WAYMO_SEQ / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    ref = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
+    infos = pickle.loads(pkl.read_bytes())
+    for info in infos:
+        annos = np.empty(len(info["annos"]), dtype=object)
+        annos[:] = info["annos"]
+        info["annos"] = annos
+    pkl.write_bytes(pickle.dumps(infos))
+    got = EvWaymoDataset(
+        dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
+    )
+    assert isinstance(got.infos[0]["annos"], list)
+    for key in ("gt_boxes", "gt_names", "gt_obj_ids"):
+        np.testing.assert_array_equal(got[0][key], ref[0][key])
+    for a, b in zip(got[0]["gt_boxes_seq"], ref[0]["gt_boxes_seq"]):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_train_with_speed_keeps_and_rotates_velocities(fixture_root):

@@ -265,6 +265,26 @@ def test_cli_end_to_end_in_process(tmp_path, capsys):
         assert len(list((out / "plots").glob("*.png"))) == 3
 
 
+def test_gt_annos_as_an_object_array_read_like_the_list(tmp_path):
+    # the official loaders wrap annos with np.array themselves, so GT pkls may hold them so
+    gt_paths, _ = write_fixture(tmp_path)
+    tool = _tool()
+    ref = tool.load_gt_infos([str(p) for p in gt_paths])
+    for path in gt_paths:
+        infos = pickle.loads(path.read_bytes())
+        for info in infos:
+            annos = np.empty(len(info["annos"]), dtype=object)
+            annos[:] = info["annos"]
+            info["annos"] = annos
+        path.write_bytes(pickle.dumps(infos))
+    got = tool.load_gt_infos([str(p) for p in gt_paths])
+    assert len(got) == len(ref) == 6 and all(isinstance(i["annos"], list) for i in got)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(
+            a["annos"][9]["gt_boxes_lidar"], b["annos"][9]["gt_boxes_lidar"]
+        )
+
+
 def test_cli_subprocess(tmp_path):
     gt_paths, pred_path = write_fixture(tmp_path)
     proc = subprocess.run(

@@ -23,7 +23,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from pcdet_ev.datasets.validation import check_label_times
+from pcdet_ev.datasets.validation import annos_as_list, check_label_times
 from pcdet_ev.evaluation.baselines import BASELINES, detections_at_time
 from pcdet_ev.evaluation.blind_time import (
     DEFAULT_CLASSES,
@@ -81,6 +81,7 @@ def load_gt_infos(
                 f"--gt {path}: expected a list of info dicts (an Ev-Waymo "
                 f"*_interpolate_fov_bbox_lidar_check.pkl), got {type(data).__name__}"
             )
+        data = [annos_as_list(info) for info in data]
         try:
             num_label_steps(data)
         except ValueError as err:

@@ -30,6 +30,7 @@ from .image_resize import positive_scale
 from .pipeline import event_grid_to_image, to_model_sample
 from .processor import mode_value
 from .validation import (
+    annos_as_list,
     check_anno,
     check_info_list,
     check_label_times,
@@ -98,7 +99,14 @@ class EventDataset(DatasetTemplate):
         ),
         "DROP_LAST_FRAME": Key("bool", True, "drop each sequence's last info (official)"),
         "MAX_RESAMPLE": Key("int", 100, "draws for a training sample with a box at t = 0"),
-        "INFO_PATHS": Key("bool", True, "file paths from the infos (else from frame ids)"),
+        "INFO_PATHS": Key(
+            "bool",
+            True,
+            "Ev-Waymo: file names from the infos' lidar_path / image_0_path / event_path, in the "
+            "sequence's lidar_fov/, image_0/, raw_events/ (the stored folders are never used); "
+            "else NNNN from sample_idx. DSEC-3DOD always reads its infos' DATA_PATH-relative "
+            "paths, as the official loader does",
+        ),
         "TRAIN_WITH_SPEED": Key("bool", False, "boxes carry (vx, vy) in columns 7:9"),
         "EGO_MOTION": Key(
             "bool",
@@ -246,6 +254,7 @@ class EventDataset(DatasetTemplate):
         # Only arrays, containers and scalars: ValueError naming the file for anything else.
         infos = load_pickle(path)
         check_info_list(infos, path)
+        infos = [annos_as_list(info) for info in infos]
         width = 9 if self.train_with_speed else 7
         hint = " [.., vx, vy] (TRAIN_WITH_SPEED)" if self.train_with_speed else ""
         for k, info in enumerate(infos):

@@ -1,10 +1,11 @@
-"""Checks of what a dataset reads, by kind, shared by every loader (EvWaymoDataset and through
-it DSEC3DODDataset) and by tools/eval_predictions.py.
+"""Checks of what a dataset reads, by kind, shared by every loader (EvWaymoDataset and
+DSEC3DODDataset, through EventDataset) and by tools/eval_predictions.py.
 
 Each check raises one ValueError (FileNotFoundError for a missing file) whose message names the
 file, the sample and the field, so a bad input never becomes a silently wrong sample:
     read_split_file   exists, decodes as UTF-8, lists at least one sequence, each once
     check_info_list   an info pkl holds a non-empty list of info dicts
+    annos_as_list     `annos` stored as a 1-D object array (the official loaders accept it) -> list
     check_label_times an info's `annos` has one dict per label time, as many as expected, and
                       its `time_stamp_at_t` (when present) agrees: same count, first = time_stamp,
                       increasing, t_j - t_0 = j / n of the period (within a quarter step)
@@ -21,6 +22,7 @@ from typing import Any, List, Mapping, Optional, Sequence
 import numpy as np
 
 __all__ = [
+    "annos_as_list",
     "check_anno",
     "check_gt_boxes",
     "check_info_list",
@@ -74,6 +76,15 @@ def check_info_list(infos: Any, path: Path) -> None:
         raise ValueError(f"{path}: expected a list of info dicts, got {type(infos).__name__}")
     if not infos:
         raise ValueError(f"{path}: the info list is empty (no frames)")
+
+
+def annos_as_list(info: Mapping) -> Mapping:
+    """The info with `annos` as a list: the official Ev-3DOD loaders wrap `annos` with
+    np.array themselves, so a pkl may hold it as a 1-D object array of anno dicts."""
+    annos = info.get("annos")
+    if isinstance(annos, np.ndarray) and annos.dtype == object and annos.ndim == 1:
+        return {**info, "annos": list(annos)}
+    return info
 
 
 def check_label_times(

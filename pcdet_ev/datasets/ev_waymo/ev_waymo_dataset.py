@@ -8,8 +8,10 @@ Layout read (DATA_PATH = root; docs/DATASETS.md):
     {seq}/raw_events/{N:04d}.npz                 key `data`, (E, 4) (x, y, p, t) of [t_N, t_N+1)
                                                  [t_N, t_N+1) after frame N (official naming)
     {seq}/voxel/{N+1:04d}_{j}.npz                key `voxel`, (bins, H, W), window [0, j / 10)
-NNNN / N is the frame's `sample_idx`. With INFO_PATHS (default True) the info's `lidar_path`,
-`image['image_0_path']` and `event_path` (relative to DATA_PATH) are used where present.
+NNNN / N is the frame's `sample_idx`. With INFO_PATHS (default True) the file names of the
+info's `lidar_path`, `image['image_0_path']` and `event_path` are used where present, in the
+sequence's lidar_fov/, image_0/ and raw_events/ (the official loader's rewrite: the stored
+folders, absolute paths of the preprocessing machine, are never read).
 Info fields used: sample_idx, sequence_name, time_stamp (us), image{image_shape_0 (H, W),
 image_0_intrinsic, image_0_extrinsic (camera -> vehicle)}, annos
 (list of one dict per label time t = i / len(annos), each {name (G,), gt_boxes_lidar (G, 9),
@@ -92,9 +94,15 @@ class EvWaymoDataset(EventDataset):
         return self.root_path / seq / f"{seq}{INFO_SUFFIX}"
 
     def info_file(self, given: Any, default: Path) -> Path:
-        """The info's relative path (under DATA_PATH) when INFO_PATHS and present, else default."""
-        if self.use_info_paths and isinstance(given, (str, os.PathLike)) and str(given):
-            return self.root_path / given
+        """A frame's file: with INFO_PATHS, the file name the info stores (`given`) in the
+        sequence's folder of that kind (`default`'s: lidar_fov/, image_0/, raw_events/), else
+        `default`. The stored folder is never used, as in the official loader: the LoGoNet
+        preprocessing stores its authors' absolute paths, and its `lidar_path` folder holds the
+        360-degree sweep, not the camera-FOV points of lidar_fov/."""
+        if self.use_info_paths and isinstance(given, (str, os.PathLike)):
+            name = os.fspath(given).replace("\\", "/").rsplit("/", 1)[-1]
+            if name not in ("", ".", ".."):
+                return default.parent / name
         return default
 
     def read_points(self, path: Path) -> np.ndarray:
