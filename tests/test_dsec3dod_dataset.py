@@ -539,3 +539,35 @@ def test_event_history_is_refused(fixture_root):
     cfg = dsec_fixture_cfg(root, EVENTS_HISTORY=1.0, EVENTS_SOURCE="raw")
     with pytest.raises(ValueError, match="EVENTS.HISTORY.*DSEC-3DOD"):
         DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+
+
+def test_official_root_with_the_processed_data_tag(tmp_path):
+    """The official DSEC-3DOD root: DATA_PATH/detection_{split}_sample_new.txt beside
+    DATA_PATH/dsec_detection/<seq>/ (PROCESSED_DATA_TAG), the infos' paths relative to the tag
+    folder; both event sources read the same files as in the flat layout."""
+    flat = tmp_path / "flat"
+    write_dsec_fixture(flat)
+    refs = {}
+    for source in ("raw", "voxel"):
+        ds = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(flat, EVENTS_SOURCE=source),
+                             class_names=CLASSES, training=False)  # fmt: skip
+        refs[source] = [ds[k] for k in range(len(ds))]  # read before the files move
+    root = tmp_path / "data"
+    tag = root / "dsec_detection"
+    tag.mkdir(parents=True)
+    for split in ("train", "val"):
+        (flat / f"detection_{split}_sample_new.txt").rename(
+            root / f"detection_{split}_sample_new.txt"
+        )
+    for seq in DSEC_SEQS:
+        (flat / seq).rename(tag / seq)
+    for source, ref in refs.items():
+        cfg = dsec_fixture_cfg(root, EVENTS_SOURCE=source, PROCESSED_DATA_TAG="dsec_detection")
+        got = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+        assert len(got) == len(ref)
+        for k in range(len(ref)):
+            for key in ("points", "images", "event_voxels", "gt_boxes", "gt_obj_ids"):
+                np.testing.assert_array_equal(got[k][key], ref[k][key], err_msg=key)
+    with pytest.raises(FileNotFoundError, match="info pkl"):  # the tag folder not named
+        DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES,
+                        training=False)  # fmt: skip

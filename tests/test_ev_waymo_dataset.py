@@ -760,3 +760,48 @@ def test_subclass_reads_its_keys_before_the_infos(fixture_root):
     assert seen == ["val"] and len(ds) == 2
     with pytest.raises(TypeError):  # positional: OpenPCDet uses kw
         EvWaymoDataset(ev_waymo_fixture_cfg(root), CLASSES, training=False)
+
+
+def _assert_same_samples(got, ref: list) -> None:
+    assert len(got) == len(ref)
+    for k in range(len(ref)):
+        a, b = got[k], ref[k]
+        assert set(a) == set(b)
+        for key in ("points", "images", "event_voxels", "gt_boxes", "gt_names", "gt_obj_ids"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        assert a["frame_id"] == b["frame_id"]
+
+
+def test_official_root_with_the_processed_data_tag(tmp_path):
+    """The official Ev-Waymo root: DATA_PATH/ImageSets/{split}_sample.txt (lines end in
+    .tfrecord) beside DATA_PATH/waymo_processed_data_v4/<seq>/; DATA_PATH may also be the tag
+    folder itself (the split file then in its parent: the official Stage-1 place)."""
+    flat = tmp_path / "flat"
+    write_ev_waymo_fixture(flat, frames=3)
+    flat_ds = EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(flat), class_names=CLASSES,
+                             training=False)  # fmt: skip
+    ref = [flat_ds[k] for k in range(len(flat_ds))]  # read before the files move
+    root = tmp_path / "waymo"
+    tag = root / "waymo_processed_data_v4"
+    tag.mkdir(parents=True)
+    (flat / "ImageSets").rename(root / "ImageSets")
+    (flat / EV_WAYMO_SEQ).rename(tag / EV_WAYMO_SEQ)
+    assert (root / "ImageSets" / "val_sample.txt").read_text().strip().endswith(".tfrecord")
+    cfg = ev_waymo_fixture_cfg(root, PROCESSED_DATA_TAG="waymo_processed_data_v4")
+    _assert_same_samples(EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False),
+                         ref)  # fmt: skip
+    in_tag = ev_waymo_fixture_cfg(tag, PROCESSED_DATA_TAG="waymo_processed_data_v4")
+    _assert_same_samples(EvWaymoDataset(dataset_cfg=in_tag, class_names=CLASSES,
+                                        training=False), ref)  # fmt: skip
+    # Without the tag the sequences are looked for in DATA_PATH: the info pkl is not there.
+    with pytest.raises(FileNotFoundError, match="info pkl"):
+        EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(root), class_names=CLASSES,
+                       training=False)  # fmt: skip
+    (root / "ImageSets" / "val_sample.txt").unlink()
+    with pytest.raises(FileNotFoundError, match=r"val_sample\.txt: split file not found \(also "
+                       r"tried: .*waymo_processed_data_v4/ImageSets/val_sample\.txt"):  # fmt: skip
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    for bad in ("", "/abs/tag", 3):
+        with pytest.raises(ValueError, match="PROCESSED_DATA_TAG: expected a folder name"):
+            EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(root, PROCESSED_DATA_TAG=bad),
+                           class_names=CLASSES, training=False)  # fmt: skip

@@ -14,6 +14,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import values
+from ..config.errors import ConfigError
 from ..config.keys import OPTIONAL, Key, Section, mode_section, read
 from ..utils.frames import frame_id_of, time_to_index
 from ..utils.safe_pickle import load_pickle
@@ -52,7 +53,7 @@ class EventDataset(DatasetTemplate):
     reads its own keys overrides `configure`, calls `super().configure(dataset_cfg)` first and
     may use every attribute set there; it does not override `__init__`.
 
-    Hooks (the layout): `split_file`, `info_path`, `sample_points`, `image_and_calib`,
+    Hooks (the layout): `split_file_candidates`, `info_path`, `sample_points`, `image_and_calib`,
     `window_events`, `voxel_file`, `event_sensor_shape`, `event_coord_scale`; a layout may extend
     EVENT_SOURCES. The processing after them (`event_grid_to_image`, `prepare_data`,
     `to_model_sample`, `collate_batch`) is the sample pipeline's, the same for every layout
@@ -97,6 +98,16 @@ class EventDataset(DatasetTemplate):
                 "the blind times a sample carries",
             )
         ),
+        "PROCESSED_DATA_TAG": Key(
+            "str",
+            OPTIONAL,
+            "the official preprocessing's folder of sequences under DATA_PATH "
+            "(waymo_processed_data_v4, dsec_detection, ...): sequences are read from "
+            "DATA_PATH/<tag>/ when that folder exists, else from DATA_PATH (which may be the "
+            "tag folder itself); the split file is looked for where the official loaders "
+            "put it, at DATA_PATH, then beside the sequences, then in DATA_PATH's parent",
+            "absent: the sequences are in DATA_PATH",
+        ),
         "DROP_LAST_FRAME": Key("bool", True, "drop each sequence's last info (official)"),
         "MAX_RESAMPLE": Key("int", 100, "draws for a training sample with a box at t = 0"),
         "INFO_PATHS": Key(
@@ -104,8 +115,9 @@ class EventDataset(DatasetTemplate):
             True,
             "Ev-Waymo: file names from the infos' lidar_path / image_0_path / event_path, in the "
             "sequence's lidar_fov/, image_0/, raw_events/ (the stored folders are never used); "
-            "else NNNN from sample_idx. DSEC-3DOD always reads its infos' DATA_PATH-relative "
-            "paths, as the official loader does",
+            "else NNNN from sample_idx. DSEC-3DOD always reads its infos' paths, relative to the "
+            "sequences' folder (DATA_PATH or DATA_PATH/<PROCESSED_DATA_TAG>), as the official "
+            "loader does",
         ),
         "TRAIN_WITH_SPEED": Key("bool", False, "boxes carry (vx, vy) in columns 7:9"),
         "EGO_MOTION": Key(
@@ -206,6 +218,7 @@ class EventDataset(DatasetTemplate):
             )
         self.blind_times_cfg = mode_value(key("BLIND_TIMES"), self.training)
         self.drop_last_frame = bool(key("DROP_LAST_FRAME"))
+        self.data_root = self._sequences_folder(dataset_cfg.get("PROCESSED_DATA_TAG"))
         self.max_resample = int(key("MAX_RESAMPLE"))
         self.use_info_paths = bool(key("INFO_PATHS"))
         self.train_with_speed = bool(key("TRAIN_WITH_SPEED"))
@@ -232,7 +245,7 @@ class EventDataset(DatasetTemplate):
                 infos = infos[:-1]
             for info in infos:
                 info = dict(info)
-                info["_seq_dir"] = str(self.root_path / seq)
+                info["_seq_dir"] = str(self.data_root / seq)
                 info["_info_path"] = str(self.info_path(seq))
                 self.frame_positions[(info["_seq_dir"], int(info["sample_idx"]))] = len(self.infos)
                 self.infos.append(info)
@@ -467,10 +480,33 @@ class EventDataset(DatasetTemplate):
                 f"{path}: cannot read key 'voxel' (truncated or corrupt?): {err}"
             ) from None
 
+    def _sequences_folder(self, tag: Any) -> Path:
+        """DATA_PATH/<PROCESSED_DATA_TAG> when the tag is given and that folder exists, else
+        DATA_PATH (a root without the tag folder, or the tag folder itself)."""
+        if tag is None:
+            return self.root_path
+        if not isinstance(tag, str) or not tag.strip() or Path(tag).is_absolute():
+            raise ConfigError(
+                f"DATA_CONFIG.PROCESSED_DATA_TAG: expected a folder name under DATA_PATH, got "
+                f"{tag!r}"
+            )
+        folder = self.root_path / tag
+        return folder if folder.is_dir() else self.root_path
+
     # ------------------------------------------------------------------------------ hooks
     # The layout of a dataset: each sibling (EvWaymoDataset, DSEC3DODDataset) defines them.
     def split_file(self, split: str) -> Path:
-        """The file listing the sequences of `split`."""
+        """The file listing the sequences of `split`: the first of `split_file_candidates` that
+        exists (FileNotFoundError naming every place tried if none does)."""
+        tried = list(dict.fromkeys(self.split_file_candidates(split)))
+        for path in tried:
+            if path.is_file():
+                return path
+        also = f" (also tried: {', '.join(map(str, tried[1:]))})" if len(tried) > 1 else ""
+        raise FileNotFoundError(f"{tried[0]}: split file not found{also}")
+
+    def split_file_candidates(self, split: str) -> List[Path]:
+        """Where the split file of `split` may be, in order (the layout's own place first)."""
         raise NotImplementedError
 
     def info_path(self, seq: str) -> Path:

@@ -1,6 +1,9 @@
 """DSEC3DODDataset: the official DSEC-3DOD layout, with EvWaymoDataset's sample contract.
 
-Layout read (DATA_PATH = root; docs/DATASETS.md "DSEC-3DOD"):
+Layout read (docs/DATASETS.md "DSEC-3DOD"). The sequences are in DATA_PATH, or in
+DATA_PATH/<tag>/ with PROCESSED_DATA_TAG set (the official root, e.g. `dsec_detection`, with
+the split files at DATA_PATH); the split file is looked for at DATA_PATH, beside the sequences,
+then in DATA_PATH's parent; "root" below is the sequences' folder:
     detection_{split}_sample_new.txt          one sequence name per line (SPLIT_FILE)
     {seq}/{seq}_interpolate_lidar_check.pkl   100 FPS infos (annos = list of 10 dicts; INFO_SUFFIX)
     info['disparity_path'] (root-relative)    (N, >= 3) npy x, y, z: points from stereo disparity
@@ -163,13 +166,16 @@ class DSEC3DODDataset(EventDataset):
         self._rectify_maps: Dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------------------ hooks
-    def split_file(self, split: str) -> Path:
-        """`{root}/detection_{split}_sample_new.txt` (SPLIT_FILE, `{split}` substituted)."""
-        return self.root_path / self.split_pattern.format(split=split)
+    def split_file_candidates(self, split: str) -> List[Path]:
+        """`detection_{split}_sample_new.txt` (SPLIT_FILE, `{split}` substituted) at DATA_PATH
+        (the official place, with the sequences in DATA_PATH/<PROCESSED_DATA_TAG>/), beside the
+        sequences, or in DATA_PATH's parent (DATA_PATH the tag folder) (hook)."""
+        name = self.split_pattern.format(split=split)
+        return [self.root_path / name, self.data_root / name, self.root_path.parent / name]
 
     def info_path(self, seq: str) -> Path:
-        """`{root}/{seq}/{seq}_interpolate_lidar_check.pkl` (INFO_SUFFIX)."""
-        return self.root_path / seq / f"{seq}{self.info_suffix}"
+        """`{sequences}/{seq}/{seq}_interpolate_lidar_check.pkl` (INFO_SUFFIX)."""
+        return self.data_root / seq / f"{seq}{self.info_suffix}"
 
     @staticmethod
     def _info_file(root: Path, info: Mapping, key: str, where: str) -> Path:
@@ -197,10 +203,10 @@ class DSEC3DODDataset(EventDataset):
         where = f"{info['_info_path']} (sample_idx {info['sample_idx']})"
         parts = []
         if self.pcd_source in ("disparity", "both"):
-            path = self._info_file(self.root_path, info, "disparity_path", where)
+            path = self._info_file(self.data_root, info, "disparity_path", where)
             parts.append(self._xyz_with_flag(path, "disparity points", 0.0))
         if self.pcd_source in ("lidar", "both"):
-            path = self._info_file(self.root_path, info, "lidar_path", where)
+            path = self._info_file(self.data_root, info, "lidar_path", where)
             parts.append(self._xyz_with_flag(path, "LiDAR points", 1.0))
         pts = np.concatenate(parts, axis=0)
         if self.max_dist is not None:
@@ -214,7 +220,7 @@ class DSEC3DODDataset(EventDataset):
         img_info = info["image"]
         if not isinstance(img_info, Mapping):
             raise ValueError(f"{where}: 'image' must be a dict")
-        image_path = self._info_file(self.root_path, img_info, "image_0_path", where)
+        image_path = self._info_file(self.data_root, img_info, "image_0_path", where)
         image = read_png(image_path)
         h0, w0 = image.shape[1:]
         h, w = int(h0 * self.image_scale), int(w0 * self.image_scale)
@@ -250,7 +256,7 @@ class DSEC3DODDataset(EventDataset):
     def _slicer(self, seq_dir: Path) -> DSECEventSlicer:
         key = str(seq_dir)
         if key not in self._slicers:
-            path = self.root_path / self.h5_pattern.format(seq=seq_dir.name)
+            path = self.data_root / self.h5_pattern.format(seq=seq_dir.name)
             h, w = self.sensor_size
             self._slicers[key] = DSECEventSlicer(path, height=h, width=w)
         return self._slicers[key]
@@ -260,7 +266,7 @@ class DSEC3DODDataset(EventDataset):
             return None
         key = str(seq_dir)
         if key not in self._rectify_maps:
-            path = self.root_path / self.rectify_pattern.format(seq=seq_dir.name)
+            path = self.data_root / self.rectify_pattern.format(seq=seq_dir.name)
             self._rectify_maps[key] = read_rectify_map(path, *self.sensor_size)
         return self._rectify_maps[key]
 

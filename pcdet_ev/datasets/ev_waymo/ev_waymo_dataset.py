@@ -1,7 +1,10 @@
 """EvWaymoDataset: the official Ev-Waymo layout (the synthetic generator writes the same).
 
-Layout read (DATA_PATH = root; docs/DATASETS.md):
-    ImageSets/{split}_sample.txt                 one sequence name per line
+Layout read (docs/DATASETS.md). The sequences are in DATA_PATH, or in DATA_PATH/<tag>/ with
+PROCESSED_DATA_TAG set (the official root: DATA_PATH/ImageSets/ beside the tag folder); the
+split file is ImageSets/{split}_sample.txt at DATA_PATH, beside the sequences or in DATA_PATH's
+parent (DATA_PATH the tag folder), the first that exists. Per sequence:
+    ImageSets/{split}_sample.txt                 one sequence name per line (`.tfrecord` dropped)
     {seq}/{seq}_interpolate_fov_bbox_lidar_check.pkl   list of per-frame infos, 100 FPS annos
     {seq}/lidar_fov/NNNN.npy                     (N, >= 4) x, y, z, intensity, ...
     {seq}/image_0/NNNN.png                       camera image at t = 0
@@ -85,13 +88,16 @@ class EvWaymoDataset(EventDataset):
     """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring):
     the Ev-Waymo layout's hooks of EventDataset."""
 
-    def split_file(self, split: str) -> Path:
-        """The file listing the sequences of `split` (hook: Ev-Waymo's ImageSets layout)."""
-        return self.root_path / "ImageSets" / f"{split}_sample.txt"
+    def split_file_candidates(self, split: str) -> List[Path]:
+        """ImageSets/{split}_sample.txt at DATA_PATH (the official Stage-2 place, with the
+        sequences in DATA_PATH/<PROCESSED_DATA_TAG>/), beside the sequences, or in DATA_PATH's
+        parent (DATA_PATH the tag folder: the official Stage-1 place) (hook)."""
+        name = Path("ImageSets") / f"{split}_sample.txt"
+        return [self.root_path / name, self.data_root / name, self.root_path.parent / name]
 
     def info_path(self, seq: str) -> Path:
         """The 100 FPS info pkl of sequence `seq` (hook)."""
-        return self.root_path / seq / f"{seq}{INFO_SUFFIX}"
+        return self.data_root / seq / f"{seq}{INFO_SUFFIX}"
 
     def info_file(self, given: Any, default: Path) -> Path:
         """A frame's file: with INFO_PATHS, the file name the info stores (`given`) in the
@@ -213,7 +219,7 @@ class EvWaymoDataset(EventDataset):
     def has_oracle(self) -> bool:
         """True when every sequence has `oracle/` sensor data (synthetic `--oracle` datasets)."""
         return bool(self.sequences) and all(
-            (self.root_path / seq / "oracle" / "lidar_fov").is_dir() for seq in self.sequences
+            (self.data_root / seq / "oracle" / "lidar_fov").is_dir() for seq in self.sequences
         )
 
     def oracle_sample(self, index: int, label_index: int) -> Dict[str, Any]:
