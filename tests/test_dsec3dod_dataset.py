@@ -571,3 +571,31 @@ def test_official_root_with_the_processed_data_tag(tmp_path):
     with pytest.raises(FileNotFoundError, match="info pkl"):  # the tag folder not named
         DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES,
                         training=False)  # fmt: skip
+
+
+def test_infos_without_time_stamp_load_as_the_official_loader_reads_them(tmp_path):
+    """The official DSEC loader never reads `time_stamp`: infos without it load (SOURCE voxel,
+    the default); the sources that need it (h5, raw with TIME_REFERENCE time_stamp) say so."""
+    write_dsec_fixture(tmp_path)
+    ds = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(tmp_path), class_names=CLASSES,
+                         training=False)  # fmt: skip
+    ref = [ds[k] for k in range(len(ds))]
+    for seq in DSEC_SEQS:
+        pkl = tmp_path / seq / f"{seq}_interpolate_lidar_check.pkl"
+        infos = pickle.loads(pkl.read_bytes())
+        for info in infos:
+            del info["time_stamp"]
+        pkl.write_bytes(pickle.dumps(infos))
+    got = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(tmp_path), class_names=CLASSES,
+                          training=False)  # fmt: skip
+    assert len(got) == len(ref)
+    for k in range(len(ref)):
+        for key in ("points", "images", "event_voxels", "gt_boxes", "gt_obj_ids"):
+            np.testing.assert_array_equal(got[k][key], ref[k][key], err_msg=key)
+        assert got[k]["metadata"]["time_stamp"] is None
+    raw = dsec_fixture_cfg(tmp_path, EVENTS_SOURCE="raw", EVENTS_TIME_REFERENCE="time_stamp")
+    with pytest.raises(ValueError, match="TIME_REFERENCE time_stamp needs the info's 'time_stamp'"):
+        DSEC3DODDataset(dataset_cfg=raw, class_names=CLASSES, training=False)[0]
+    h5 = dsec_fixture_cfg(tmp_path, EVENTS_SOURCE="h5")
+    with pytest.raises(ValueError, match="SOURCE h5 needs the info's 'time_stamp'"):
+        DSEC3DODDataset(dataset_cfg=h5, class_names=CLASSES, training=False)[0]

@@ -61,6 +61,8 @@ class EventDataset(DatasetTemplate):
     """
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
+    # Info fields every 100 FPS info of the layout must have (checked when the infos are read).
+    REQUIRED_INFO_FIELDS: tuple = ("sample_idx", "time_stamp", "image", "annos")
 
     # EVENTS keys (DSEC3DODDataset adds its own).
     EVENTS_KEYS = {
@@ -271,7 +273,7 @@ class EventDataset(DatasetTemplate):
         width = 9 if self.train_with_speed else 7
         hint = " [.., vx, vy] (TRAIN_WITH_SPEED)" if self.train_with_speed else ""
         for k, info in enumerate(infos):
-            for key in ("sample_idx", "time_stamp", "image", "annos"):
+            for key in self.REQUIRED_INFO_FIELDS:
                 if key not in info:
                     raise ValueError(f"{path}: info [{k}] has no field {key!r}")
             where = f"{path}: info [{k}] (sample_idx {info['sample_idx']})"
@@ -382,7 +384,7 @@ class EventDataset(DatasetTemplate):
             "metadata": {
                 "sequence_name": info.get("sequence_name", seq_dir.name),
                 "sample_idx": idx,
-                "time_stamp": info["time_stamp"],
+                "time_stamp": info.get("time_stamp"),  # optional in DSEC-3DOD infos
                 "label_indices": label_idx,
             },
             "rng": rng,
@@ -452,8 +454,17 @@ class EventDataset(DatasetTemplate):
         """Start (us, the events' clock) of the frame's interval, from EVENTS.TIME_REFERENCE:
         `time_stamp` (absolute event times: the info's time_stamp), `interval` (times start at 0
         for each interval) or `auto` (whichever of the two the file's times fall in)."""
-        stamp = int(info["time_stamp"])
-        candidates = {"time_stamp": [stamp], "interval": [0], "auto": [stamp, 0]}
+        if "time_stamp" in info:
+            stamp = int(info["time_stamp"])
+            candidates = {"time_stamp": [stamp], "interval": [0], "auto": [stamp, 0]}
+        elif self.time_reference == "time_stamp":
+            raise ValueError(
+                f"{info['_info_path']} (sample_idx {info['sample_idx']}): EVENTS.TIME_REFERENCE "
+                f"time_stamp needs the info's 'time_stamp', which it lacks (the events of {path} "
+                "starting at 0: TIME_REFERENCE interval or auto)"
+            )
+        else:  # no time_stamp: the events can only be on the interval's own clock
+            candidates = {"interval": [0], "auto": [0]}
         starts = candidates[self.time_reference]
         if not len(events):
             return starts[0]

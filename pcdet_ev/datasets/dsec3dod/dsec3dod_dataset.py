@@ -88,6 +88,9 @@ class DSEC3DODDataset(EventDataset):
     """DSEC-3DOD samples in EvWaymoDataset's contract (layout and keys in the module docstring)."""
 
     EVENT_SOURCES = ("raw", "voxel", "h5")
+    # The official DSEC loader never reads `time_stamp`: infos without it load (SOURCE voxel,
+    # raw on the interval's clock); SOURCE h5 and TIME_REFERENCE time_stamp say they need it.
+    REQUIRED_INFO_FIELDS = ("sample_idx", "image", "annos")
 
     EVENTS_KEYS = {
         **EventDataset.EVENTS_KEYS,
@@ -304,6 +307,11 @@ class DSEC3DODDataset(EventDataset):
     ) -> Tuple[Events, List[Tuple[int, int]]]:
         """SOURCE h5: events.h5 sliced over [t0, t0 + max t * PERIOD_US); raw: the npy file."""
         if self.event_source == "h5":
+            if "time_stamp" not in info:
+                raise ValueError(
+                    f"{info['_info_path']} (sample_idx {idx}): EVENTS.SOURCE h5 needs the info's "
+                    "'time_stamp' (the window start on the events.h5 clock), which it lacks"
+                )
             t0 = int(info["time_stamp"]) + self.h5_time_offset_us
             windows = cumulative_windows(t0, self.period_us, times.tolist())
             t_end = max([t1 for _, t1 in windows], default=t0)
