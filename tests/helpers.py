@@ -370,6 +370,17 @@ def dsec_model_cfg(path, root, score_thresh: float | None = 0.0):
     return cfg
 
 
+def store_annos_as_object_arrays(pkl: Path) -> None:
+    """Rewrites an info pkl with each info's `annos` list as a 1-D object array of the same anno
+    dicts (how a pkl may hold them: the official loaders wrap annos with np.array themselves)."""
+    infos = pickle.loads(pkl.read_bytes())
+    for info in infos:
+        annos = np.empty(len(info["annos"]), dtype=object)
+        annos[:] = info["annos"]
+        info["annos"] = annos
+    pkl.write_bytes(pickle.dumps(infos))
+
+
 def small_training_step(cfg) -> None:
     """An Ev3DOD config's training step at test size: 2 random blind times per sample and 32 RoIs
     (the shipped 10 x 128 cost 10 s a step here and take the same code path); the network is

@@ -19,6 +19,7 @@ from helpers import (
     ev_waymo_fixture_cfg,
     ev_waymo_random_box,
     project_corners,
+    store_annos_as_object_arrays,
     write_ev_waymo_fixture,
 )
 from PIL import Image
@@ -532,12 +533,7 @@ def test_annos_stored_as_an_object_array_load_as_a_list(tmp_path):
     ref = EvWaymoDataset(
         dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
     )
-    infos = pickle.loads(pkl.read_bytes())
-    for info in infos:
-        annos = np.empty(len(info["annos"]), dtype=object)
-        annos[:] = info["annos"]
-        info["annos"] = annos
-    pkl.write_bytes(pickle.dumps(infos))
+    store_annos_as_object_arrays(pkl)
     got = EvWaymoDataset(
         dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES, training=False
     )

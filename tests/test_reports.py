@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import store_annos_as_object_arrays
 
 from pcdet_ev.evaluation.blind_time import BLIND_TIMES
 from pcdet_ev.evaluation.reports import (
@@ -271,12 +272,7 @@ def test_gt_annos_as_an_object_array_read_like_the_list(tmp_path):
     tool = _tool()
     ref = tool.load_gt_infos([str(p) for p in gt_paths])
     for path in gt_paths:
-        infos = pickle.loads(path.read_bytes())
-        for info in infos:
-            annos = np.empty(len(info["annos"]), dtype=object)
-            annos[:] = info["annos"]
-            info["annos"] = annos
-        path.write_bytes(pickle.dumps(infos))
+        store_annos_as_object_arrays(path)
     got = tool.load_gt_infos([str(p) for p in gt_paths])
     assert len(got) == len(ref) == 6 and all(isinstance(i["annos"], list) for i in got)
     for a, b in zip(got, ref):
