@@ -801,3 +801,27 @@ def test_official_root_with_the_processed_data_tag(tmp_path):
         with pytest.raises(ValueError, match="PROCESSED_DATA_TAG: expected a folder name"):
             EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(root, PROCESSED_DATA_TAG=bad),
                            class_names=CLASSES, training=False)  # fmt: skip
+
+
+def test_image_channel_order_bgr_reverses_the_models_images(tmp_path):
+    """IMAGE_CHANNEL_ORDER BGR (the official loaders' cv2 order): the model sample's images are
+    the RGB ones with the channels reversed, through the dataset and through the pipeline that
+    StreamingDetector runs; the raw sample (pictures) stays RGB."""
+    from pcdet_ev.config import ConfigError
+    from pcdet_ev.datasets.pipeline import SamplePipeline
+
+    write_ev_waymo_fixture(tmp_path, frames=2)
+    rgb = EvWaymoDataset(dataset_cfg=ev_waymo_fixture_cfg(tmp_path), class_names=CLASSES,
+                         training=False)  # fmt: skip
+    cfg = ev_waymo_fixture_cfg(tmp_path, IMAGE_CHANNEL_ORDER="BGR")
+    bgr = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    want = rgb[0]["images"]
+    assert want.shape[0] == 3 and not np.array_equal(want[0], want[2])
+    np.testing.assert_array_equal(bgr[0]["images"], want[::-1])
+    raw = bgr.get_raw_sample(0, bgr.sample_rng(0))
+    np.testing.assert_array_equal(raw["images"], rgb.get_raw_sample(0, rgb.sample_rng(0))["images"])
+    pipeline = SamplePipeline(cfg, CLASSES, training=False)
+    sample = {"points": np.zeros((0, 4), np.float32), "images": want.copy(), "frame_id": "f"}
+    np.testing.assert_array_equal(pipeline.model_sample(sample)["images"], want[::-1])
+    with pytest.raises(ConfigError, match="IMAGE_CHANNEL_ORDER: expected RGB or BGR, got 'bgr'"):
+        SamplePipeline(ev_waymo_fixture_cfg(tmp_path, IMAGE_CHANNEL_ORDER="bgr"), CLASSES, False)

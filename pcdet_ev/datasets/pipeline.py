@@ -1,7 +1,8 @@
 """The sample pipeline: what turns one frame's raw sensor data into the model's input, shared
 by the datasets (`DatasetTemplate.prepare_data`), `StreamingDetector` and the replay tools.
 
-In order: the image at DATA_CONFIG.IMAGE_SCALE (`scale_image`, K scaled alike), the event grids
+In order: the image at DATA_CONFIG.IMAGE_SCALE (`scale_image`, K scaled alike: the official
+loaders leave K and multiply the projected pixels by the scale, the same map), the event grids
 of the event sensor at the image's size (`event_grid_to_image`), `prepare` (augmentor in
 training, class filter and 1-based class column, point feature encoder, data processor: the
 rules in DatasetTemplate's docstring), `to_model_sample` (calibration as arrays) and
@@ -17,6 +18,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ..config.errors import ConfigError
 from ..config.keys import REQUIRED, Key, Section, StepList, read
 from ..utils.calibration import Calibration
 from ..utils.common_utils import limit_period
@@ -130,6 +132,14 @@ class SamplePipeline:
             DataProcessor.STEP_KEYS,
         ),
         "SEED": Key("int", 0, "per-sample random streams (SEED, epoch, index)"),
+        "IMAGE_CHANNEL_ORDER": Key(
+            "str",
+            "RGB",
+            "RGB or BGR: the channel order of the model's `images` (the official Ev-3DOD "
+            "loaders read images with cv2, so weights trained there expect BGR; the image "
+            "encoder's NORMALIZE_MEAN / NORMALIZE_STD are per channel in the same order). Files, "
+            "pushed frames and pictures stay RGB",
+        ),
     }
 
     def __init__(
@@ -144,6 +154,12 @@ class SamplePipeline:
         self.image_scale = float(image_scale)
         keys = self.CONFIG_KEYS
         self.seed = int(read(dataset_cfg, keys, "SEED"))
+        order = read(dataset_cfg, keys, "IMAGE_CHANNEL_ORDER")
+        if order not in ("RGB", "BGR"):
+            raise ConfigError(
+                f"DATA_CONFIG.IMAGE_CHANNEL_ORDER: expected RGB or BGR, got {order!r}"
+            )
+        self.bgr_images = order == "BGR"
         self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float32)
         self.point_feature_encoder = PointFeatureEncoder(
             dataset_cfg["POINT_FEATURE_ENCODING"], point_cloud_range=self.point_cloud_range
@@ -202,7 +218,7 @@ class SamplePipeline:
         Adds `gt_boxes (G, 8 + C)` float32 (class last), `gt_boxes_seq` likewise per t,
         `voxels`, `voxel_coords`, `voxel_num_points` (processor), `aug_matrix` (training);
         `gt_obj_ids (G,)` / `gt_obj_ids_seq[t] (G_t,)` become int64 with their boxes' rows.
-        Removes `rng`.
+        Removes `rng`. `images (3, H, W)` come in RGB and leave in IMAGE_CHANNEL_ORDER.
         """
         if "rng" not in data_dict:
             data_dict["rng"] = np.random.default_rng(self.seed)
@@ -246,6 +262,8 @@ class SamplePipeline:
         data_dict = self.point_feature_encoder.forward(data_dict)
         data_dict = self.data_processor.forward(data_dict)
         data_dict.pop("rng", None)
+        if self.bgr_images and data_dict.get("images") is not None:
+            data_dict["images"] = np.ascontiguousarray(data_dict["images"][::-1])
         if self.training and "gt_boxes" in data_dict and len(data_dict["gt_boxes"]) == 0:
             return None
         return data_dict
