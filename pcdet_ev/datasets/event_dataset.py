@@ -14,7 +14,6 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from ..config import values
-from ..config.errors import ConfigError
 from ..config.keys import OPTIONAL, Key, Section, mode_section, read
 from ..utils.frames import frame_id_of, time_to_index
 from ..utils.safe_pickle import load_pickle
@@ -53,7 +52,7 @@ class EventDataset(DatasetTemplate):
     reads its own keys overrides `configure`, calls `super().configure(dataset_cfg)` first and
     may use every attribute set there; it does not override `__init__`.
 
-    Hooks (the layout): `split_file_candidates`, `info_path`, `sample_points`, `image_and_calib`,
+    Hooks (the layout): `split_file_name`, `info_path`, `sample_points`, `image_and_calib`,
     `window_events`, `voxel_file`, `event_sensor_shape`, `event_coord_scale`; a layout may extend
     EVENT_SOURCES. The processing after them (`event_grid_to_image`, `prepare_data`,
     `to_model_sample`, `collate_batch`) is the sample pipeline's, the same for every layout
@@ -497,9 +496,8 @@ class EventDataset(DatasetTemplate):
         if tag is None:
             return self.root_path
         if not isinstance(tag, str) or not tag.strip() or Path(tag).is_absolute():
-            raise ConfigError(
-                f"DATA_CONFIG.PROCESSED_DATA_TAG: expected a folder name under DATA_PATH, got "
-                f"{tag!r}"
+            raise values.fail(
+                "DATA_CONFIG.PROCESSED_DATA_TAG", "a folder name under DATA_PATH", tag
             )
         folder = self.root_path / tag
         return folder if folder.is_dir() else self.root_path
@@ -507,17 +505,22 @@ class EventDataset(DatasetTemplate):
     # ------------------------------------------------------------------------------ hooks
     # The layout of a dataset: each sibling (EvWaymoDataset, DSEC3DODDataset) defines them.
     def split_file(self, split: str) -> Path:
-        """The file listing the sequences of `split`: the first of `split_file_candidates` that
-        exists (FileNotFoundError naming every place tried if none does)."""
-        tried = list(dict.fromkeys(self.split_file_candidates(split)))
+        """The file listing the sequences of `split` (`split_file_name`): the first that exists
+        of DATA_PATH/<name> (the official place, with the sequences in
+        DATA_PATH/<PROCESSED_DATA_TAG>/), <sequences>/<name> and DATA_PATH/../<name> (DATA_PATH
+        the tag folder: the official Stage-1 place); FileNotFoundError naming every place tried
+        if none does."""
+        name = self.split_file_name(split)
+        candidates = [self.root_path / name, self.data_root / name, self.root_path.parent / name]
+        tried = list(dict.fromkeys(candidates))
         for path in tried:
             if path.is_file():
                 return path
         also = f" (also tried: {', '.join(map(str, tried[1:]))})" if len(tried) > 1 else ""
         raise FileNotFoundError(f"{tried[0]}: split file not found{also}")
 
-    def split_file_candidates(self, split: str) -> List[Path]:
-        """Where the split file of `split` may be, in order (the layout's own place first)."""
+    def split_file_name(self, split: str) -> str:
+        """The split file of `split`, relative to where `split_file` looks for it."""
         raise NotImplementedError
 
     def info_path(self, seq: str) -> Path:

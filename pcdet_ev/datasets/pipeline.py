@@ -18,7 +18,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..config.errors import ConfigError
+from ..config import values
 from ..config.keys import REQUIRED, Key, Section, StepList, read
 from ..utils.calibration import Calibration
 from ..utils.common_utils import limit_period
@@ -156,9 +156,7 @@ class SamplePipeline:
         self.seed = int(read(dataset_cfg, keys, "SEED"))
         order = read(dataset_cfg, keys, "IMAGE_CHANNEL_ORDER")
         if order not in ("RGB", "BGR"):
-            raise ConfigError(
-                f"DATA_CONFIG.IMAGE_CHANNEL_ORDER: expected RGB or BGR, got {order!r}"
-            )
+            raise values.fail("DATA_CONFIG.IMAGE_CHANNEL_ORDER", "RGB or BGR", order)
         self.bgr_images = order == "BGR"
         self.point_cloud_range = np.asarray(dataset_cfg["POINT_CLOUD_RANGE"], dtype=np.float32)
         self.point_feature_encoder = PointFeatureEncoder(

@@ -18,12 +18,11 @@ import numpy as np
 from tqdm import tqdm
 
 from ..registry import DATASET
+from ..utils.cli import USER_ERRORS
 from ..utils.frames import frame_id_of
 
 __all__ = ["check_root"]
 
-# What a loader raises for a bad root (the rest is a bug and keeps its traceback).
-_ROOT_ERRORS = (ValueError, OSError, KeyError)
 _MAX_SHOWN = 5  # problem lines per split
 
 
@@ -51,7 +50,7 @@ def _check_split(
     cfg["DATA_SPLIT"] = {"train": split, "test": split}
     try:  # test mode: no augmentation, the sample is the one on disk
         ds = DATASET.build(cfg, class_names=list(class_names), training=False)
-    except _ROOT_ERRORS as err:
+    except USER_ERRORS as err:
         return [f"[{split}] problem: the split does not load: {err}"], False
     lines = [f"[{split}] split file {ds.split_file(split)}"]
     lines.append(
@@ -69,7 +68,7 @@ def _check_split(
         try:
             sample = ds[k]
             first = sample if first is None else first
-        except _ROOT_ERRORS as err:
+        except USER_ERRORS as err:
             failed.append(
                 f"[{split}] problem: frame {frame_id_of(ds.infos[k])} does not read: {err}"
             )

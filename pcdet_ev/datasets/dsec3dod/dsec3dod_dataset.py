@@ -169,12 +169,10 @@ class DSEC3DODDataset(EventDataset):
         self._rectify_maps: Dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------------------ hooks
-    def split_file_candidates(self, split: str) -> List[Path]:
-        """`detection_{split}_sample_new.txt` (SPLIT_FILE, `{split}` substituted) at DATA_PATH
-        (the official place, with the sequences in DATA_PATH/<PROCESSED_DATA_TAG>/), beside the
-        sequences, or in DATA_PATH's parent (DATA_PATH the tag folder) (hook)."""
-        name = self.split_pattern.format(split=split)
-        return [self.root_path / name, self.data_root / name, self.root_path.parent / name]
+    def split_file_name(self, split: str) -> str:
+        """`detection_{split}_sample_new.txt` (SPLIT_FILE, `{split}` substituted) (hook;
+        EventDataset.split_file says where)."""
+        return self.split_pattern.format(split=split)
 
     def info_path(self, seq: str) -> Path:
         """`{sequences}/{seq}/{seq}_interpolate_lidar_check.pkl` (INFO_SUFFIX)."""

@@ -88,12 +88,9 @@ class EvWaymoDataset(EventDataset):
     """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring):
     the Ev-Waymo layout's hooks of EventDataset."""
 
-    def split_file_candidates(self, split: str) -> List[Path]:
-        """ImageSets/{split}_sample.txt at DATA_PATH (the official Stage-2 place, with the
-        sequences in DATA_PATH/<PROCESSED_DATA_TAG>/), beside the sequences, or in DATA_PATH's
-        parent (DATA_PATH the tag folder: the official Stage-1 place) (hook)."""
-        name = Path("ImageSets") / f"{split}_sample.txt"
-        return [self.root_path / name, self.data_root / name, self.root_path.parent / name]
+    def split_file_name(self, split: str) -> str:
+        """ImageSets/{split}_sample.txt (hook; EventDataset.split_file says where)."""
+        return f"ImageSets/{split}_sample.txt"
 
     def info_path(self, seq: str) -> Path:
         """The 100 FPS info pkl of sequence `seq` (hook)."""
