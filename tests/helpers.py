@@ -370,6 +370,18 @@ def dsec_model_cfg(path, root, score_thresh: float | None = 0.0):
     return cfg
 
 
+def assert_same_samples(got, ref: list) -> None:
+    """A dataset's samples equal `ref` (samples read before, e.g. from another layout of the
+    same files): points, image, event grids, GT at t = 0 and the frame id."""
+    assert len(got) == len(ref)
+    for k in range(len(ref)):
+        a, b = got[k], ref[k]
+        assert set(a) == set(b)
+        for key in ("points", "images", "event_voxels", "gt_boxes", "gt_names", "gt_obj_ids"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        assert a["frame_id"] == b["frame_id"]
+
+
 def store_annos_as_object_arrays(pkl: Path) -> None:
     """Rewrites an info pkl with each info's `annos` list as a 1-D object array of the same anno
     dicts (how a pkl may hold them: the official loaders wrap annos with np.array themselves)."""

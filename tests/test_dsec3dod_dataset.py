@@ -21,6 +21,7 @@ from helpers import (
     DSEC_SW,
     DSEC_UNIT_T,
     assert_same_corner_pixels,
+    assert_same_samples,
     dsec_extrinsic,
     dsec_fixture_cfg,
     ev_waymo_fixture_cfg,
@@ -563,11 +564,8 @@ def test_official_root_with_the_processed_data_tag(tmp_path):
         (flat / seq).rename(tag / seq)
     for source, ref in refs.items():
         cfg = dsec_fixture_cfg(root, EVENTS_SOURCE=source, PROCESSED_DATA_TAG="dsec_detection")
-        got = DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
-        assert len(got) == len(ref)
-        for k in range(len(ref)):
-            for key in ("points", "images", "event_voxels", "gt_boxes", "gt_obj_ids"):
-                np.testing.assert_array_equal(got[k][key], ref[k][key], err_msg=key)
+        assert_same_samples(DSEC3DODDataset(dataset_cfg=cfg, class_names=CLASSES,
+                                            training=False), ref)  # fmt: skip
     with pytest.raises(FileNotFoundError, match="info pkl"):  # the tag folder not named
         DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(root), class_names=CLASSES,
                         training=False)  # fmt: skip
@@ -588,11 +586,8 @@ def test_infos_without_time_stamp_load_as_the_official_loader_reads_them(tmp_pat
         pkl.write_bytes(pickle.dumps(infos))
     got = DSEC3DODDataset(dataset_cfg=dsec_fixture_cfg(tmp_path), class_names=CLASSES,
                           training=False)  # fmt: skip
-    assert len(got) == len(ref)
-    for k in range(len(ref)):
-        for key in ("points", "images", "event_voxels", "gt_boxes", "gt_obj_ids"):
-            np.testing.assert_array_equal(got[k][key], ref[k][key], err_msg=key)
-        assert got[k]["metadata"]["time_stamp"] is None
+    assert_same_samples(got, ref)
+    assert all(got[k]["metadata"]["time_stamp"] is None for k in range(len(got)))
     raw = dsec_fixture_cfg(tmp_path, EVENTS_SOURCE="raw", EVENTS_TIME_REFERENCE="time_stamp")
     with pytest.raises(ValueError, match="TIME_REFERENCE time_stamp needs the info's 'time_stamp'"):
         DSEC3DODDataset(dataset_cfg=raw, class_names=CLASSES, training=False)[0]

@@ -15,6 +15,7 @@ from helpers import (
     EV_WAYMO_T0,
     REPO,
     assert_same_corner_pixels,
+    assert_same_samples,
     box_front,
     ev_waymo_fixture_cfg,
     ev_waymo_random_box,
@@ -758,16 +759,6 @@ def test_subclass_reads_its_keys_before_the_infos(fixture_root):
         EvWaymoDataset(ev_waymo_fixture_cfg(root), CLASSES, training=False)
 
 
-def _assert_same_samples(got, ref: list) -> None:
-    assert len(got) == len(ref)
-    for k in range(len(ref)):
-        a, b = got[k], ref[k]
-        assert set(a) == set(b)
-        for key in ("points", "images", "event_voxels", "gt_boxes", "gt_names", "gt_obj_ids"):
-            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-        assert a["frame_id"] == b["frame_id"]
-
-
 def test_official_root_with_the_processed_data_tag(tmp_path):
     """The official Ev-Waymo root: DATA_PATH/ImageSets/{split}_sample.txt (lines end in
     .tfrecord) beside DATA_PATH/waymo_processed_data_v4/<seq>/; DATA_PATH may also be the tag
@@ -784,10 +775,10 @@ def test_official_root_with_the_processed_data_tag(tmp_path):
     (flat / EV_WAYMO_SEQ).rename(tag / EV_WAYMO_SEQ)
     assert (root / "ImageSets" / "val_sample.txt").read_text().strip().endswith(".tfrecord")
     cfg = ev_waymo_fixture_cfg(root, PROCESSED_DATA_TAG="waymo_processed_data_v4")
-    _assert_same_samples(EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False),
+    assert_same_samples(EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False),
                          ref)  # fmt: skip
     in_tag = ev_waymo_fixture_cfg(tag, PROCESSED_DATA_TAG="waymo_processed_data_v4")
-    _assert_same_samples(EvWaymoDataset(dataset_cfg=in_tag, class_names=CLASSES,
+    assert_same_samples(EvWaymoDataset(dataset_cfg=in_tag, class_names=CLASSES,
                                         training=False), ref)  # fmt: skip
     # Without the tag the sequences are looked for in DATA_PATH: the info pkl is not there.
     with pytest.raises(FileNotFoundError, match="info pkl"):
