@@ -145,6 +145,25 @@ def test_linear_time_weights_exact():
     np.testing.assert_array_equal(grid[:, 0, 0], [1.0, 0.5, 0.5, 0.0, -1.0])
 
 
+@pytest.mark.parametrize("span", [49, 98, 30_000, 90_001])
+def test_events_on_bin_edges_leave_no_weight_in_the_bin_before(span):
+    """An event exactly on a bin edge (the last event of a window always is) weighs 1 in that
+    bin and exactly 0 in the one before: (B - 1) * dt / span, the division last as the official
+    formula. dt * ((B - 1) / span) gives 3.9999999999999996 for span 49, and the 1e-16 left in
+    bin 3 would count as a non-zero cell and be normalised to -mean / std."""
+    t = np.array([0, span // 2, span], np.int64)
+    g = events_to_voxel_grid(
+        np.array([0, 1, 2]), np.zeros(3, np.int64), t, np.array([1, 0, 1]), 5, 1, 3, normalize=False
+    )
+    np.testing.assert_array_equal(g[:, 0, 2], [0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(g[:, 0, 0], [1, 0, 0, 0, 0])
+    assert np.count_nonzero(g) == 2 + np.count_nonzero(g[:, 0, 1])
+    normalised = events_to_voxel_grid(
+        np.array([0, 1, 2]), np.zeros(3, np.int64), t, np.array([1, 0, 1]), 5, 1, 3
+    )
+    assert np.count_nonzero(normalised[:, 0, 2]) == 1
+
+
 # --------------------------------------------------------------------------------------------
 # Float (rectified) coordinates
 

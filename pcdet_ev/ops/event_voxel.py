@@ -174,9 +174,15 @@ def _split(value: Number) -> Tuple[int, float]:
 
 
 @njit(cache=True)
-def _time_weight(tv, t_base, t_offset, scale, num_bins):
+def _time_weight(tv, t_base, t_offset, span, num_bins):
     """Bin index b0 and fraction of an event's normalised time, clamped to [0, B - 1]."""
-    tn = (np.float64(tv - t_base) - t_offset) * scale
+    # (B - 1) * dt / span, the division last as in DSEC / Ev-3DOD: an event on a bin edge (the
+    # window's last event above all) gets fraction exactly 0. dt * ((B - 1) / span) can land
+    # one ulp below the edge and leave a 1e-16 weight in the bin before, a cell that then
+    # counts as non-zero in the normalisation.
+    if span <= 0.0:
+        return 0, 0.0
+    tn = (np.float64(tv - t_base) - t_offset) * (num_bins - 1) / span
     if tn < 0.0:
         tn = 0.0
     b0 = int(tn)
@@ -188,12 +194,12 @@ def _time_weight(tv, t_base, t_offset, scale, num_bins):
 # The kernels index the grid as a flat (B*H*W,) array with an unsigned index (no negative-index
 # wrap-around code, one index computation): the scattered accumulation gets ~40 % faster.
 @njit(cache=True)
-def _accumulate_pixels(x, y, t, p, t_base, t_offset, scale, grid, num_bins, height, width):
+def _accumulate_pixels(x, y, t, p, t_base, t_offset, span, grid, num_bins, height, width):
     """Integer pixels: x, y (N,) int32 in range; t (N,) int64 or float64; p (N,) int8;
     grid (B*H*W,) float64, accumulated in place."""
     plane = np.uint64(height * width)
     for i in range(x.shape[0]):
-        b0, frac = _time_weight(t[i], t_base, t_offset, scale, num_bins)
+        b0, frac = _time_weight(t[i], t_base, t_offset, span, num_bins)
         value = 1.0 if p[i] > 0 else -1.0
         c = np.uint64((b0 * height + y[i]) * width + x[i])
         grid[c] += value * (1.0 - frac)
@@ -202,7 +208,7 @@ def _accumulate_pixels(x, y, t, p, t_base, t_offset, scale, grid, num_bins, heig
 
 
 @njit(cache=True)
-def _accumulate_rectified(x, y, t, p, t_base, t_offset, scale, grid, num_bins, height, width):
+def _accumulate_rectified(x, y, t, p, t_base, t_offset, span, grid, num_bins, height, width):
     """Float pixels, bilinear: x, y (N,) float32 or float64; t (N,) int64 or float64; p (N,) int8;
     grid (B*H*W,) float64, accumulated in place."""
     plane = np.uint64(height * width)
@@ -212,7 +218,7 @@ def _accumulate_rectified(x, y, t, p, t_base, t_offset, scale, grid, num_bins, h
         # No corner inside the grid; also keeps int() below away from huge values.
         if not (xv > -1.0 and xv < width and yv > -1.0 and yv < height):
             continue
-        b0, frac = _time_weight(t[i], t_base, t_offset, scale, num_bins)
+        b0, frac = _time_weight(t[i], t_base, t_offset, span, num_bins)
         value = 1.0 if p[i] > 0 else -1.0
         # floor, not truncation: DSEC's int() takes corners 0 and 1 for x = -0.5 and gives
         # corner 1 the weight -0.5; the true corners are -1 (dropped) and 0.
@@ -329,8 +335,7 @@ def events_to_voxel_grid(
         ts = ts.astype(np.float64, copy=False)
         t_base, t_offset = float(t0), 0.0
         span = float(t1) - float(t0)
-    # t1 == t0 (one event, or one timestamp): every event at t* = 0, not NaN as in DSEC.
-    scale = (num_bins - 1) / span if span > 0.0 else 0.0
+    # t1 == t0 (one event, or one timestamp): every event at t* = 0 (span 0), not NaN as in DSEC.
 
     grid = np.zeros(num_bins * height * width, np.float64)
     ps = _polarity_int8(ps)
@@ -343,7 +348,7 @@ def events_to_voxel_grid(
         kernel, coord_dtype = _accumulate_rectified, np.float32 if both_32 else np.float64
     xs = xs.astype(coord_dtype, copy=False)
     ys = ys.astype(coord_dtype, copy=False)
-    kernel(xs, ys, ts, ps, t_base, t_offset, scale, grid, num_bins, height, width)
+    kernel(xs, ys, ts, ps, t_base, t_offset, span, grid, num_bins, height, width)
 
     if normalize:
         out = np.empty(grid.shape[0], np.float32)
