@@ -816,3 +816,117 @@ def test_image_channel_order_bgr_reverses_the_models_images(tmp_path):
     np.testing.assert_array_equal(pipeline.model_sample(sample)["images"], want[::-1])
     with pytest.raises(ConfigError, match="IMAGE_CHANNEL_ORDER: expected RGB or BGR, got 'bgr'"):
         SamplePipeline(ev_waymo_fixture_cfg(tmp_path, IMAGE_CHANNEL_ORDER="bgr"), CLASSES, False)
+
+
+def official_voxel_grid(ev: np.ndarray, bins: int, h: int, w: int) -> np.ndarray:
+    """The official `data/voxel_generate_waymo.py` formula, one event at a time: the file's
+    (x, y, p, t) rows gridded whole, t normalised over its first and last event, then the
+    non-zero cells normalised by their mean and unbiased std."""
+    grid = np.zeros((bins, h, w), np.float64)
+    if len(ev) == 0:
+        return grid.astype(np.float32)
+    t = ev[:, 3].astype(np.float64) - ev[0, 3]
+    span = t[-1] - t[0]
+    for (x, y, p, _), ti in zip(ev, t):
+        tn = (bins - 1) * (ti - t[0]) / span if span > 0 else 0.0
+        value = 2.0 * p - 1.0
+        for b in (int(tn), int(tn) + 1):
+            if 0 <= b < bins:
+                grid[b, int(y), int(x)] += value * (1.0 - abs(b - tn))
+    nz = grid != 0
+    if nz.any():
+        mean, std = grid[nz].mean(), grid[nz].std(ddof=1) if nz.sum() > 1 else 0.0
+        grid[nz] = (grid[nz] - mean) / std if std > 0 else grid[nz] - mean
+    return grid.astype(np.float32)
+
+
+def write_blind_time_event_files(root: Path, written: dict) -> None:
+    """The official event naming: raw_events/{N+1:04d}_{j}.npz, j = 1..9, the events of
+    [t_N, t_N + j / 10 P) each; the per-frame files removed. One polarity per pixel: opposite
+    events cancelling in a cell leave a rounding residue that counts as non-zero or not
+    depending on the float type and summation order (float32 in the official script), which
+    no two implementations share."""
+    raw = root / EV_WAYMO_SEQ / "raw_events"
+    for n, (info, ev) in enumerate(zip(written["infos"], written["events"])):
+        ts = int(info["time_stamp"])
+        ev = ev.copy()
+        ev[:, 2] = (ev[:, 0] + ev[:, 1]) % 2
+        for j in range(1, 10):
+            keep = ev[:, 3] < ts + j * EV_WAYMO_PERIOD // 10
+            np.savez(raw / f"{n + 1:04d}_{j}.npz", data=ev[keep])
+        (raw / f"{n:04d}.npz").unlink()
+
+
+def test_blind_time_event_files_give_the_official_voxel_grids(tmp_path):
+    """Raw events under the official per-blind-time names load with the default config
+    (RAW_FILES auto), each grid equal to the official voxel script's; OUTPUT events gives the
+    widest file with per-file counts."""
+    written = write_ev_waymo_fixture(tmp_path, frames=3, n_events=400)
+    write_blind_time_event_files(tmp_path, written)
+    cfg = ev_waymo_fixture_cfg(tmp_path)
+    cfg.EVENTS.OUTPUT = ["voxels", "events"]
+    ds = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    h, w = written["h"], written["w"]
+    for n in range(len(ds)):
+        s = ds[n]
+        raw = tmp_path / EV_WAYMO_SEQ / "raw_events"
+        files = [np.load(raw / f"{n + 1:04d}_{j}.npz")["data"] for j in range(1, 10)]
+        assert not s["event_voxels"][0].any()  # t = 0: no events
+        for j, ev in enumerate(files, start=1):
+            np.testing.assert_allclose(
+                s["event_voxels"][j], official_voxel_grid(ev, 5, h, w), atol=1e-5
+            )
+        np.testing.assert_array_equal(s["event_counts"], [0] + [len(f) for f in files])
+        widest = files[-1]
+        np.testing.assert_array_equal(s["events"][:, 2], widest[:, 3] - widest[0, 3])
+        np.testing.assert_array_equal(s["events"][:, 3], 2 * widest[:, 2] - 1)
+    # RAW_FILES frame wants the frame's file.
+    cfg.EVENTS.RAW_FILES = "frame"
+    with pytest.raises(FileNotFoundError, match=r"raw_events/0000.npz: event file not found"):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
+    cfg.EVENTS.RAW_FILES = "blind_time"
+    cfg.EVENTS.HISTORY = 0.5
+    with pytest.raises(ValueError, match="EVENTS.HISTORY 0.5: needs the frames' event files"):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    cfg.EVENTS.HISTORY, cfg.EVENTS.RAW_FILES = 0.0, "sometimes"
+    with pytest.raises(ValueError, match="EVENTS.RAW_FILES: expected 'auto'"):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+    # Files that are not cumulative windows cannot give one event array.
+    cfg.EVENTS.RAW_FILES = "auto"
+    raw = tmp_path / EV_WAYMO_SEQ / "raw_events"
+    np.savez(raw / "0001_3.npz", data=np.load(raw / "0001_3.npz")["data"][1:])
+    with pytest.raises(ValueError, match=r"0001_3.npz: expected the first \d+ events of"):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
+    # A missing blind-time file is named.
+    (raw / "0001_5.npz").unlink()
+    cfg.EVENTS.OUTPUT = ["voxels"]
+    with pytest.raises(FileNotFoundError, match=r"0001_5.npz: event file of blind time 5/10"):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
+
+
+def test_logonet_image_keys_name_the_frame(tmp_path):
+    """The LoGoNet preprocessing stores `image['image_<i>_path']` (i the info's position)
+    with the authors' absolute folders: the image is read from image_0/ of DATA_PATH and the
+    voxel files are numbered from that file name, as the official loader does."""
+    written = write_ev_waymo_fixture(tmp_path, frames=2)
+    seq_dir = tmp_path / EV_WAYMO_SEQ
+    ref_cfg = ev_waymo_fixture_cfg(tmp_path)
+    ref = EvWaymoDataset(dataset_cfg=ref_cfg, class_names=CLASSES, training=False)[0]
+    (seq_dir / "voxel").mkdir()
+    for j in range(1, 10):
+        np.savez(seq_dir / "voxel" / f"0001_{j}.npz", voxel=ref["event_voxels"][j])
+    pkl = seq_dir / f"{EV_WAYMO_SEQ}_interpolate_fov_bbox_lidar_check.pkl"
+    infos = pickle.loads(pkl.read_bytes())
+    for i, info in enumerate(infos):
+        path = info["image"].pop("image_0_path")
+        info["image"][f"image_{i}_path"] = f"/authors/waymo_processed_data_v4/{path}"
+        info["lidar_path"] = f"/authors/waymo_processed_data_v4/{EV_WAYMO_SEQ}/{i:04d}.npy"
+        info["sample_idx"] = 100 + i  # the file names, not sample_idx, give the frame number
+    pkl.write_bytes(pickle.dumps(infos))
+    cfg = ev_waymo_fixture_cfg(tmp_path)
+    cfg.EVENTS.SOURCE = "voxel"
+    got = EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)[0]
+    np.testing.assert_array_equal(got["images"], ref["images"])
+    np.testing.assert_array_equal(got["points"], ref["points"])
+    np.testing.assert_array_equal(got["event_voxels"], ref["event_voxels"])
+    assert written["h"] == got["images"].shape[1]

@@ -53,10 +53,10 @@ class EventDataset(DatasetTemplate):
     may use every attribute set there; it does not override `__init__`.
 
     Hooks (the layout): `split_file_name`, `info_path`, `sample_points`, `image_and_calib`,
-    `window_events`, `voxel_file`, `event_sensor_shape`, `event_coord_scale`; a layout may extend
-    EVENT_SOURCES. The processing after them (`event_grid_to_image`, `prepare_data`,
-    `to_model_sample`, `collate_batch`) is the sample pipeline's, the same for every layout
-    and for `StreamingDetector`.
+    `window_events`, `raw_event_data`, `voxel_file`, `event_sensor_shape`, `event_coord_scale`;
+    a layout may extend EVENT_SOURCES. The processing after them (`event_grid_to_image`,
+    `prepare_data`, `to_model_sample`, `collate_batch`) is the sample pipeline's, the same for
+    every layout and for `StreamingDetector`.
     """
 
     EVENT_SOURCES: tuple = ("raw", "voxel")
@@ -417,6 +417,9 @@ class EventDataset(DatasetTemplate):
                 times, lambda j: self.voxel_file(info, seq_dir, idx, j), sensor
             )
             return {"event_voxels": event_grid_to_image(grids, shape)}
+        from_files = self.raw_event_data(info, seq_dir, idx, times, shape)
+        if from_files is not None:
+            return from_files
         events, windows = self.window_events(info, seq_dir, idx, times, shape)
         out: Dict[str, np.ndarray] = {}
         if "voxels" in self.event_outputs:
@@ -545,6 +548,13 @@ class EventDataset(DatasetTemplate):
     def voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
         """The pre-computed grid of window [0, j / 10) (EVENTS.SOURCE voxel)."""
         raise NotImplementedError
+
+    def raw_event_data(
+        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
+    ) -> Optional[Dict[str, np.ndarray]]:
+        """EVENTS.OUTPUT of SOURCE raw from files of their own (Ev-Waymo's per-blind-time
+        files), or None (the default): the frame's events through `window_events`."""
+        return None
 
     def event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
         """(H, W) of the event sensor, whose grids `event_grid_to_image` maps to image_shape."""

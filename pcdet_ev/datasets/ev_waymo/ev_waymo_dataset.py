@@ -8,11 +8,16 @@ parent (DATA_PATH the tag folder), the first that exists. Per sequence:
     {seq}/{seq}_interpolate_fov_bbox_lidar_check.pkl   list of per-frame infos, 100 FPS annos
     {seq}/lidar_fov/NNNN.npy                     (N, >= 4) x, y, z, intensity, ...
     {seq}/image_0/NNNN.png                       camera image at t = 0
-    {seq}/raw_events/{N:04d}.npz                 key `data`, (E, 4) (x, y, p, t) of [t_N, t_N+1)
-                                                 [t_N, t_N+1) after frame N (official naming)
+    {seq}/raw_events/{N:04d}.npz                 key `data`, (E, 4) (x, y, p, t) of the
+                                                 interval [t_N, t_N+1) after frame N, or
+    {seq}/raw_events/{N+1:04d}_{j}.npz           the same key and columns, the events of the
+                                                 window [0, j / 10), j = 1..9 (the official
+                                                 naming, EVENTS.RAW_FILES)
     {seq}/voxel/{N+1:04d}_{j}.npz                key `voxel`, (bins, H, W), window [0, j / 10)
 NNNN / N is the frame's `sample_idx`. With INFO_PATHS (default True) the file names of the
-info's `lidar_path`, `image['image_0_path']` and `event_path` are used where present, in the
+info's `lidar_path`, `image['image_0_path']` (or the LoGoNet preprocessing's
+`image['image_<i>_path']`, whose number is then N of the event and voxel files, as the official
+loader) and `event_path` are used where present, in the
 sequence's lidar_fov/, image_0/ and raw_events/ (the official loader's rewrite: the stored
 folders, absolute paths of the preprocessing machine, are never read).
 Info fields used: sample_idx, sequence_name, time_stamp (us), image{image_shape_0 (H, W),
@@ -44,6 +49,9 @@ gt_obj_ids_seq[t] (G_t,) int64 with the rows their boxes kept. `calib_K (3, 3)` 
 Config (DATA_CONFIG): BLIND_TIMES {train, test}: `all` (every label time), an int k (a seeded
 random subset of k label times per sample, sorted) or a list of times; EVENTS.SOURCE `raw`
 (grids computed from raw_events) or `voxel` (read from voxel/, label times only);
+EVENTS.RAW_FILES `auto` (the frame's file when it exists, else the blind-time files), `frame`
+or `blind_time` (each file gridded whole, time normalised over its first and last event: the
+official voxel script's formula; label times only);
 EVENTS.PERIOD_US (100000) and EVENTS.TIME_REFERENCE `time_stamp` (event t are absolute us, the
 window starts at the info's time_stamp), `interval` (event t start at 0 for each interval) or
 `auto` (per file, whichever of the two its times fall in); DROP_LAST_FRAME (True, as the
@@ -70,11 +78,13 @@ from typing import Any, Dict, List, Mapping, Tuple
 
 import numpy as np
 
+from ...config.keys import Key, Section, read
+from ...ops.event_voxel import events_to_voxel_grid
 from ...registry import DATASET
 from ...utils.calibration import Calibration
 from ..event_dataset import EventDataset
 from ..events import Events, cumulative_windows, read_ev_waymo_events
-from ..pipeline import to_model_sample
+from ..pipeline import event_grid_to_image, to_model_sample
 from ..sensor_io import load_npy, read_png
 
 # read_png lives in sensor_io; it stays importable from here for existing callers.
@@ -87,6 +97,37 @@ INFO_SUFFIX = "_interpolate_fov_bbox_lidar_check.pkl"
 class EvWaymoDataset(EventDataset):
     """Ev-Waymo samples with 100 FPS labels and event windows (layout in the module docstring):
     the Ev-Waymo layout's hooks of EventDataset."""
+
+    EVENTS_KEYS = {
+        **EventDataset.EVENTS_KEYS,
+        "RAW_FILES": Key(
+            "str",
+            "auto",
+            "SOURCE raw: frame (raw_events/NNNN.npz, the frame's interval, windows cut from it), "
+            "blind_time (raw_events/{N+1:04d}_{j}.npz, the events of window [0, j / 10) each, "
+            "the official naming, gridded whole as the official voxel script) or auto (frame "
+            "when the frame's file exists, else blind_time)",
+        ),
+    }
+    CONFIG_KEYS = {
+        **EventDataset.CONFIG_KEYS,
+        "EVENTS": Section(Key("mapping", {}, "event input"), EVENTS_KEYS),
+    }
+
+    def configure(self, dataset_cfg: Mapping) -> None:
+        """EventDataset's keys, then EVENTS.RAW_FILES."""
+        super().configure(dataset_cfg)
+        self.raw_files = str(read(dataset_cfg.get("EVENTS") or {}, self.EVENTS_KEYS, "RAW_FILES"))
+        if self.raw_files not in ("auto", "frame", "blind_time"):
+            raise ValueError(
+                f"EVENTS.RAW_FILES: expected 'auto', 'frame' or 'blind_time', got "
+                f"{self.raw_files!r}"
+            )
+        if self.raw_files == "blind_time" and self.event_history > 0:
+            raise ValueError(
+                f"EVENTS.HISTORY {self.event_history}: needs the frames' event files "
+                "(EVENTS.RAW_FILES frame or auto), the blind-time files hold [0, t) only"
+            )
 
     def split_file_name(self, split: str) -> str:
         """ImageSets/{split}_sample.txt (hook; EventDataset.split_file says where)."""
@@ -107,6 +148,26 @@ class EvWaymoDataset(EventDataset):
             if name not in ("", ".", ".."):
                 return default.parent / name
         return default
+
+    @staticmethod
+    def stored_image_path(img_info: Mapping) -> Any:
+        """The image path an info stores: `image_0_path` (pcdet_ev's writer), else the last key
+        holding `path` (`image_<i>_path` of the LoGoNet preprocessing, i the info's position;
+        the official loader reads every such key into image_0/, the last one winning)."""
+        if "image_0_path" in img_info:
+            return img_info["image_0_path"]
+        keys = [k for k in img_info if isinstance(k, str) and "path" in k]
+        return img_info[keys[-1]] if keys else None
+
+    def frame_number(self, info: Mapping, idx: int) -> int:
+        """N of the frame's event files ({N+1:04d}_{j}.npz): with INFO_PATHS the number of the
+        stored image's file name (the official loader's rule), else sample_idx."""
+        given = self.stored_image_path(info["image"]) if self.use_info_paths else None
+        if isinstance(given, (str, os.PathLike)):
+            stem = Path(os.fspath(given).replace("\\", "/")).stem
+            if stem.isdigit():
+                return int(stem)
+        return idx
 
     def read_points(self, path: Path) -> np.ndarray:
         pts = load_npy(path, "LiDAR points")
@@ -134,7 +195,7 @@ class EvWaymoDataset(EventDataset):
         """(image (3, H, W) float32 RGB in [0, 1], Calibration of that image) (hook)."""
         img_info = info["image"]
         image_path = self.info_file(
-            img_info.get("image_0_path"), seq_dir / "image_0" / f"{idx:04d}.png"
+            self.stored_image_path(img_info), seq_dir / "image_0" / f"{idx:04d}.png"
         )
         image = read_png(image_path)
         h, w = image.shape[1:]
@@ -155,6 +216,99 @@ class EvWaymoDataset(EventDataset):
         return self.pipeline.scale_image(image, calib)
 
     # ------------------------------------------------------------------------------ events
+    def frame_event_file(self, info: Mapping, seq_dir: Path, idx: int) -> Path:
+        """raw_events/NNNN.npz of frame idx (or the info's event_path name, INFO_PATHS)."""
+        return self.info_file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
+
+    def blind_time_event_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
+        """raw_events/{N+1:04d}_{j}.npz (N: frame_number): the events of window [0, j / 10)
+        (official naming, the raw file each official voxel/ file is computed from)."""
+        return seq_dir / "raw_events" / f"{self.frame_number(info, idx) + 1:04d}_{j}.npz"
+
+    def uses_blind_time_files(self, info: Mapping, seq_dir: Path, idx: int) -> bool:
+        """EVENTS.RAW_FILES: whether frame idx's raw events are read per blind time (auto: only
+        when the frame's own file is missing and the blind-time files exist)."""
+        if self.raw_files != "auto":
+            return self.raw_files == "blind_time"
+        if self.frame_event_file(info, seq_dir, idx).is_file():
+            return False
+        return self.blind_time_event_file(info, seq_dir, idx, 1).is_file()
+
+    def raw_event_data(
+        self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
+    ) -> Dict[str, np.ndarray] | None:
+        """EVENTS.OUTPUT from the blind-time files `raw_events/{N+1:04d}_{j}.npz` (hook; None:
+        the frame's file, through window_events). Each file is gridded whole with time
+        normalised over its own first and last event, which is the official voxel script's
+        formula, so the grids equal the official voxel/ files; t = 0 is all zero. `events` are
+        the widest file's, t since its first event, and event_counts[k] the length of file k
+        (the files of one frame are prefixes of each other: checked)."""
+        if not self.uses_blind_time_files(info, seq_dir, idx):
+            return None
+        if self.event_history > 0:
+            raise ValueError(
+                f"{self.frame_event_file(info, seq_dir, idx)}: not found, and EVENTS.HISTORY "
+                f"{self.event_history} needs the frames' event files (the blind-time files "
+                f"raw_events/{self.frame_number(info, idx) + 1:04d}_j.npz hold [0, t) only)"
+            )
+        sensor = self.event_sensor_shape(info, shape)
+        label_steps = self.label_steps
+        files: List[Tuple[int, Events, Path]] = []
+        for k, t in enumerate(times):  # label times (select_blind_times)
+            j = int(round(float(t) * label_steps))
+            if j == 0:
+                files.append((k, Events.empty(), seq_dir / "raw_events" / "(t = 0)"))
+                continue
+            path = self.blind_time_event_file(info, seq_dir, idx, j)
+            if not path.is_file():
+                frame = self.frame_event_file(info, seq_dir, idx)
+                raise FileNotFoundError(
+                    f"{path}: event file of blind time {j}/{label_steps} not found (nor the "
+                    f"frame's {frame.name}; EVENTS.RAW_FILES {self.raw_files})"
+                )
+            files.append((k, read_ev_waymo_events(path, height=sensor[0], width=sensor[1]), path))
+        out: Dict[str, np.ndarray] = {}
+        if "voxels" in self.event_outputs:
+            grids = np.zeros((len(times), self.num_bins) + tuple(sensor), np.float32)
+            for k, ev, _ in files:
+                grids[k] = events_to_voxel_grid(
+                    ev.x,
+                    ev.y,
+                    ev.t,
+                    ev.p,
+                    self.num_bins,
+                    sensor[0],
+                    sensor[1],
+                    self.normalize_events,
+                )
+            out["event_voxels"] = event_grid_to_image(grids, shape)
+        if "events" in self.event_outputs:
+            out["events"], out["event_counts"] = self._prefix_event_array(files)
+        return out
+
+    def _prefix_event_array(self, files: List[Tuple[int, Events, Path]]) -> tuple:
+        """(events (E, 4) float32 [x, y, t since the first event, p] of the widest file,
+        counts (T,) int64 per blind time): window_event_array's contract."""
+        counts = np.array([len(ev) for _, ev, _ in files], np.int64)
+        if not files:
+            return np.zeros((0, 4), np.float32), counts
+        _, widest, widest_path = files[int(np.argmax(counts))]
+        for (_, ev, path), n in zip(files, counts):
+            if n and not (
+                np.array_equal(ev.t, widest.t[:n]) and np.array_equal(ev.x, widest.x[:n])
+            ):
+                raise ValueError(
+                    f"{path}: expected the first {n} events of {widest_path} (the blind-time "
+                    "files of a frame hold cumulative windows [0, t))"
+                )
+        t0 = int(widest.t[0]) if len(widest) else 0
+        arr = np.empty((len(widest), 4), np.float32)
+        arr[:, 0] = widest.x * self.event_coord_scale
+        arr[:, 1] = widest.y * self.event_coord_scale
+        arr[:, 2] = widest.t - t0
+        arr[:, 3] = widest.p
+        return arr, counts
+
     def window_events(
         self, info: Mapping, seq_dir: Path, idx: int, times: np.ndarray, shape: tuple
     ) -> Tuple[Events, List[Tuple[int, int]]]:
@@ -171,7 +325,7 @@ class EvWaymoDataset(EventDataset):
         self, info: Mapping, seq_dir: Path, idx: int, sensor: Tuple[int, int]
     ) -> Tuple[Events, int]:
         """The raw events of frame idx's interval and its start (us, the file's clock)."""
-        path = self.info_file(info.get("event_path"), seq_dir / "raw_events" / f"{idx:04d}.npz")
+        path = self.frame_event_file(info, seq_dir, idx)
         events = read_ev_waymo_events(path, height=sensor[0], width=sensor[1])
         return events, self.window_start(info, events, path)
 
@@ -195,8 +349,9 @@ class EvWaymoDataset(EventDataset):
         return parts
 
     def voxel_file(self, info: Mapping, seq_dir: Path, idx: int, j: int) -> Path:
-        """The pre-computed grid of window [0, j / 10) (hook; official naming)."""
-        return seq_dir / "voxel" / f"{idx + 1:04d}_{j}.npz"
+        """The pre-computed grid of window [0, j / 10) (hook; official naming, N + 1 with N
+        the frame_number)."""
+        return seq_dir / "voxel" / f"{self.frame_number(info, idx) + 1:04d}_{j}.npz"
 
     def event_sensor_shape(self, info: Mapping, image_shape: tuple) -> Tuple[int, int]:
         """(H, W) of the event sensor (hook): Ev-Waymo's events are pixel-aligned with image_0
