@@ -51,7 +51,7 @@ def main(argv: Sequence[str]) -> int:
     from pcdet_ev import datasets  # noqa: F401  (registers the dataset classes)
     from pcdet_ev.datasets.root_check import check_root
 
-    cfg = load_config(args.cfg_file, args.set_cfgs)
+    cfg = load_config(args.cfg_file, args.set_cfgs, args.strict_official)
     data_cfg = cfg.get("DATA_CONFIG", cfg)  # a model config nests the dataset config
     data_cfg["DATA_PATH"] = str(Path(args.data_path).resolve())
     class_names = list(cfg.get("CLASS_NAMES") or data_cfg.get("CLASS_NAMES") or DEFAULT_CLASSES)

@@ -52,7 +52,9 @@ def main(argv: Sequence[str]) -> None:
         return
     if args.cfg_file is None:
         parser.error("give a config file (or --describe NAME)")
-    sys.stdout.write(config_to_yaml(load_config(args.cfg_file, args.set_cfgs)))
+    sys.stdout.write(
+        config_to_yaml(load_config(args.cfg_file, args.set_cfgs, args.strict_official))
+    )
 
 
 if __name__ == "__main__":

@@ -19,8 +19,9 @@ the datasets, models and training, whose key checks it runs (imported when it ru
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from easydict import EasyDict
 
@@ -40,6 +41,7 @@ from .loader import (
     log_config_to_file,
     save_config_to_file,
 )
+from .official import is_official_config, translate_official_config
 
 __all__ = [
     "BASE_KEY",
@@ -58,7 +60,15 @@ __all__ = [
     "load_config",
     "log_config_to_file",
     "save_config_to_file",
+    "translate_official_config",
 ]
+
+
+def _model_name(config: Mapping) -> str:
+    model = config.get("MODEL")
+    if isinstance(model, Mapping):
+        return str(model.get("NAME"))
+    return f"{config.get('DATASET')} (a dataset config)"
 
 
 def check_loaded_config(config: Any, where: str = "") -> None:
@@ -78,12 +88,31 @@ def check_loaded_config(config: Any, where: str = "") -> None:
         check_optimization_cfg(config["OPTIMIZATION"], where=where)
 
 
-def load_config(path: PathLike, set_cfgs: Optional[Sequence[Any]] = None) -> EasyDict:
-    """The resolved config of `path`: YAML with every `_BASE_CONFIG_`, then the `--set` pairs
-    `set_cfgs` ([KEY, VALUE, ...]), then the modules of CUSTOM_IMPORTS imported (they register
-    themselves), then every declared key checked (``check_loaded_config``). Errors are one-line
-    ConfigErrors naming the file and the key."""
+def load_config(
+    path: PathLike,
+    set_cfgs: Optional[Sequence[Any]] = None,
+    strict_official: bool = False,
+    report: Optional[Callable[[str], None]] = None,
+) -> EasyDict:
+    """The resolved config of `path`: YAML with every `_BASE_CONFIG_`; an official Ev-3DOD
+    config translated into pcdet_ev's (``official.translate_official_config``: one line per
+    substitution and note through `report`, stderr by default; strict_official makes any
+    substitution a ConfigError); then the `--set` pairs `set_cfgs` ([KEY, VALUE, ...], pcdet_ev
+    keys), then the modules of CUSTOM_IMPORTS imported (they register themselves), then every
+    declared key checked (``check_loaded_config``). Errors are one-line ConfigErrors naming the
+    file and the key."""
     config = cfg_from_yaml_file(path)
+    if is_official_config(config):
+        translation = translate_official_config(config, str(path), strict=strict_official)
+        config = translation.config
+        say = report or (lambda line: print(line, file=sys.stderr))
+        say(
+            f"{path}: an official Ev-3DOD config, built as pcdet_ev's "
+            f"{_model_name(config)} ({len(translation.substitutions)} substitutions, "
+            f"{len(translation.notes)} notes)"
+        )
+        for line in translation.lines():
+            say(f"  {line}")
     if set_cfgs:
         cfg_from_list(list(set_cfgs), config)
     import_custom_modules(config)

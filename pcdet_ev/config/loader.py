@@ -547,7 +547,14 @@ def import_custom_modules(cfg: Mapping) -> List[ModuleType]:
 
 def add_set_argument(parser: argparse.ArgumentParser) -> None:
     """Adds OpenPCDet's `--set KEY VALUE ...` (argparse REMAINDER, so it must come last) as
-    `args.set_cfgs`, for `cfg_from_list`; every tool uses this one definition."""
+    `args.set_cfgs`, for `cfg_from_list`, and `--strict_official` (load_config's
+    strict_official); every tool that loads a config uses this one definition."""
+    parser.add_argument(
+        "--strict_official",
+        action="store_true",
+        help="an official Ev-3DOD config: fail on any module pcdet_ev substitutes (default: "
+        "one line per substitution, then build)",
+    )
     parser.add_argument(
         "--set",
         dest="set_cfgs",

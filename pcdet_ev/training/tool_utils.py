@@ -96,7 +96,7 @@ def track_prior_cache_dir(args: argparse.Namespace) -> Optional[Path]:
 def load_tool_config(args: argparse.Namespace) -> Any:
     """`pcdet_ev.config.load_config` of --cfg_file and --set, with TAG and EXP_GROUP_PATH set
     as OpenPCDet's train.py does."""
-    cfg = load_config(args.cfg_file, args.set_cfgs)
+    cfg = load_config(args.cfg_file, args.set_cfgs, getattr(args, "strict_official", False))
     path = Path(args.cfg_file)
     parts = path.with_suffix("").parts
     if "cfgs" in parts:  # the path below the last cfgs/ folder, as OpenPCDet's output layout

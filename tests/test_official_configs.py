@@ -1,0 +1,224 @@
+"""The official Ev-3DOD Stage-2 configs, unmodified, build as pcdet_ev models on roots in the
+official layouts (the config translation of pcdet_ev.config.official).
+
+With OFFICIAL_EV3DOD_TOOLS set to the official `Stage2/detection/tools` folder, the last test
+builds every config of its `cfgs/det_model_cfgs/` too and prints the count (not run in CI: the
+official repository is not part of this one)."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from official_configs import (
+    fixture_set_cfgs,
+    write_official_configs,
+    write_official_dsec_root,
+    write_official_ev_waymo_root,
+)
+
+from pcdet_ev.config import ConfigError, ConfigFileNotFoundError, load_config
+from pcdet_ev.config.official import MODULE_ALIASES, translate_official_config
+from pcdet_ev.datasets import DatasetTemplate
+from pcdet_ev.models import build_network, load_data_to_gpu
+from pcdet_ev.registry import DATASET
+
+
+@pytest.fixture(scope="module")
+def official(tmp_path_factory) -> dict:
+    base = tmp_path_factory.mktemp("official")
+    return {
+        "configs": write_official_configs(base / "Ev3DOD" / "Stage2" / "detection" / "tools"),
+        "waymo": write_official_ev_waymo_root(base / "waymo"),
+        "dsec": write_official_dsec_root(base / "dsec_data"),
+    }
+
+
+def build_and_run(path: Path, root: Path, dataset: str) -> tuple:
+    """load_config with the fixture's --set pairs, one training step, one eval forward ->
+    (config, printed lines)."""
+    lines: list = []
+    cfg = load_config(path, fixture_set_cfgs(dataset, root), report=lines.append)
+    head = cfg.MODEL.get("EVENT_ROI_HEAD")
+    if head is not None:  # tests/helpers.small_training_step, on the loaded config
+        cfg.DATA_CONFIG.BLIND_TIMES.train = 2
+        head.TARGET_CONFIG.ROI_PER_IMAGE = 32
+    cls = DATASET.get(cfg.DATA_CONFIG.DATASET)
+    torch.manual_seed(0)
+    train_set = cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
+    ret, _, _ = model(batch)
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"])
+    model.eval()
+    test_set = cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
+    with torch.no_grad():
+        preds, _ = model(batch)
+    first = preds[0][0] if isinstance(preds[0], list) else preds[0]
+    assert first["pred_boxes"].shape[1] == 7
+    return cfg, lines
+
+
+@pytest.mark.parametrize(
+    "name, detector",
+    [
+        ("waymo/only-position.yaml", "Ev3DOD"),
+        ("waymo/only-position-time.yaml", "Ev3DOD"),
+        ("waymo/backbone-grid-roi-param-cls.yaml", "Ev3DOD"),
+        ("waymo/1f.yaml", "Ev3DOD"),
+        ("waymo/3f.yaml", "Ev3DOD"),
+        ("waymo/1stage-nomm.yaml", "CenterPoint"),
+        ("dsec/only-position-image0.5-event0.5.yaml", "Ev3DOD"),
+    ],
+)
+def test_official_configs_build_train_and_predict(official, name, detector):
+    dataset = name.split("/")[0]
+    cfg, lines = build_and_run(official["configs"][name], official[dataset], dataset)
+    assert cfg.MODEL.NAME == detector
+    assert lines[0].startswith(f"{official['configs'][name]}: an official Ev-3DOD config, built")
+    subs = [line for line in lines if line.startswith("  substituted: ")]
+    assert subs and all("->" in line or "dropped" in line for line in subs)
+    text = "\n".join(lines)
+    if detector == "Ev3DOD":
+        assert "MODEL.IMAGE_BACKBONE.NAME: MMDETFPN -> ResNetFPN" in text
+        assert "the official weights will not fit this part" in text
+        assert cfg.DATA_CONFIG.EVENTS.SOURCE == "voxel"  # the official loader's files
+        assert cfg.MODEL.EVENT_ROI_HEAD.SCORE_FUSION == "sqrt"
+    assert "note: DATA_CONFIG.DATA_PROCESSOR.pad_image: not needed" in text or name.endswith(
+        ("3f.yaml", "nomm.yaml")
+    )
+
+
+def test_official_values_carried_onto_the_pcdet_ev_model(official):
+    """The keys of the key map reach the modules: classes, range, point features, the official
+    event head's losses and targets, TIME_INPUT from CenterPointMM_TIME, the dropped heads."""
+    configs = official["configs"]
+    cfg = load_config(configs["waymo/only-position.yaml"], report=lambda _: None)
+    assert cfg.DATA_CONFIG.DATASET == "EvWaymoDataset"
+    assert cfg.DATA_CONFIG.PROCESSED_DATA_TAG == "waymo_processed_data_v4"
+    assert cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list == ["x", "y", "z"]
+    assert [s.NAME for s in cfg.DATA_CONFIG.DATA_PROCESSOR] == [
+        "mask_points_and_boxes_outside_range", "shuffle_points", "transform_points_to_voxels"
+    ]  # fmt: skip
+    assert [s.NAME for s in cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST][0] == (
+        "random_world_flip"
+    )
+    head = cfg.MODEL.EVENT_ROI_HEAD
+    assert head.NAME == "V3DEFHead" and head.get("TIME_INPUT", False) is False
+    assert head.LOSS_CONFIG.SCORE_WEIGHT == 0.1 and head.LOSS_CONFIG.CODE_WEIGHTS == [1, 1, 1, 1]
+    assert head.TARGET_CONFIG.ROI_PER_IMAGE == 128 and head.TARGET_CONFIG.CONF_IOU_HIGH == 0.75
+    timed = load_config(configs["waymo/only-position-time.yaml"], report=lambda _: None)
+    assert timed.MODEL.EVENT_ROI_HEAD.TIME_INPUT is True
+    down = load_config(configs["waymo/backbone-grid-roi-param-cls.yaml"], report=lambda _: None)
+    assert down.MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.CONF_IOU_HIGH == 0.5
+    multi = load_config(configs["waymo/3f.yaml"], report=lambda _: None)
+    sep = multi.MODEL.DENSE_HEAD.SEPARATE_HEAD_CFG
+    assert sep.HEAD_ORDER == ["center", "center_z", "dim", "rot"] and "iou" not in sep.HEAD_DICT
+    dsec = load_config(configs["dsec/only-position-image0.5-event0.5.yaml"], report=lambda _: None)
+    assert dsec.DATA_CONFIG.DATASET == "DSEC3DODDataset" and dsec.CLASS_NAMES == [
+        "Vehicle", "Pedestrian"
+    ]  # fmt: skip
+    assert dsec.DATA_CONFIG.EVENT_SCALE == 0.5
+    # --set applies to the translated config, in pcdet_ev's key names.
+    got = load_config(configs["waymo/1f.yaml"], ["MODEL.EVENT_ROI_HEAD.FUSION", "lidar_only"],
+                      report=lambda _: None)  # fmt: skip
+    assert got.MODEL.EVENT_ROI_HEAD.FUSION == "lidar_only"
+
+
+def test_strict_official_makes_each_substitution_an_error(official):
+    path = official["configs"]["waymo/only-position.yaml"]
+    with pytest.raises(ConfigError, match=r"--strict_official: \d+ substitution\(s\): .*MMDETFPN"):
+        load_config(path, strict_official=True, report=lambda _: None)
+    # A config with nothing substituted passes: the dataset config alone substitutes nothing
+    # when gt_sampling is disabled and GT_POINT_NUM absent.
+    data = official["configs"]["waymo/only-position.yaml"].parents[2] / "det_dataset_cfgs"
+    cfg = load_config(data / "waymo_one_sweep_mm.yaml", strict_official=True,
+                      report=lambda _: None)  # fmt: skip
+    assert cfg.DATASET == "EvWaymoDataset" and "MODEL" not in cfg
+
+
+def test_bad_official_configs_fail_in_one_line(official, tmp_path):
+    import yaml
+
+    src = official["configs"]["waymo/only-position.yaml"]
+    raw = yaml.safe_load(src.read_text())
+    tools = src.parents[3]
+    bad = tools / "cfgs" / "det_model_cfgs" / "waymo" / "bad.yaml"
+    raw["MODEL"]["ROI_HEAD"]["NAME"] = "LoGoHeadV9"
+    bad.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match=r"MODEL.ROI_HEAD.NAME: 'LoGoHeadV9' is not an official"):
+        load_config(bad, report=lambda _: None)
+    raw["DATA_CONFIG"]["_BASE_CONFIG_"] = "cfgs/det_dataset_cfgs/dsec_five_sweep_mm.yaml"
+    bad.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigFileNotFoundError, match=r"dsec_five_sweep_mm.yaml' not found"):
+        load_config(bad, report=lambda _: None)
+    with pytest.raises(ConfigError, match=r"MODEL.NAME: expected an official detector"):
+        translate_official_config({"MODEL": {"NAME": "PVRCNN"},
+                                   "DATA_CONFIG": {"DATASET": "WaymoTrainingDataset"}})  # fmt: skip
+
+
+def test_alias_table_names_pcdet_ev_modules():
+    """Every alias names a registered pcdet_ev module (or None: dropped)."""
+    from pcdet_ev.models import detectors  # noqa: F401 (registers)
+    from pcdet_ev.registry import REGISTRIES
+
+    names = {n for reg in REGISTRIES.values() for n in reg.names()}
+    for (section, official_name), alias in MODULE_ALIASES.items():
+        assert alias.ours is None or alias.ours in names, (section, official_name, alias.ours)
+
+
+@pytest.mark.skipif(
+    not os.environ.get("OFFICIAL_EV3DOD_TOOLS"),
+    reason="OFFICIAL_EV3DOD_TOOLS: the official Stage2/detection/tools folder",
+)
+def test_every_official_config(official, capsys):
+    """Builds every official Stage-2 model config (one training step, one eval forward) and
+    prints the count and each failure's line."""
+    tools = Path(os.environ["OFFICIAL_EV3DOD_TOOLS"])
+    paths = sorted((tools / "cfgs" / "det_model_cfgs").glob("*/*.yaml"))
+    built, failed = [], []
+    for path in paths:
+        raw = path.read_text()
+        dataset = "dsec" if "DSECTrainingDataset" in raw or "dsec_one" in raw else "waymo"
+        try:
+            cfg, lines = build_and_run(path, official[dataset], dataset)
+            subs = sum(1 for line in lines if line.startswith("  substituted: "))
+            built.append(f"{path.parent.name}/{path.name}: {cfg.MODEL.NAME}, {subs} substitutions")
+        except Exception as err:  # noqa: BLE001 (the line is the result)
+            failed.append(f"{path.parent.name}/{path.name}: {type(err).__name__}: {err}")
+    with capsys.disabled():
+        print(f"\nbuilt {len(built)} of {len(paths)} official configs")
+        for line in built + failed:
+            print("  " + line)
+    assert len(built) >= 0.8 * len(paths)
+
+
+def test_train_and_test_tools_run_an_official_config(official, tmp_path):
+    """tools/train.py then tools/test.py --cfg_file <official config>, from another folder,
+    with only the fixture's --set pairs; --strict_official stops train.py in one line."""
+    from helpers import run_tool
+
+    cfg = official["configs"]["waymo/only-position.yaml"]
+    sets = fixture_set_cfgs("waymo", official["waymo"])
+    sets += ["MODEL.EVENT_ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE", "32"]
+    common = ["--cfg_file", str(cfg), "--batch_size", "1", "--workers", "0", "--output_dir",
+              str(tmp_path / "out"), "--no_progress", "--threads", "1"]  # fmt: skip
+    train = run_tool("train.py", [*common, "--epochs", "2", "--set", *sets], tmp_path)
+    assert train.returncode == 0, train.stderr[-2000:]
+    assert "an official Ev-3DOD config, built as pcdet_ev's Ev3DOD" in train.stderr
+    assert "substituted: MODEL.IMAGE_BACKBONE.NAME: MMDETFPN -> ResNetFPN" in train.stderr
+    ckpt = tmp_path / "out" / "ckpt" / "checkpoint_epoch_2.pth"
+    test = run_tool("test.py", [*common, "--ckpt", str(ckpt), "--set", *sets], tmp_path)
+    assert test.returncode == 0, test.stderr[-2000:]
+    assert "| ev3dod |" in test.stdout + test.stderr
+    strict = run_tool("train.py", [*common, "--strict_official", "--set", *sets], tmp_path)
+    assert strict.returncode != 0
+    last = strict.stderr.strip().splitlines()[-1]
+    assert re.search(
+        r"--strict_official: \d+ substitution\(s\): MODEL.NAME: CenterPointMM -> Ev3DOD", last
+    )
