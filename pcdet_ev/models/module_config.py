@@ -30,6 +30,8 @@ have is left to fail when built (it lists the known names).
 
 from __future__ import annotations
 
+import difflib
+import warnings
 from collections.abc import Mapping
 from typing import Any, Optional
 
@@ -38,7 +40,13 @@ from ..config.keys import describe_keys
 from ..config.values import check_keys
 from .post_processing_config import check_post_processing_cfg
 
-__all__ = ["check_model_keys", "check_module_cfg", "describe_module", "section_keys"]
+__all__ = [
+    "check_model_keys",
+    "check_module_cfg",
+    "describe_module",
+    "inherits_keys",
+    "section_keys",
+]
 
 
 def section_keys(cls: Any) -> Mapping[str, Any]:
@@ -46,18 +54,51 @@ def section_keys(cls: Any) -> Mapping[str, Any]:
     return getattr(cls, "CONFIG_KEYS", None) or {}
 
 
+def inherits_keys(cls: Any) -> bool:
+    """True for a class from outside pcdet_ev that declares no CONFIG_KEYS of its own but
+    inherits a parent's (a module written the OpenPCDet way, subclassing one of ours)."""
+    return (
+        isinstance(cls, type)
+        and not cls.__module__.startswith("pcdet_ev.")
+        and "CONFIG_KEYS" not in vars(cls)
+        and bool(section_keys(cls))
+    )
+
+
 def check_module_cfg(cls: Any, cfg: Optional[Mapping], key_path: str) -> None:
-    """Raises ConfigError for an undeclared or unsupported key of `cfg` (section `key_path`)."""
+    """Raises ConfigError for an undeclared or unsupported key of `cfg` (section `key_path`).
+
+    A third-party class that declares no CONFIG_KEYS of its own (`inherits_keys`) gets its
+    parent's checks, and the keys only it reads a one-line warning instead of an error."""
     if cfg is None:
         return
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{key_path}: expected a mapping, got {type(cfg).__name__}")
+    unsupported = getattr(cls, "UNSUPPORTED_KEYS", None) or {}
+    if inherits_keys(cls):
+        declared = section_keys(cls)
+        own = [k for k in cfg if k != "NAME" and k not in declared and k not in unsupported]
+        if own:
+            parent = next(c.__name__ for c in cls.__mro__[1:] if "CONFIG_KEYS" in vars(c))
+            close = [
+                f"{k!r} (did you mean {m[0]!r}?)" if m else repr(k)
+                for k in own
+                for m in [difflib.get_close_matches(str(k), [str(d) for d in declared], 1)]
+            ]
+            warnings.warn(
+                f"{key_path}: {cls.__name__} declares no CONFIG_KEYS of its own; "
+                f"{', '.join(close)} not in {parent}'s, so read by it alone and "
+                f"unchecked (declare CONFIG_KEYS = {{**{parent}.CONFIG_KEYS, ...}} to check "
+                "them)",
+                stacklevel=2,
+            )
+            cfg = {k: v for k, v in cfg.items() if k not in own}
     check_keys(
         cfg,
         section_keys(cls),
         key_path,
         owner=getattr(cls, "__name__", str(cls)),
-        unsupported=getattr(cls, "UNSUPPORTED_KEYS", None) or {},
+        unsupported=unsupported,
         also=("NAME",),
     )
 

@@ -92,7 +92,7 @@ class BaseBEVBackbone(nn.Module):
         ),
     }
 
-    def __init__(self, *, model_cfg: Mapping[str, Any], input_channels: int) -> None:
+    def __init__(self, model_cfg: Mapping[str, Any], input_channels: int) -> None:
         super().__init__()
         if model_cfg is None:
             raise ValueError(

@@ -407,7 +407,6 @@ class CenterHead(nn.Module):
 
     def __init__(
         self,
-        *,
         model_cfg: Mapping[str, Any],
         input_channels: int,
         num_class: int,

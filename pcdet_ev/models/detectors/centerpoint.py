@@ -37,7 +37,7 @@ class CenterPoint(Detector3DTemplate):
     )
     BATCH_WRITES = ()
 
-    def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
+    def __init__(self, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
         self.module_list = self.build_networks()
 

@@ -137,7 +137,7 @@ class Detector3DTemplate(nn.Module):
     # MODEL section -> the registry its NAME is looked up in (config checks at load use it)
     MODULE_SECTIONS: Dict[str, Registry] = {section: reg for _, section, reg in MODULE_TOPOLOGY}
 
-    def __init__(self, *, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
+    def __init__(self, model_cfg: Mapping, num_class: int, dataset: Any) -> None:
         super().__init__()
         check_module_cfg(type(self), model_cfg, "MODEL")
         self.model_cfg = model_cfg

@@ -41,7 +41,9 @@ class PointPillarScatter(nn.Module):
         ),
     }
 
-    def __init__(self, *, model_cfg: Mapping[str, Any], grid_size: Sequence[int]) -> None:
+    def __init__(
+        self, model_cfg: Mapping[str, Any], grid_size: Sequence[int], **kwargs: Any
+    ) -> None:
         super().__init__()
         num = values.integer(
             read(model_cfg, self.CONFIG_KEYS, "NUM_BEV_FEATURES"),

@@ -103,11 +103,11 @@ class PillarVFE(nn.Module):
 
     def __init__(
         self,
-        *,
         model_cfg: Mapping[str, Any],
         num_point_features: int,
         voxel_size: Sequence[float],
         point_cloud_range: Sequence[float],
+        **kwargs: Any,
     ) -> None:
         super().__init__()
         model_cfg = {} if model_cfg is None else model_cfg
