@@ -14,6 +14,7 @@ import numpy as np
 import yaml
 from helpers import (
     DSEC_SEQS,
+    EV_WAYMO_PERIOD,
     EV_WAYMO_SEQ,
     ev_waymo_fixture_cfg,
     write_dsec_fixture,
@@ -322,3 +323,20 @@ def fixture_set_cfgs(dataset: str, root: Path) -> list:
         pairs += ["DATA_CONFIG.EVENT_SCALE", "1.0",
                   "DATA_CONFIG.EVENTS.SENSOR_SIZE", f"[{DSEC_SH}, {DSEC_SW}]"]  # fmt: skip
     return pairs
+
+
+def write_blind_time_event_files(root: Path, written: dict) -> None:
+    """The official event naming: raw_events/{N+1:04d}_{j}.npz, j = 1..9, the events of
+    [t_N, t_N + j / 10 P) each; the per-frame files removed. One polarity per pixel: opposite
+    events cancelling in a cell leave a rounding residue that counts as non-zero or not
+    depending on the float type and summation order (float32 in the official script), which
+    no two implementations share."""
+    raw = root / EV_WAYMO_SEQ / "raw_events"
+    for n, (info, ev) in enumerate(zip(written["infos"], written["events"])):
+        ts = int(info["time_stamp"])
+        ev = ev.copy()
+        ev[:, 2] = (ev[:, 0] + ev[:, 1]) % 2
+        for j in range(1, 10):
+            keep = ev[:, 3] < ts + j * EV_WAYMO_PERIOD // 10
+            np.savez(raw / f"{n + 1:04d}_{j}.npz", data=ev[keep])
+        (raw / f"{n:04d}.npz").unlink()

@@ -106,3 +106,35 @@ def test_frames_0_reads_every_frame(tmp_path, capsys):
     assert rc == 2
     assert f"[val] problem: frame {EV_WAYMO_SEQ}_001 does not read: " in out
     assert "lidar_fov/0001.npy" in out
+
+
+def test_official_roots_with_the_official_dataset_configs(tmp_path, capsys):
+    """The official roots (tag folder, the official split files, voxel/ files; Ev-Waymo's raw
+    events under the per-blind-time names) with the official dataset configs, unmodified."""
+    from official_configs import (
+        write_blind_time_event_files,
+        write_official_configs,
+        write_official_dsec_root,
+        write_official_ev_waymo_root,
+    )
+
+    configs = tmp_path / "tools" / "cfgs" / "det_dataset_cfgs"
+    write_official_configs(tmp_path / "tools")
+    waymo = write_official_ev_waymo_root(tmp_path / "waymo")
+    rc, out = _check(capsys, waymo, "--cfg_file", configs / "waymo_one_sweep_mm.yaml")
+    assert rc == 0, out
+    assert "an official Ev-3DOD config" not in out  # the translation lines go to stderr
+    assert "waymo_processed_data_v4" in out and "EVENTS.SOURCE voxel" in out
+    # The raw events under the official per-blind-time names, read with SOURCE raw.
+    flat = tmp_path / "flat"
+    written = write_ev_waymo_fixture(flat, frames=3)
+    write_blind_time_event_files(flat, written)
+    rc, out = _check(capsys, flat)
+    assert rc == 0, out
+    assert "raw_events/ read per blind time ({N+1:04d}_{j}.npz" in out
+    dsec = write_official_dsec_root(tmp_path / "dsec")
+    rc, out = _check(capsys, dsec, "--cfg_file",
+                     configs / "dsec_one_sweep_mm_image0.5_event0.5.yaml", "--set",
+                     "EVENTS.SENSOR_SIZE", "[48, 64]")  # fmt: skip
+    assert rc == 0, out
+    assert "(DSEC3DODDataset)" in out and "dsec_detection" in out

@@ -23,6 +23,7 @@ from helpers import (
     store_annos_as_object_arrays,
     write_ev_waymo_fixture,
 )
+from official_configs import write_blind_time_event_files
 from PIL import Image
 
 from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
@@ -838,23 +839,6 @@ def official_voxel_grid(ev: np.ndarray, bins: int, h: int, w: int) -> np.ndarray
         mean, std = grid[nz].mean(), grid[nz].std(ddof=1) if nz.sum() > 1 else 0.0
         grid[nz] = (grid[nz] - mean) / std if std > 0 else grid[nz] - mean
     return grid.astype(np.float32)
-
-
-def write_blind_time_event_files(root: Path, written: dict) -> None:
-    """The official event naming: raw_events/{N+1:04d}_{j}.npz, j = 1..9, the events of
-    [t_N, t_N + j / 10 P) each; the per-frame files removed. One polarity per pixel: opposite
-    events cancelling in a cell leave a rounding residue that counts as non-zero or not
-    depending on the float type and summation order (float32 in the official script), which
-    no two implementations share."""
-    raw = root / EV_WAYMO_SEQ / "raw_events"
-    for n, (info, ev) in enumerate(zip(written["infos"], written["events"])):
-        ts = int(info["time_stamp"])
-        ev = ev.copy()
-        ev[:, 2] = (ev[:, 0] + ev[:, 1]) % 2
-        for j in range(1, 10):
-            keep = ev[:, 3] < ts + j * EV_WAYMO_PERIOD // 10
-            np.savez(raw / f"{n + 1:04d}_{j}.npz", data=ev[keep])
-        (raw / f"{n:04d}.npz").unlink()
 
 
 def test_blind_time_event_files_give_the_official_voxel_grids(tmp_path):

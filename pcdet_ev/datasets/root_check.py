@@ -122,4 +122,14 @@ def _event_file_lines(ds: Any, seq_dir: Path) -> List[str]:
         shown = f"{len(files)} files ({', '.join(files[:3])}{', ...' if len(files) > 3 else ''})"
         lines.append(f"{seq_dir.name}/{folder}/: {shown if files else 'absent'}")
     lines.append(f"EVENTS.SOURCE {ds.event_source} (the files read for each frame)")
+    per_time = getattr(ds, "uses_blind_time_files", None)
+    if ds.event_source == "raw" and per_time is not None and ds.infos:
+        info = ds.infos[0]
+        if per_time(info, seq_dir, int(info["sample_idx"])):
+            lines.append(
+                f"EVENTS.RAW_FILES {ds.raw_files}: raw_events/ read per blind time "
+                "({N+1:04d}_{j}.npz, the official naming: each file gridded whole)"
+            )
+        else:
+            lines.append(f"EVENTS.RAW_FILES {ds.raw_files}: raw_events/ read per frame (NNNN.npz)")
     return lines
