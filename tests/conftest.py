@@ -26,7 +26,8 @@ def pytest_configure(config) -> None:
 @pytest.fixture(scope="session")
 def tiny_synth_root(tmp_path_factory) -> Path:
     """A tiny synthetic Ev-Waymo dataset: 2 train + 1 val sequences x 4 frames, 60 x 80 px,
-    with the oracle/ sensors at every blind time, written once per test session (about 6 s)."""
+    with the oracle/ sensors at every blind time and the voxel/ files, written once per test
+    session (about 6 s)."""
     from pcdet_ev.datasets.synthetic.generate import GeneratorConfig
     from pcdet_ev.datasets.synthetic.writer import write_dataset
 
@@ -40,6 +41,7 @@ def tiny_synth_root(tmp_path_factory) -> Path:
         workers=1,
         val=1,
         oracle=True,
+        voxels=True,  # the official voxel/ files (cfgs/ev_waymo_models read them)
         config=config,
         progress=False,
     )

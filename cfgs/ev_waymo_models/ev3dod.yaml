@@ -9,6 +9,7 @@ _BASE_CONFIG_: cfgs/ev_waymo_models/stage1_rcnn.yaml
 DATA_CONFIG:
   BLIND_TIMES: {train: all, test: all}
   EVENTS:
+    SOURCE: voxel         # the official voxel/{N+1:04d}_{j}.npz (raw: grids of raw_events/)
     OUTPUT: [voxels]
 
 MODEL:
