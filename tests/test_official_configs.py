@@ -222,3 +222,15 @@ def test_train_and_test_tools_run_an_official_config(official, tmp_path):
     assert re.search(
         r"--strict_official: \d+ substitution\(s\): MODEL.NAME: CenterPointMM -> Ev3DOD", last
     )
+
+
+def test_the_alias_table_is_in_the_docs():
+    """docs/CONFIGS.md "Official Ev-3DOD configs" lists every alias as MODULE_ALIASES has it."""
+    from helpers import REPO
+
+    text = (REPO / "docs" / "CONFIGS.md").read_text()
+    for (section, name), alias in MODULE_ALIASES.items():
+        ours = f"`{alias.ours}`" if alias.ours else "none"
+        kind = "alias (note)" if alias.same else "substitution"
+        row = f"| `{section}` | `{name}` | {ours} | {kind} | {alias.what} |"
+        assert row in text, row
