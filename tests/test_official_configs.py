@@ -232,5 +232,60 @@ def test_the_alias_table_is_in_the_docs():
     for (section, name), alias in MODULE_ALIASES.items():
         ours = f"`{alias.ours}`" if alias.ours else "none"
         kind = "alias (note)" if alias.same else "substitution"
-        row = f"| `{section}` | `{name}` | {ours} | {kind} | {alias.what} |"
+        fit = "yes" if alias.weights_fit else "no"
+        row = f"| `{section}` | `{name}` | {ours} | {kind} | {fit} | {alias.what} |"
         assert row in text, row
+
+
+def official_lidar_keys() -> list:
+    """(key, shape, dtype) of an official CenterPointMM's LiDAR modules (tests/fixtures)."""
+    from helpers import REPO
+
+    rows = []
+    path = REPO / "tests" / "fixtures" / "official_ev3dod_lidar_keys.txt"
+    for line in path.read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        key, shape, dtype = line.split("\t")
+        dims = tuple(int(d) for d in shape.strip("()").split(",") if d.strip())
+        rows.append((key, dims, getattr(torch, dtype.replace("torch.", ""))))
+    return rows
+
+
+def test_an_official_checkpoint_loads_the_modules_that_match(official, tmp_path):
+    """A checkpoint with the official model's parameter names and shapes (built from the
+    official code): the 3D / 2D backbones and the dense head load by renaming, every tensor
+    where it belongs; the substituted modules' tensors are reported, never loaded."""
+    sets = fixture_set_cfgs("waymo", official["waymo"])
+    cfg = load_config(official["configs"]["waymo/only-position.yaml"], sets, report=print)
+    ds = DATASET.get(cfg.DATA_CONFIG.DATASET)(
+        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False
+    )
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), ds)
+    gen = torch.Generator().manual_seed(0)
+    state = {}
+    for key, shape, dtype in official_lidar_keys():
+        state[key] = (torch.randint(0, 9, shape, generator=gen) if dtype == torch.int64
+                      else torch.randn(shape, generator=gen, dtype=dtype))  # fmt: skip
+    state["camera.img_backbone.img_backbone.patch_embed.proj.weight"] = torch.randn(32, 3, 4, 4)
+    state["lidar.roi_head_ev.shared_fc_layer.0.weight"] = torch.randn(128, 96)
+    ckpt = tmp_path / "official.pth"
+    torch.save({"epoch": 15, "it": 0, "model_state": state, "version": "al3d"}, ckpt)
+    report = model.load_params_from_file(str(ckpt))
+    own = model.state_dict()
+    assert len(report["loaded"]) == 279 and not report["mismatched"]
+    for key, _, _ in official_lidar_keys():
+        ours = "global_step" if key == "lidar.global_step" else key
+        for theirs, mine in (("lidar.backbone3d.", "backbone_3d."),
+                             ("lidar.backbone2d.", "backbone_2d."),
+                             ("lidar.dense_head.", "dense_head.")):  # fmt: skip
+            ours = ours.replace(theirs, mine)
+        assert torch.equal(own[ours], state[key]), key
+    assert "camera.img_backbone.* (1 tensors)" in report["unexpected"]
+    assert "lidar.roi_head_ev.* (1 tensors)" in report["unexpected"]
+    assert any(k.startswith("image_backbone.") for k in report["missing"])
+    assert not any(k.startswith(("backbone_3d.", "backbone_2d.", "dense_head.")) for k in
+                   report["missing"])  # fmt: skip
+    # For evaluation a partial load is refused: the substituted modules have no weights.
+    with pytest.raises(ValueError, match="does not match the model"):
+        model.load_params_for_eval(str(ckpt))

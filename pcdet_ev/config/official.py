@@ -25,6 +25,9 @@ from .errors import ConfigError
 
 __all__ = [
     "MODULE_ALIASES",
+    "OFFICIAL_PARAM_PREFIXES",
+    "is_official_state_dict",
+    "map_official_state_dict",
     "OFFICIAL_DATASETS",
     "OFFICIAL_DETECTORS",
     "OfficialTranslation",
@@ -50,34 +53,58 @@ _WEIGHTS = "the official weights will not fit this part"
 @dataclass(frozen=True)
 class Alias:
     """An official module: its pcdet_ev counterpart (None: dropped), whether it computes the
-    same (alias) or not (substitution), and what differs."""
+    same (alias) or not (substitution), what differs, and whether the official weights load
+    into it (`OFFICIAL_PARAM_PREFIXES`)."""
 
     ours: Optional[str]
     same: bool
     what: str
+    weights_fit: bool = False
 
 
 # (official section, official NAME) -> Alias. Section "MODEL" is MODEL.NAME itself.
 MODULE_ALIASES: Dict[Tuple[str, str], Alias] = {
     ("MODEL", "CenterPointMM"): Alias(
-        "Ev3DOD", False, "LoGoNet stage 1 + LoGoHeadEv -> pcdet_ev's stage 1 + V3D-EF"
+        "Ev3DOD",
+        False,
+        "LoGoNet stage 1 + LoGoHeadEv -> pcdet_ev's stage 1 + V3D-EF (the modules below)",
+        True,
     ),
     ("MODEL", "CenterPointMM_TIME"): Alias(
-        "Ev3DOD", False, "as CenterPointMM, with the window length t as a head input (TIME_INPUT)"
+        "Ev3DOD",
+        False,
+        "as CenterPointMM, with the window length t as a head input (TIME_INPUT)",
+        True,
     ),
     ("MODEL", "CenterPointPC"): Alias(
-        "CenterPoint", False, "the LiDAR-only one-stage detector (no image, no events, no RoI head)"
+        "CenterPoint",
+        False,
+        "the LiDAR-only one-stage detector (no image, no events, no RoI head)",
+        True,
     ),
-    ("VFE", "DynamicMeanVFE"): Alias("MeanVFE", True, "the mean of each voxel's points"),
+    ("VFE", "DynamicMeanVFE"): Alias(
+        "MeanVFE",
+        False,
+        "the mean of each voxel's points: of at most MAX_POINTS_PER_VOXEL of them here, of all "
+        "in the official (no weights)",
+        True,
+    ),
     ("BACKBONE_3D", "Backbone3D_align"): Alias(
-        "VoxelResBackBone8x", False, "LoGoNet's sparse backbone -> the sparse ResNet backbone (8x)"
+        "VoxelResBackBone8x",
+        True,
+        "the same sparse ResNet backbone (8x), parameter for parameter",
+        True,
     ),
     ("BACKBONE_3D", "Backbone3D"): Alias(
         "VoxelBackBone8x", False, "LoGoNet's sparse backbone -> VoxelBackBone8x"
     ),
-    ("MAP_TO_BEV", "HeightCompression"): Alias("HeightCompression", True, "the same"),
-    ("BACKBONE_2D", "Backbone2D"): Alias("BaseBEVBackbone", True, "OpenPCDet's BEV backbone"),
-    ("DENSE_HEAD", "CenterHead"): Alias("CenterHead", True, "the same"),
+    ("MAP_TO_BEV", "HeightCompression"): Alias("HeightCompression", True, "the same", True),
+    ("BACKBONE_2D", "Backbone2D"): Alias(
+        "BaseBEVBackbone", True, "OpenPCDet's BEV backbone, parameter for parameter", True
+    ),
+    ("DENSE_HEAD", "CenterHead"): Alias(
+        "CenterHead", True, "the same, parameter for parameter", True
+    ),
     ("DENSE_HEAD", "CenterHeadIOU"): Alias(
         "CenterHead", False, "CenterHead without the IoU branch (IOU_WEIGHT)"
     ),
@@ -106,6 +133,47 @@ MODULE_ALIASES: Dict[Tuple[str, str], Alias] = {
         "RoI-grid pooled with V0, motion + motion confidence)",
     ),
 }
+
+# An official checkpoint's state_dict prefixes (CenterPointMM: self.lidar / self.camera; the
+# LiDAR modules registered as vfe, backbone3d, map_to_bev, backbone2d, dense_head) -> ours, for
+# the modules whose parameters are the same; the other official prefixes are not loaded.
+OFFICIAL_PARAM_PREFIXES = {
+    "lidar.global_step": "global_step",
+    "lidar.backbone3d.": "backbone_3d.",
+    "lidar.backbone2d.": "backbone_2d.",
+    "lidar.dense_head.": "dense_head.",
+}
+OFFICIAL_SKIPPED_PREFIXES = {
+    "camera.img_backbone.": "the Swin image encoder (ResNetFPN here)",
+    "camera.ev_backbone.": "the Swin event encoder (EventResNetFPN here)",
+    "lidar.roi_head.": "LoGoHead (RGBLiDARRoIHead here)",
+    "lidar.roi_head_ev.": "LoGoHeadEv (V3DEFHead here)",
+}
+
+
+def is_official_state_dict(state: Mapping[str, Any]) -> bool:
+    """True for the state_dict of an official Ev-3DOD model (keys under lidar. / camera.)."""
+    return bool(state) and all(str(k).startswith(("lidar.", "camera.")) for k in state)
+
+
+def map_official_state_dict(state: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, int]]:
+    """An official state_dict -> (the tensors of the same modules under pcdet_ev's names,
+    {official prefix: count} of those not loaded: the substituted modules' and any other)."""
+    mapped: Dict[str, Any] = {}
+    skipped: Dict[str, int] = {}
+    for key, value in state.items():
+        for theirs, ours in OFFICIAL_PARAM_PREFIXES.items():
+            if key == theirs or (theirs.endswith(".") and key.startswith(theirs)):
+                mapped[ours + key[len(theirs) :]] = value
+                break
+        else:
+            prefix = next(
+                (p for p in OFFICIAL_SKIPPED_PREFIXES if key.startswith(p)),
+                ".".join(key.split(".")[:2]) + ".",
+            )
+            skipped[prefix] = skipped.get(prefix, 0) + 1
+    return mapped, skipped
+
 
 # DATA_CONFIG keys copied as they are (the same meaning here).
 _DATA_KEYS = (
@@ -193,7 +261,8 @@ class _Translator:
             self.note(f"{path}.NAME", f"{name} -> {alias.ours} ({alias.what})")
         else:
             target = alias.ours or "none"
-            self.substitute(f"{path}.NAME", f"{name} -> {target}: {alias.what}; {_WEIGHTS}")
+            weights = "" if alias.weights_fit else f"; {_WEIGHTS}"
+            self.substitute(f"{path}.NAME", f"{name} -> {target}: {alias.what}{weights}")
         return alias.ours
 
     # ------------------------------------------------------------------------------ data

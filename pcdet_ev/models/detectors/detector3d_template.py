@@ -444,13 +444,28 @@ class Detector3DTemplate(nn.Module):
         pre_trained_path: Optional[str] = None,
     ) -> Dict[str, List[str]]:
         """Loads `model_state` (or a bare state dict) non-strictly; logs and returns the report
-        of missing, unexpected and shape-mismatched keys."""
+        of missing, unexpected and shape-mismatched keys. An official Ev-3DOD checkpoint (keys
+        under lidar. / camera.) has the modules whose parameters are the same renamed onto
+        ours (pcdet_ev.config.official.OFFICIAL_PARAM_PREFIXES: the 3D and 2D backbones and
+        the dense head); the substituted modules' tensors are reported as unexpected."""
+        from ...config.official import is_official_state_dict, map_official_state_dict
+
         logger = logger or logging.getLogger(__name__)
         checkpoint = self._read_checkpoint(filename, to_cpu)
         model_state = checkpoint.get("model_state", checkpoint)
         version = checkpoint.get("version", None)
         logger.info("==> Loading parameters from %s (version %s)", filename, version)
+        skipped: Dict[str, int] = {}
+        if isinstance(model_state, Mapping) and is_official_state_dict(model_state):
+            model_state, skipped = map_official_state_dict(model_state)
+            logger.info(
+                "official Ev-3DOD checkpoint: %d tensors renamed onto pcdet_ev's modules; not "
+                "loaded (modules pcdet_ev substitutes): %s",
+                len(model_state),
+                ", ".join(f"{p} ({n})" for p, n in skipped.items()) or "none",
+            )
         report = self._load_state_dict(model_state)
+        report["unexpected"] += [f"{p}* ({n} tensors)" for p, n in skipped.items()]
         for kind in ("missing", "unexpected", "mismatched"):
             if report[kind]:
                 shown = ", ".join(report[kind][:10])
