@@ -404,6 +404,33 @@ def small_training_step(cfg) -> None:
     head.TARGET_CONFIG.ROI_PER_IMAGE = 32
 
 
+def train_step_and_predict(cfg, dataset_cls) -> tuple:
+    """Builds cfg's model on dataset_cls (train and test splits of cfg.DATA_CONFIG), runs one
+    training step (finite loss, backward) and one eval forward of a test sample; returns
+    (the first prediction dict (Ev3DOD: of the first blind time), the predictions, the test
+    batch)."""
+    import torch
+
+    from pcdet_ev.datasets import DatasetTemplate
+    from pcdet_ev.models import build_network, load_data_to_gpu
+
+    train_set = dataset_cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES,
+                            training=True)  # fmt: skip
+    torch.manual_seed(0)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
+    ret, _, _ = model(batch)
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"])
+    model.eval()
+    test_set = dataset_cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES,
+                           training=False)  # fmt: skip
+    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
+    with torch.no_grad():
+        preds, _ = model(batch)
+    return preds[0][0] if isinstance(preds[0], list) else preds[0], preds, batch
+
+
 # -------------------------------------------- blind-time scenes with known kinematics (baselines)
 SCENE_BOX_SIZES = {
     "Vehicle": (4.5, 1.9, 1.6),

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import small_training_step, train_step_and_predict
 from official_configs import (
     fixture_set_cfgs,
     write_official_configs,
@@ -22,8 +23,7 @@ from official_configs import (
 
 from pcdet_ev.config import ConfigError, ConfigFileNotFoundError, load_config
 from pcdet_ev.config.official import MODULE_ALIASES, translate_official_config
-from pcdet_ev.datasets import DatasetTemplate
-from pcdet_ev.models import build_network, load_data_to_gpu
+from pcdet_ev.models import build_network
 from pcdet_ev.registry import DATASET
 
 
@@ -42,24 +42,8 @@ def build_and_run(path: Path, root: Path, dataset: str) -> tuple:
     (config, printed lines)."""
     lines: list = []
     cfg = load_config(path, fixture_set_cfgs(dataset, root), report=lines.append)
-    head = cfg.MODEL.get("EVENT_ROI_HEAD")
-    if head is not None:  # tests/helpers.small_training_step, on the loaded config
-        cfg.DATA_CONFIG.BLIND_TIMES.train = 2
-        head.TARGET_CONFIG.ROI_PER_IMAGE = 32
-    cls = DATASET.get(cfg.DATA_CONFIG.DATASET)
-    torch.manual_seed(0)
-    train_set = cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True)
-    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
-    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
-    ret, _, _ = model(batch)
-    ret["loss"].backward()
-    assert torch.isfinite(ret["loss"])
-    model.eval()
-    test_set = cls(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False)
-    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
-    with torch.no_grad():
-        preds, _ = model(batch)
-    first = preds[0][0] if isinstance(preds[0], list) else preds[0]
+    small_training_step(cfg)
+    first, _, _ = train_step_and_predict(cfg, DATASET.get(cfg.DATA_CONFIG.DATASET))
     assert first["pred_boxes"].shape[1] == 7
     return cfg, lines
 

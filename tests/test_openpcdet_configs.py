@@ -13,7 +13,7 @@ import pytest
 import torch
 import yaml
 from easydict import EasyDict
-from helpers import small_training_step
+from helpers import small_training_step, train_step_and_predict
 
 from pcdet_ev.config import ROOT_DIR, ConfigError, cfg_from_list, cfg_from_yaml_file
 from pcdet_ev.datasets import DatasetTemplate, EvWaymoDataset
@@ -182,21 +182,5 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     cfg = cfg_from_yaml_file(path)
     cfg_from_list(["DATA_CONFIG.DATA_PATH", str(tiny_synth_root)], cfg)
     small_training_step(cfg)
-    train_set = EvWaymoDataset(
-        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=True
-    )
-    torch.manual_seed(0)
-    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), train_set)
-    batch = load_data_to_gpu(DatasetTemplate.collate_batch([train_set[0]]), "cpu")
-    ret, _, _ = model(batch)
-    ret["loss"].backward()
-    assert torch.isfinite(ret["loss"])
-    model.eval()
-    test_set = EvWaymoDataset(
-        dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, training=False
-    )
-    batch = load_data_to_gpu(DatasetTemplate.collate_batch([test_set[0]]), "cpu")
-    with torch.no_grad():
-        preds, _ = model(batch)
-    first = preds[0][0] if isinstance(preds[0], list) else preds[0]  # Ev3DOD: one per t
+    first, _, _ = train_step_and_predict(cfg, EvWaymoDataset)
     assert first["pred_boxes"].shape[1] == 7

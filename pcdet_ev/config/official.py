@@ -200,6 +200,17 @@ _DROPPED_STEPS = {
 _OFFICIAL_3D_CHANNELS = (16, 32, 64, 128)
 # Point features only the official multi-sweep loader adds (absent from one sweep's files).
 _SWEEP_FEATURES = ("offset", "frameid")
+# The official event head's TARGET_CONFIG / LOSS_WEIGHTS keys -> V3DEFHead's.
+_EVENT_TARGET_KEYS = (
+    ("ROI_PER_IMAGE", "ROI_PER_IMAGE"),
+    ("CLS_FG_THRESH", "CONF_IOU_HIGH"),
+    ("CLS_BG_THRESH", "CONF_IOU_LOW"),
+)
+_EVENT_LOSS_KEYS = (
+    ("rcnn_reg_weight", "REG_WEIGHT"),
+    ("rcnn_cls_weight", "SCORE_WEIGHT"),
+    ("rcnn_corner_weight", "CORNER_WEIGHT"),
+)
 _CENTER_HEADS = ("center", "center_z", "dim", "rot")
 _ROI_HEAD_KEYS = ("CLASS_AGNOSTIC", "SHARED_FC", "CLS_FC", "REG_FC", "DP_RATIO")
 
@@ -522,24 +533,14 @@ class _Translator:
             if key in official_head and key != "CLASS_AGNOSTIC":
                 head[key] = copy.deepcopy(official_head[key])
         self.roi_grid_pool(official_head.get("ROI_GRID_POOL") or {}, head, path)
-        tc = official_head.get("TARGET_CONFIG") or {}
-        targets = head.setdefault("TARGET_CONFIG", EasyDict())
-        for theirs, mine in (
-            ("ROI_PER_IMAGE", "ROI_PER_IMAGE"),
-            ("CLS_FG_THRESH", "CONF_IOU_HIGH"),
-            ("CLS_BG_THRESH", "CONF_IOU_LOW"),
-        ):
-            if theirs in tc:
-                targets[mine] = tc[theirs]
+        _copy_renamed(
+            official_head.get("TARGET_CONFIG") or {},
+            head.setdefault("TARGET_CONFIG", EasyDict()),
+            _EVENT_TARGET_KEYS,
+        )
         lc = (official_head.get("LOSS_CONFIG") or {}).get("LOSS_WEIGHTS") or {}
         losses = head.setdefault("LOSS_CONFIG", EasyDict())
-        for theirs, mine in (
-            ("rcnn_reg_weight", "REG_WEIGHT"),
-            ("rcnn_cls_weight", "SCORE_WEIGHT"),
-            ("rcnn_corner_weight", "CORNER_WEIGHT"),
-        ):
-            if theirs in lc:
-                losses[mine] = lc[theirs]
+        _copy_renamed(lc, losses, _EVENT_LOSS_KEYS)
         codes = lc.get("code_weights")
         if codes is not None and len(codes) == 7:
             losses.CODE_WEIGHTS = [codes[0], codes[1], codes[2], codes[6]]
@@ -562,6 +563,13 @@ class _Translator:
         for key in ("EV_SCORE_THRESH", "OUTPUT_RAW_SCORE"):
             if key in official:
                 self.note(f"MODEL.POST_PROCESSING.{key}", f"{official[key]!r}: not read")
+
+
+def _copy_renamed(src: Mapping, dst: EasyDict, pairs: Tuple[Tuple[str, str], ...]) -> None:
+    """dst[ours] = src[theirs] for each (theirs, ours) pair src has."""
+    for theirs, ours in pairs:
+        if theirs in src:
+            dst[ours] = src[theirs]
 
 
 def _template(folder: str, file: str) -> EasyDict:
