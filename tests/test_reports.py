@@ -247,6 +247,17 @@ def test_cli_end_to_end_in_process(tmp_path, capsys):
     methods = [r.split("|")[1].strip() for r in rows[1:]]
     assert methods == ["hold_file", "online_hold", "online_const_velocity", "offline_box_interp"]
     doc = json.loads((out / "metrics.json").read_text())
+    # The evaluation slices: in metrics.json per method, in table.md, one plot per slice.
+    from pcdet_ev.evaluation.slices import SLICE_BINS
+
+    assert list(doc["slices"]) == methods and set(doc["slices"]["hold_file"]) == {
+        *SLICE_BINS, "births"
+    }  # fmt: skip
+    total = sum(doc["slices"]["hold_file"]["range"][b]["boxes"] for b in SLICE_BINS["range"])
+    for name, bins in SLICE_BINS.items():
+        assert sum(doc["slices"]["online_hold"][name][b]["boxes"] for b in bins) == total
+    assert "### track_age: mAPH L2" in (out / "table.md").read_text()
+    assert (out / "plots" / "slices_track_age.png").is_file()
     assert doc["meta"]["class_names"] == ["Vehicle", "Pedestrian"]
     assert doc["meta"]["counts"]["pairs"] == 60
     assert len(doc["meta"]["gt_files"]) == 2
@@ -263,7 +274,8 @@ def test_cli_end_to_end_in_process(tmp_path, capsys):
     assert cv["per_time"]["0.9"][veh] == pytest.approx((2 / 3) ** 2, abs=1e-5)
     assert (out / "table.md").read_text().startswith("| Method |")
     if importlib.util.find_spec("matplotlib") is not None:
-        assert len(list((out / "plots").glob("*.png"))) == 3
+        assert len(list((out / "plots").glob("AP_vs_time_*.png"))) == 3
+        assert len(list((out / "plots").glob("slices_*.png"))) == len(SLICE_BINS)
 
 
 def test_gt_annos_as_an_object_array_read_like_the_list(tmp_path):

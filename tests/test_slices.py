@@ -124,3 +124,20 @@ def test_a_bin_ignores_the_boxes_of_the_others():
     assert ce["centre_error_t09"]["median"] == pytest.approx(1.0)
     far = evaluate_slices(infos, shifted(4.0), class_names=["Vehicle"])["range"]["0-30"]
     assert far["centre_error_t09"]["matched"] == 0 and far["centre_error_t09"]["missed"] > 0
+
+
+def test_a_false_positive_is_charged_to_the_bin_of_its_nearest_object():
+    """A false vehicle 3 m from the static vehicle in every (frame, t), scored above the true
+    ones: the static bin's precision drops, the cruising and manoeuvring bins keep 1."""
+    infos = scene()
+    preds = perfect_predictions(infos)
+    for p in preds:
+        static = p["boxes_lidar"][0].copy()
+        static[1] += 3.0
+        p["name"] = np.append(p["name"], "Vehicle")
+        p["score"] = np.append(p["score"], 2.0)
+        p["boxes_lidar"] = np.vstack([p["boxes_lidar"], static])
+    res = evaluate_slices(infos, preds, class_names=["Vehicle"])
+    assert res["motion"]["static"]["mAPH_L2"] < 0.9
+    assert res["motion"]["cruising"]["mAPH_L2"] == pytest.approx(1.0)
+    assert res["motion"]["manoeuvring"]["mAPH_L2"] == pytest.approx(1.0)

@@ -33,6 +33,8 @@ from pcdet_ev.evaluation.blind_time import (
     time_to_index,
 )
 from pcdet_ev.evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
+from pcdet_ev.evaluation.slice_reports import format_slices_tables, plot_slices
+from pcdet_ev.evaluation.slices import evaluate_slices
 from pcdet_ev.utils.cli import (
     add_debug_argument,
     add_overwrite_argument,
@@ -145,6 +147,11 @@ def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
         "--label-steps", type=int, default=10, help="label times per info (10: 100 FPS; 0: any)"
     )
     parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument(
+        "--no-slices",
+        action="store_true",
+        help="skip the evaluation slices (track age, motion, hold, ego, range, births)",
+    )
     add_overwrite_argument(parser)
     add_debug_argument(parser)
     return parser.parse_args(argv)
@@ -172,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
     if args.method is not None and len(args.method) != len(args.pred):
         raise ValueError(f"--method: {len(args.method)} names for {len(args.pred)} --pred files")
     results: Dict[str, Any] = {}
+    predictions: Dict[str, Any] = {}
     first_predictions = None
     for i, path in enumerate(args.pred):
         loaded = load_predictions(path)
@@ -182,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--method: the name '{name}' is used twice")
         try:
             results[name] = _evaluate(gt_infos, loaded["predictions"], args.classes, times, name)
+            predictions[name] = loaded["predictions"]
         except ValueError as err:
             raise ValueError(f"--pred {path}: {err}") from err
     if args.baselines:
@@ -193,21 +202,36 @@ def run(args: argparse.Namespace) -> int:
             for w in caught:
                 print(f"warning: {name}: {w.message}", file=sys.stderr)
             results[name] = _evaluate(gt_infos, preds, args.classes, times, name)
+            predictions[name] = preds
+    slices = None
+    if not args.no_slices:
+        period_us = args.period_ms * 1000.0
+        slices = {
+            name: evaluate_slices(gt_infos, preds, args.classes, times, period_us=period_us)
+            for name, preds in predictions.items()
+        }
     table = format_results_table(results, args.classes)
     print(table)
     mark_output_dir(out, MARKER)
-    (out / "table.md").write_text(table + "\n")
+    text = table
+    if slices:
+        text += "\n\n## Slices (GT boxes by situation; docs/EVALUATION.md)\n\n"
+        text += format_slices_tables(slices)
+        print(f"slices (track age, motion, hold, ego, range, births): {out / 'table.md'}")
+    (out / "table.md").write_text(text + "\n")
     meta = {
         "gt_files": [str(p) for p in _gt_files(args.gt)],
         "pred_files": list(args.pred),
         "baselines_from": args.pred[0] if args.baselines else None,
         "command": "tools/eval_predictions.py",
     }
-    metrics_path = write_metrics_json(out / "metrics.json", results, meta)
+    metrics_path = write_metrics_json(out / "metrics.json", results, meta, slices)
     print(f"wrote {metrics_path}")
     if not args.no_plots:
         try:
             paths = plot_ap_vs_time(results, out / "plots", args.classes, period_ms=args.period_ms)
+            if slices:
+                paths += plot_slices(slices, out / "plots")
             print(f"wrote {len(paths)} plots to {out / 'plots'}")
         except ImportError as err:
             print(f"warning: plots skipped: {err}", file=sys.stderr)

@@ -56,6 +56,11 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
     parser.add_argument(
         "--save_to_file", action="store_true", help="also write final_result/data/predictions.pkl"
     )
+    parser.add_argument(
+        "--no_slices",
+        action="store_true",
+        help="skip the evaluation slices (track age, motion, hold, ego, range, births)",
+    )
     add_set_argument(parser)
     return parser.parse_args(argv)
 
@@ -119,6 +124,7 @@ def main(argv: Optional[list] = None) -> None:
             show_progress=not args.no_progress,
             oracle_cache_dir=oracle_cache_dir(args),
             track_prior_cache_dir=track_prior_cache_dir(args),
+            slices=not args.no_slices,
         )
         if scores is not None:
             active = scores["active_time"]["pooled"]

@@ -127,9 +127,12 @@ def _gt_counts(counts: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def metrics_document(
-    results: Mapping[str, Mapping[str, Any]], meta: Optional[Mapping[str, Any]] = None
+    results: Mapping[str, Mapping[str, Any]],
+    meta: Optional[Mapping[str, Any]] = None,
+    slices: Optional[Mapping[str, Mapping[str, Any]]] = None,
 ) -> Dict[str, Any]:
-    """The metrics.json content as a dict (docs/EVALUATION.md). All methods must have been
+    """The metrics.json content as a dict (docs/EVALUATION.md); `slices` ({method:
+    evaluate_slices result}) is added as its "slices" block. All methods must have been
     evaluated on the same GT (classes, times, frame and box counts), else ValueError."""
     _check_results(results)
     first_method, first = next(iter(results.items()))
@@ -162,20 +165,26 @@ def metrics_document(
         "counts": _jsonable(reference[2]),
     }
     doc_meta.update(_jsonable(dict(meta or {})))
-    return {
+    doc = {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "meta": doc_meta,
         "methods": methods,
     }
+    if slices:
+        doc["slices"] = _jsonable({str(m): dict(s) for m, s in slices.items()})
+    return doc
 
 
 def write_metrics_json(
-    path: PathLike, results: Mapping[str, Mapping[str, Any]], meta: Optional[Mapping] = None
+    path: PathLike,
+    results: Mapping[str, Mapping[str, Any]],
+    meta: Optional[Mapping] = None,
+    slices: Optional[Mapping[str, Mapping[str, Any]]] = None,
 ) -> Path:
     """Writes metrics.json (docs/EVALUATION.md schema) and returns its path; meta entries are
-    added to (and may override) the meta block."""
-    doc = metrics_document(results, meta)
+    added to (and may override) the meta block; `slices` gives the "slices" block."""
+    doc = metrics_document(results, meta, slices)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -209,7 +218,7 @@ def read_metrics_json(path: PathLike) -> Dict[str, Any]:
             "class_names": list(meta.get("class_names", [])),
             "times": [float(t) for t in res["per_time"]],
         }
-    return {"meta": meta, "results": results}
+    return {"meta": meta, "results": results, "slices": doc.get("slices", {})}
 
 
 def _matplotlib():

@@ -18,11 +18,14 @@ from the GT alone (the 100 FPS infos of the split, their `obj_ids` and the LiDAR
   ``unknown`` (no poses);
 - ``range``: xy distance of the box centre from the LiDAR: ``0-30``, ``30-50``, ``>=50`` m.
 
-Per bin: mAPH L2 over the bin's boxes, the other boxes "don't care": they are no FNs, and a
-detection that belongs to one of them (its best same-class 3D IoU at the class's Waymo
-threshold is with a box outside the bin) is dropped, neither TP nor FP (Waymo's own difficulty
-levels would count it a TP, which lets a bin whose boxes are all missed score above 0); the
-mean is over the classes with boxes in the bin. Also the median / p90
+Per bin: mAPH L2 over the bin's boxes, the other boxes "don't care": they are no FNs, and the
+detections that belong to them are dropped, neither TP nor FP. A detection belongs to the box
+of its best same-class 3D IoU at the class's Waymo threshold, or, matching none (a false
+positive), to the same-class box with the nearest centre, so each bin is charged the false
+positives around its own objects (with no same-class box in the frame: every bin). Waymo's own
+difficulty levels would instead count a detection on a box outside the bin as a TP, which lets
+a bin whose boxes are all missed score above 0. The mean is over the classes with boxes in
+the bin. Also the median / p90
 centre error at t = 0.9 of the bin's boxes (distance to the nearest same-class detection of
 score >= ``score_thresh`` within ``max_error`` m; farther or none: missed, counted). ``births``
 gives the recall of blind-time births (boxes of objects absent at t = 0): a same-class detection
@@ -213,9 +216,11 @@ def slice_labels(
 
 
 def _dont_care(gt, det, mask) -> Tuple[Dict[str, np.ndarray], Dict[str, np.ndarray]]:
-    """(the bin's GT, the detections without those that belong to a box outside the bin: best
-    same-class 3D IoU, at the class's Waymo threshold, with an outside box rather than a bin
-    box). The outside boxes are then neither FNs nor the cause of FPs."""
+    """(the bin's GT, the detections that belong to the bin): a detection belongs to the box
+    of its best same-class 3D IoU at the class's Waymo threshold, or, matching none, to the
+    same-class box with the nearest centre (a false positive is charged to the bin of the
+    object it is nearest to); with no same-class box in the frame, to every bin. The boxes
+    outside the bin are then neither FNs nor the cause of FPs."""
     from ..ops.iou3d_nms import boxes_iou3d
 
     inside = {k: np.asarray(v)[mask] for k, v in gt.items()}
@@ -227,9 +232,13 @@ def _dont_care(gt, det, mask) -> Tuple[Dict[str, np.ndarray], Dict[str, np.ndarr
     same = np.asarray(det["name"])[:, None] == np.asarray(gt["name"])[None, :]
     thresh = np.array([IOU_THRESHOLDS.get(str(n), 0.5) for n in gt["name"]])[None, :]
     iou = np.where(same & (iou >= thresh), iou, 0.0)
-    best_out = np.where(~mask[None, :], iou, 0.0).max(axis=1) if (~mask).any() else 0.0
-    best_in = np.where(mask[None, :], iou, 0.0).max(axis=1) if mask.any() else 0.0
-    keep = ~((best_out > 0) & (best_out >= best_in))
+    matched = iou.max(axis=1) > 0
+    owner = np.argmax(iou, axis=1)
+    dist = np.linalg.norm(boxes.reshape(len(boxes), -1)[:, None, :3] - gboxes[None, :, :3], axis=2)
+    nearest = np.argmin(np.where(same, dist, np.inf), axis=1)
+    owner = np.where(matched, owner, nearest)
+    has_same = same.any(axis=1)
+    keep = ~has_same | mask[owner]
     return inside, {k: np.asarray(v)[keep] for k, v in det.items()}
 
 

@@ -34,6 +34,8 @@ from ..evaluation.baselines import (
 )
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
+from ..evaluation.slice_reports import format_slices_tables, plot_slices
+from ..evaluation.slices import evaluate_slices
 from ..models.builder import load_data_to_gpu
 from ..utils.safe_pickle import dump_pickle_atomic, load_pickle
 from .distributed import gather_objects, get_dist_info, unwrap_model
@@ -182,23 +184,35 @@ def score_predictions(
     methods: Optional[List[str]] = None,
     oracle: Optional[List[Mapping[str, Any]]] = None,
     model_name: Optional[str] = None,
+    slices: bool = False,
+    period_us: float = 100000.0,
 ) -> Dict[str, Any]:
     """{'active_time': Waymo metrics at t = 0, 'blind_time': {method: evaluate_blind_time
     result}} of the predictions `annos`: their t = 0 entries give the active-time metrics and
     the baselines; with `model_name` (a blind-time detector) all of them are scored as that
-    method too. The `oracle_sensor` predictions are scored when given."""
+    method too. The `oracle_sensor` predictions are scored when given. With `slices`, also
+    'slices': {method: evaluate_slices result}."""
     active_annos = [a for a in annos if int(a.get("time_index", 0)) == 0]
     active = evaluate_blind_time(infos, active_annos, class_names, times=[0.0], warn=False)
     detections = {a["frame_id"]: a for a in active_annos}
-    blind = {}
+    predictions: Dict[str, List[Mapping[str, Any]]] = {}
     if model_name is not None:
-        blind[model_name] = evaluate_blind_time(infos, annos, class_names, warn=False)
+        predictions[model_name] = annos
     for name in methods or list(BASELINE_METHODS):
-        preds = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
-        blind[name] = evaluate_blind_time(infos, preds, class_names, warn=False)
+        predictions[name] = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
     if oracle is not None:
-        blind["oracle_sensor"] = evaluate_blind_time(infos, oracle, class_names, warn=False)
-    return {"active_time": active, "blind_time": blind}
+        predictions["oracle_sensor"] = oracle
+    blind = {
+        name: evaluate_blind_time(infos, preds, class_names, warn=False)
+        for name, preds in predictions.items()
+    }
+    scores: Dict[str, Any] = {"active_time": active, "blind_time": blind}
+    if slices:
+        scores["slices"] = {
+            name: evaluate_slices(infos, preds, class_names, period_us=period_us)
+            for name, preds in predictions.items()
+        }
+    return scores
 
 
 def cached_oracle_predictions(
@@ -244,8 +258,10 @@ def eval_one_epoch(
     show_progress: bool = True,
     oracle_cache_dir: Optional[Path] = None,
     track_prior_cache_dir: Optional[Path] = None,
+    slices: bool = True,
 ) -> Optional[Dict[str, Any]]:
-    """Predicts, gathers, scores and writes the reports; returns the scores on rank 0.
+    """Predicts, gathers, scores and writes the reports (with `slices` the evaluation slices
+    too); returns the scores on rank 0.
 
     A blind-time detector (one with `BLIND_TIME_METHOD`, e.g. Ev3DOD: "ev3dod") predicts every
     (frame, t) and is scored beside the baselines built from its own t = 0 boxes."""
@@ -289,7 +305,15 @@ def eval_one_epoch(
         oracle = cached_oracle_predictions(
             model, dataset, device, active_annos, oracle_cache_dir, logger, show_progress
         )
-    scores = score_predictions(dataset.infos, annos, class_names, oracle=oracle, model_name=method)
+    scores = score_predictions(
+        dataset.infos,
+        annos,
+        class_names,
+        oracle=oracle,
+        model_name=method,
+        slices=slices,
+        period_us=float(getattr(dataset, "period_us", 100000.0)),
+    )
     active = scores["active_time"]["pooled"]
     logger.info(
         "active time (t = 0): %s",
@@ -303,6 +327,11 @@ def eval_one_epoch(
         f"## Blind time (t = 0 ... 0.9): {source} baselines from the detector's t = 0 boxes\n\n"
         f"{table_blind}\n"
     )
+    if "slices" in scores:
+        text += (
+            "\n## Slices (GT boxes by situation; docs/EVALUATION.md)\n\n"
+            f"{format_slices_tables(scores['slices'])}\n"
+        )
     (result_dir / "table.md").write_text(text)
     logger.info("\n%s", text)
     write_metrics_json(
@@ -315,7 +344,10 @@ def eval_one_epoch(
             "recall": {k: v / gt for k, v in recall.items() if k != "gt"},
             "seconds_per_frame": merged["seconds"] / max(frames, 1) * world,
         },
+        slices=scores.get("slices"),
     )
     plot_ap_vs_time(scores["blind_time"], result_dir / "plots", class_names)
+    if "slices" in scores:
+        plot_slices(scores["slices"], result_dir / "plots")
     logger.info("results written to %s", result_dir)
     return scores
