@@ -301,6 +301,10 @@ def test_train_then_test_ev3dod(tiny_ev3dod_run, tiny_synth_root, oracle_cache, 
     }
     per_t = doc["methods"]["ev3dod"]
     assert np.isfinite(per_t["pooled"]["mAPH_L2"])
+    # the evaluation slices of every method, in metrics.json, table.md and the plots
+    assert set(doc["slices"]) == set(doc["methods"])
+    assert "## Slices" in (metrics.parent / "table.md").read_text()
+    assert (metrics.parent / "plots" / "slices_hold.png").is_file()
     # oracle_sensor cached for the next run (or read from the track-fusion test's)
     _, cached = oracle_cache_use(out)
     assert cached.parent == oracle_cache and cached.is_file()
