@@ -115,3 +115,21 @@ def test_true_motion_ceiling_moves_matched_boxes_onto_their_objects():
         off = 0.4 * np.array([np.cos(dth), np.sin(dth)])
         assert np.allclose(p["boxes_lidar"][1][:2], annos[k]["gt_boxes_lidar"][1][:2] + off)
         assert np.allclose(p["boxes_lidar"][2], boxes[2])  # unmatched: held
+
+
+def test_tracker_slices_benchmark_prints_every_bin(tiny_synth_root, capsys, monkeypatch):
+    """benchmarks/tracker_slices.py on the tiny synthetic root: one row per bin of its three
+    slices, the box counts adding up to the same total in each."""
+    monkeypatch.syspath_prepend(str(BENCH.parent))
+    spec = importlib.util.spec_from_file_location(
+        "tracker_slices", BENCH.parent / "tracker_slices.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(["--root", str(tiny_synth_root), "--split", "train"])
+    rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| ")]
+    totals = {}
+    for r in rows[1:]:  # the header, then one row per bin (the |---| line starts otherwise)
+        totals[r[1].strip()] = totals.get(r[1].strip(), 0) + int(r[3])
+    assert set(totals) == {"track_age", "motion", "ego"} and len(set(totals.values())) == 1
+    assert next(iter(totals.values())) > 0

@@ -221,18 +221,21 @@ def read_metrics_json(path: PathLike) -> Dict[str, Any]:
     return {"meta": meta, "results": results, "slices": doc.get("slices", {})}
 
 
-def _matplotlib():
+def agg_figure_classes():
+    """(matplotlib's Figure, FigureCanvasAgg): drawing without pyplot, a display or a global
+    backend; ImportError naming the extra when matplotlib is missing."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:
         raise ImportError(
-            "plot_ap_vs_time needs matplotlib: pip install 'pcdet_ev[viz]' (or matplotlib)"
+            "the blind-time plots need matplotlib: pip install 'pcdet_ev[viz]' (or matplotlib)"
         ) from err
     return Figure, FigureCanvasAgg
 
 
-def _safe_name(name: str) -> str:
+def safe_file_name(name: str) -> str:
+    """`name` with every character but letters, digits, '-' and '_' replaced by '_'."""
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
 
 
@@ -252,11 +255,11 @@ def plot_ap_vs_time(
     """
     _check_results(results)
     names = _class_names(results, class_names)
-    Figure, FigureCanvasAgg = _matplotlib()
+    Figure, FigureCanvasAgg = agg_figure_classes()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     short = _SHORT_LEVEL.get(level, level)
-    panels = [(cls, metric_key(cls, level, kind), _safe_name(cls)) for cls in names]
+    panels = [(cls, metric_key(cls, level, kind), safe_file_name(cls)) for cls in names]
     panels.append((f"mean of {', '.join(names)}", mean_key(level, kind), "mean"))
     paths = []
     for title, key, stem in panels:

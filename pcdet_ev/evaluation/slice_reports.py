@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any, List, Mapping
 
-from .reports import PathLike, _matplotlib, _safe_name
+from .reports import PathLike, agg_figure_classes, safe_file_name
 from .slices import SLICE_BINS
 
 __all__ = ["format_slices_tables", "plot_slices"]
@@ -60,7 +60,7 @@ def format_slices_tables(slices: Mapping[str, Mapping[str, Any]]) -> str:
 def plot_slices(slices: Mapping[str, Mapping[str, Any]], out_dir: PathLike) -> List[Path]:
     """A grouped bar chart of mAPH L2 per bin per method for each slice
     (``slices_{slice}.png``); empty bins are left out. Returns the paths."""
-    Figure, FigureCanvasAgg = _matplotlib()
+    Figure, FigureCanvasAgg = agg_figure_classes()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -87,7 +87,7 @@ def plot_slices(slices: Mapping[str, Mapping[str, Any]], out_dir: PathLike) -> L
         ax.grid(True, axis="y", alpha=0.3)
         ax.legend(fontsize=7)
         fig.tight_layout()
-        path = out / f"slices_{_safe_name(name)}.png"
+        path = out / f"slices_{safe_file_name(name)}.png"
         fig.savefig(path)
         paths.append(path)
     return paths
