@@ -350,3 +350,22 @@ def test_cli_errors_are_one_line_with_exit_code_2(tmp_path, capsys, case, match)
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("error: ")
     assert re.search(match, err[0]), err[0]
+
+
+def test_drop_last_frame_scores_the_frames_test_py_scores(tmp_path, capsys):
+    """A test.py result.pkl has no predictions for each sequence's last frame (DROP_LAST_FRAME):
+    without --drop-last-frame the tool warns, with the hint; with it those frames are left out."""
+    gt_paths, pred_path = write_fixture(tmp_path)
+    preds = pickle.loads(pred_path.read_bytes())
+    last = {p["frame_id"] for p in preds if p["frame_id"].endswith("_002")}
+    pred_path.write_bytes(pickle.dumps([p for p in preds if p["frame_id"] not in last]))
+    args = ["--gt", str(tmp_path), "--pred", str(pred_path), "--classes", "Vehicle",
+            "Pedestrian", "--no-plots", "--no-slices"]  # fmt: skip
+    assert _tool().main([*args, "--out", str(tmp_path / "all")]) == 0
+    err = capsys.readouterr().err
+    assert "have no prediction" in err and "--drop-last-frame" in err
+    assert _tool().main([*args, "--out", str(tmp_path / "dropped"), "--drop-last-frame"]) == 0
+    assert "have no prediction" not in capsys.readouterr().err
+    full = json.loads((tmp_path / "all" / "metrics.json").read_text())["meta"]["counts"]
+    kept = json.loads((tmp_path / "dropped" / "metrics.json").read_text())["meta"]["counts"]
+    assert kept["frames"] == full["frames"] - len(gt_paths) == len(gt_paths) * 2

@@ -71,10 +71,15 @@ def _gt_files(paths: Sequence[str]) -> List[Path]:
 
 
 def load_gt_infos(
-    paths: Sequence[str], label_steps: Optional[int] = 10, period_us: float = 100000.0
+    paths: Sequence[str],
+    label_steps: Optional[int] = 10,
+    period_us: float = 100000.0,
+    drop_last_frame: bool = False,
 ) -> List[dict]:
     """100 FPS info dicts from pickles of info lists (or folders holding them), in order; each
-    info has `label_steps` label times (None: any), matching its time_stamp_at_t if present."""
+    info has `label_steps` label times (None: any), matching its time_stamp_at_t if present.
+    drop_last_frame: each file's last info left out, as the loaders' DROP_LAST_FRAME (what
+    tools/test.py evaluates)."""
     infos: List[dict] = []
     for path in _gt_files(paths):
         data = _load_pickle(path, "--gt")
@@ -84,6 +89,8 @@ def load_gt_infos(
                 f"*_interpolate_fov_bbox_lidar_check.pkl), got {type(data).__name__}"
             )
         data = [annos_as_list(info) for info in data]
+        if drop_last_frame:
+            data = data[:-1]
         try:
             num_label_steps(data)
         except ValueError as err:
@@ -146,6 +153,12 @@ def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument(
         "--label-steps", type=int, default=10, help="label times per info (10: 100 FPS; 0: any)"
     )
+    parser.add_argument(
+        "--drop-last-frame",
+        action="store_true",
+        help="leave out each --gt file's last frame, as the loaders' DROP_LAST_FRAME (the "
+        "frames tools/test.py evaluates: use it for a test.py result.pkl)",
+    )
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument(
         "--no-slices",
@@ -162,13 +175,21 @@ def _evaluate(gt_infos, predictions, classes, times, label) -> Dict[str, Any]:
         warnings.simplefilter("always")
         result = evaluate_blind_time(gt_infos, predictions, classes, times)
     for w in caught:
-        print(f"warning: {label}: {w.message}", file=sys.stderr)
+        hint = ""
+        if "have no prediction" in str(w.message):
+            hint = (
+                " (a tools/test.py result.pkl has none for each sequence's last frame: "
+                "--drop-last-frame)"
+            )
+        print(f"warning: {label}: {w.message}{hint}", file=sys.stderr)
     return result
 
 
 def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, args.overwrite, marker=MARKER)
-    gt_infos = load_gt_infos(args.gt, args.label_steps or None, args.period_ms * 1000.0)
+    gt_infos = load_gt_infos(
+        args.gt, args.label_steps or None, args.period_ms * 1000.0, args.drop_last_frame
+    )
     num_steps = num_label_steps(gt_infos)
     if args.times is None:
         times = [i / num_steps for i in range(num_steps)]
