@@ -8,8 +8,9 @@ from the GT alone (the 100 FPS infos of the split, their `obj_ids` and the LiDAR
   ``new`` (none: a tracker has no history; also an object absent at t = 0 of this interval),
   ``1-2`` or ``>=3``;
 - ``motion``: the object's motion over the interval in the fixed active LiDAR frame:
-  ``manoeuvring`` (|acceleration| >= 1.5 m/s^2, from the change of its interval velocity since
-  the previous frame, or |yaw rate| >= 0.15 rad/s over the interval), else ``static`` (speed
+  ``manoeuvring`` (|acceleration| >= 1.5 m/s^2, from the change of its interval velocity, in
+  world axes by the frames' `pose`, since the previous frame, or |yaw rate| >= 0.15 rad/s over
+  the interval), else ``static`` (speed
   < 0.5 m/s) or ``cruising``; an object seen at one label time only is ``static`` at speed 0;
 - ``hold``: how far the box centre moved in xy since t = 0 (what holding the t = 0 box misses):
   ``<0.3``, ``0.3-0.8``, ``>0.8`` m, or ``born`` (absent at t = 0);
@@ -153,7 +154,10 @@ def slice_labels(
             age[f] = {o: (prev_ids.get(o, -1) + 1 if consecutive else 0) for o in ids0}
             tracks = _object_tracks(info, period)
             tracks_of[f] = tracks
-            vel = {o: _velocity(tr) for o, tr in tracks.items()}
+            # World axes (the frame's pose), so consecutive frames compare while the ego turns.
+            rot = np.asarray(info["pose"], np.float64)[:2, :2] if "pose" in info else np.eye(2)
+            vel = {o: (None if v is None else rot @ v) for o, v in
+                   ((o, _velocity(tr)) for o, tr in tracks.items())}  # fmt: skip
             accel[f] = {
                 o: (float(np.linalg.norm(v - prev_vel[o])) / period
                     if consecutive and v is not None and prev_vel.get(o) is not None else 0.0)

@@ -16,6 +16,8 @@ OUT/
                                   t_N + j * 10 ms, j = 1..9, points in the LiDAR frame at that t
   <seq>/<seq>_fov_bbox_lidar_check.pkl               list of 10 FPS infos (one per frame)
   <seq>/<seq>_interpolate_fov_bbox_lidar_check.pkl   the same infos, annos = list of 10 dicts
+  stats.json                      per split, pcdet_ev.datasets.synthetic.stats (manoeuvres,
+                                  ego turns, births, image motion)
 ```
 
 Info fields: ``sample_idx`` (int frame index), ``sequence_name``, ``sequence_len``,
@@ -32,6 +34,7 @@ heading, vx, vy], ``obj_ids`` (G,) str unique in the dataset, ``difficulty`` (G,
 from __future__ import annotations
 
 import copy
+import json
 import multiprocessing
 import os
 import pickle
@@ -195,6 +198,7 @@ def write_dataset(
     staging = _staging_dir(final)
     try:
         results = _write_all(staging, sequences, n_val, seed, workers, voxels, config, progress)
+        write_stats(staging)
         _move_into_place(staging, final)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -279,6 +283,24 @@ def _write_all(
                 bar.update(1)
     bar.close()
     return {name: results[name] for name in names}
+
+
+def write_stats(out: str) -> str:
+    """<out>/stats.json: pcdet_ev.datasets.synthetic.stats of each split that has sequences
+    ({split: stats}); returns its path."""
+    from pathlib import Path
+
+    from .stats import dataset_stats, split_infos
+
+    doc = {}
+    for split in ("train", "val"):
+        if read_split(out, split):
+            doc[split] = dataset_stats(split_infos(Path(out), split))
+    path = os.path.join(out, "stats.json")
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=2)
+        f.write("\n")
+    return path
 
 
 def _progress(total: int, enabled: bool):
