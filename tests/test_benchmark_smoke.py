@@ -133,3 +133,20 @@ def test_tracker_slices_benchmark_prints_every_bin(tiny_synth_root, capsys, monk
         totals[r[1].strip()] = totals.get(r[1].strip(), 0) + int(r[3])
     assert set(totals) == {"track_age", "motion", "ego"} and len(set(totals.values())) == 1
     assert next(iter(totals.values())) > 0
+
+
+def test_label_frame_hold_benchmark(tiny_synth_root, capsys, monkeypatch):
+    """Held perfect boxes: with the ego's odometry the sensor-frame labels score what the
+    active-frame ones do; without it, less (the tiny root's ego drives)."""
+    monkeypatch.syspath_prepend(str(BENCH.parent))
+    spec = importlib.util.spec_from_file_location(
+        "label_frame_hold", BENCH.parent / "label_frame_hold.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(["--root", str(tiny_synth_root), "--split", "train"])
+    lines = capsys.readouterr().out.splitlines()
+    cells = [r.split("|") for r in lines if r.startswith("| ") and "mAPH" not in r]
+    rows = {c[1].strip(): float(c[2]) for c in cells}
+    assert rows["sensor-frame labels, hold + odometry"] == rows["active labels, hold"]
+    assert rows["sensor-frame labels, hold"] < rows["active labels, hold"]
