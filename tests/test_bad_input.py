@@ -477,7 +477,7 @@ def test_generator_overwrite_replaces_the_whole_dataset(copy, capsys):
     rc = run_cli(synth_main, ["--out", str(copy), "--seed", "3", "--overwrite", *GEN_ARGS])
     assert rc == 0, capsys.readouterr().err
     new_seq = writer.sequence_names(3, 1)[0]
-    assert sorted(p.name for p in copy.iterdir()) == sorted(["ImageSets", new_seq])
+    assert sorted(p.name for p in copy.iterdir()) == sorted(["ImageSets", new_seq, "stats.json"])
     assert not [p for p in copy.parent.iterdir() if p.name.startswith(".ds.")]
 
 
