@@ -117,15 +117,19 @@ def test_true_motion_ceiling_moves_matched_boxes_onto_their_objects():
         assert np.allclose(p["boxes_lidar"][2], boxes[2])  # unmatched: held
 
 
+def _benchmark(name: str, monkeypatch):
+    """benchmarks/<name>.py as a module, benchmarks/ on sys.path (they import each other)."""
+    monkeypatch.syspath_prepend(str(BENCH.parent))
+    spec = importlib.util.spec_from_file_location(name, BENCH.parent / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_tracker_slices_benchmark_prints_every_bin(tiny_synth_root, capsys, monkeypatch):
     """benchmarks/tracker_slices.py on the tiny synthetic root: one row per bin of its three
     slices, the box counts adding up to the same total in each."""
-    monkeypatch.syspath_prepend(str(BENCH.parent))
-    spec = importlib.util.spec_from_file_location(
-        "tracker_slices", BENCH.parent / "tracker_slices.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _benchmark("tracker_slices", monkeypatch)
     module.main(["--root", str(tiny_synth_root), "--split", "train"])
     rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| ")]
     totals = {}
@@ -138,12 +142,7 @@ def test_tracker_slices_benchmark_prints_every_bin(tiny_synth_root, capsys, monk
 def test_label_frame_hold_benchmark(tiny_synth_root, capsys, monkeypatch):
     """Held perfect boxes: with the ego's odometry the sensor-frame labels score what the
     active-frame ones do; without it, less (the tiny root's ego drives)."""
-    monkeypatch.syspath_prepend(str(BENCH.parent))
-    spec = importlib.util.spec_from_file_location(
-        "label_frame_hold", BENCH.parent / "label_frame_hold.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _benchmark("label_frame_hold", monkeypatch)
     module.main(["--root", str(tiny_synth_root), "--split", "train"])
     lines = capsys.readouterr().out.splitlines()
     cells = [r.split("|") for r in lines if r.startswith("| ") and "mAPH" not in r]
