@@ -41,8 +41,11 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..utils.common_utils import limit_period
 from ..utils.frames import BLIND_TIMES
 from .blind_time import DEFAULT_CLASSES, build_eval_lists, num_label_steps
+from .waymo_metric import IOU_THRESHOLDS as WAYMO_IOU_THRESHOLDS
+from .waymo_metric import WAYMO_TYPES
 
 __all__ = ["SLICE_BINS", "slice_labels", "evaluate_slices"]
 
@@ -58,11 +61,12 @@ MANOEUVRE_ACCEL = 1.5  # m/s^2
 MANOEUVRE_YAW_RATE = 0.15  # rad/s
 EGO_TURN_YAW_RATE = 0.1  # rad/s
 EGO_BRAKE_ACCEL = -1.0  # m/s^2
-IOU_THRESHOLDS = {"Vehicle": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 
 
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+def _iou_threshold(name: Any) -> float:
+    """The Waymo metric's 3D IoU threshold of a class (0.5 for a name it does not know)."""
+    kind = WAYMO_TYPES.get(str(name))
+    return 0.5 if kind is None else float(WAYMO_IOU_THRESHOLDS[kind])
 
 
 def _obj_ids(anno: Mapping[str, Any], n: int) -> List[Any]:
@@ -107,7 +111,8 @@ def _velocity(track: Mapping[str, np.ndarray]) -> Optional[np.ndarray]:
 def _yaw_rate(track: Mapping[str, np.ndarray]) -> float:
     if len(track["t"]) < 2 or track["t"][-1] <= track["t"][0]:
         return 0.0
-    return _wrap(float(track["h"][-1] - track["h"][0])) / float(track["t"][-1] - track["t"][0])
+    turn = float(limit_period(np.asarray(track["h"][-1] - track["h"][0]), 0.5, 2.0 * math.pi))
+    return turn / float(track["t"][-1] - track["t"][0])
 
 
 def _ego_motion(info: Mapping[str, Any], period_s: float) -> Optional[Tuple[float, float]]:
@@ -165,7 +170,7 @@ def slice_labels(
             }  # fmt: skip
             motion = _ego_motion(info, period)
             if motion is None:
-                ego[f] = "unknown"
+                ego[f], prev_ego_speed = "unknown", None
             else:
                 yaw_rate, speed = motion
                 dv = (
@@ -176,10 +181,7 @@ def slice_labels(
                 ego[f] = ("turning" if abs(yaw_rate) > EGO_TURN_YAW_RATE
                           else "braking" if dv < EGO_BRAKE_ACCEL else "other")  # fmt: skip
                 prev_ego_speed = speed
-            if motion is None:
-                prev_ego_speed = None
-            prev_ids = {o: a for o, a in age[f].items()}
-            prev_idx, prev_vel = idx, vel
+            prev_ids, prev_idx, prev_vel = age[f], idx, vel
     out: List[List[Dict[str, np.ndarray]]] = []
     for f, info in enumerate(gt_infos):
         anno0 = info["annos"][0]
@@ -219,42 +221,41 @@ def slice_labels(
     return out
 
 
-def _dont_care(gt, det, mask) -> Tuple[Dict[str, np.ndarray], Dict[str, np.ndarray]]:
-    """(the bin's GT, the detections that belong to the bin): a detection belongs to the box
-    of its best same-class 3D IoU at the class's Waymo threshold, or, matching none, to the
-    same-class box with the nearest centre (a false positive is charged to the bin of the
-    object it is nearest to); with no same-class box in the frame, to every bin. The boxes
-    outside the bin are then neither FNs nor the cause of FPs."""
+def _owners(gt: Mapping[str, Any], det: Mapping[str, Any]) -> np.ndarray:
+    """(K,) int: the GT box each detection belongs to: its best same-class 3D IoU at the
+    class's Waymo threshold, or, matching none, the same-class box with the nearest centre (a
+    false positive is charged to the object it is nearest to); -1 with no same-class box in
+    the frame (it belongs to every bin)."""
     from ..ops.iou3d_nms import boxes_iou3d
 
-    inside = {k: np.asarray(v)[mask] for k, v in gt.items()}
     boxes = np.asarray(det["boxes_lidar"], np.float64)
-    if mask.all() or len(boxes) == 0:
-        return inside, det
     gboxes = _boxes7(gt)
-    iou = np.asarray(boxes_iou3d(boxes.reshape(len(boxes), -1)[:, :7], gboxes), np.float64)
+    if len(boxes) == 0 or len(gboxes) == 0:
+        return np.full(len(boxes), -1, np.int64)
+    boxes = boxes.reshape(len(boxes), -1)[:, :7]
+    iou = np.asarray(boxes_iou3d(boxes, gboxes), np.float64)
     same = np.asarray(det["name"])[:, None] == np.asarray(gt["name"])[None, :]
-    thresh = np.array([IOU_THRESHOLDS.get(str(n), 0.5) for n in gt["name"]])[None, :]
+    thresh = np.array([_iou_threshold(n) for n in gt["name"]])[None, :]
     iou = np.where(same & (iou >= thresh), iou, 0.0)
-    matched = iou.max(axis=1) > 0
-    owner = np.argmax(iou, axis=1)
-    dist = np.linalg.norm(boxes.reshape(len(boxes), -1)[:, None, :3] - gboxes[None, :, :3], axis=2)
+    dist = np.linalg.norm(boxes[:, None, :3] - gboxes[None, :, :3], axis=2)
     nearest = np.argmin(np.where(same, dist, np.inf), axis=1)
-    owner = np.where(matched, owner, nearest)
-    has_same = same.any(axis=1)
-    keep = ~has_same | mask[owner]
-    return inside, {k: np.asarray(v)[keep] for k, v in det.items()}
+    owner = np.where(iou.max(axis=1) > 0, np.argmax(iou, axis=1), nearest)
+    return np.where(same.any(axis=1), owner, -1)
 
 
-def _bin_metric(gts, dets, masks, class_names, metric) -> Tuple[Optional[float], Dict[str, int]]:
-    """mAPH L2 of the bin's boxes (the others don't-care: _dont_care), averaged over the
-    classes with boxes in the bin; and {class: boxes} of the bin."""
+def _bin_metric(
+    gts, dets, owners, masks, class_names, metric
+) -> Tuple[Optional[float], Dict[str, int]]:
+    """mAPH L2 of the bin's boxes, the others don't-care (no FNs; the detections they own,
+    `_owners`, dropped), averaged over the classes with boxes in the bin; and {class: boxes}
+    of the bin."""
     kept_gt, kept_det = [], []
     present: Dict[str, int] = {}
-    for gt, det, mask in zip(gts, dets, masks):
-        g, d = _dont_care(gt, det, mask)
+    for gt, det, owner, mask in zip(gts, dets, owners, masks):
+        g = {k: np.asarray(v)[mask] for k, v in gt.items()}
+        keep = (owner < 0) | mask[np.maximum(owner, 0)]
         kept_gt.append(g)
-        kept_det.append(d)
+        kept_det.append({k: np.asarray(v)[keep] for k, v in det.items()})
         for name in np.asarray(g["name"])[np.asarray(g["num_points_in_gt"]) > 0]:
             present[str(name)] = present.get(str(name), 0) + 1
     classes = [c for c in class_names if present.get(c)]
@@ -311,12 +312,13 @@ def evaluate_slices(
     all_gt = [gt_by_time[j][f] for f in range(frames) for j in range(len(times))]
     all_det = [det_by_time[j][f] for f in range(frames) for j in range(len(times))]
     all_lab = [labels[f][j] for f in range(frames) for j in range(len(times))]
+    owners = [_owners(gt, det) for gt, det in zip(all_gt, all_det)]
     out: Dict[str, Any] = {}
     for name, bins in SLICE_BINS.items():
         out[name] = {}
         for b in bins:
             masks = [lab[name] == b for lab in all_lab]
-            value, present = _bin_metric(all_gt, all_det, masks, class_names, metric)
+            value, present = _bin_metric(all_gt, all_det, owners, masks, class_names, metric)
             errors, missed = [], 0
             for f in range(frames):
                 mask = labels[f][last][name] == b
@@ -353,7 +355,7 @@ def evaluate_slices(
                     np.asarray(gt["gt_boxes_lidar"], np.float32)[k : k + 1, :7],
                 )
             )
-            if iou.max() >= IOU_THRESHOLDS.get(str(gt["name"][k]), 0.5):
+            if iou.max() >= _iou_threshold(gt["name"][k]):
                 recalled += 1
     out["births"] = {
         "boxes": born_total,

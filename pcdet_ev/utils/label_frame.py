@@ -13,6 +13,8 @@ from typing import Any, Dict, List, Mapping
 
 import numpy as np
 
+from .common_utils import limit_period
+
 __all__ = ["LABEL_FRAMES", "annos_in_frame", "frame_transform", "info_in_frame", "transform_boxes"]
 
 LABEL_FRAMES = ("active", "sensor_at_t")
@@ -41,7 +43,7 @@ def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
         return out.reshape(0, boxes.shape[-1] if boxes.ndim == 2 else 7)
     out[:, :3] = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
     yaw = math.atan2(t[1, 0], t[0, 0])
-    out[:, 6] = (boxes[:, 6] + yaw + math.pi) % (2.0 * math.pi) - math.pi
+    out[:, 6] = limit_period(boxes[:, 6] + yaw, 0.5, 2.0 * math.pi)
     if boxes.shape[1] >= 9:
         out[:, 7:9] = boxes[:, 7:9] @ t[:2, :2].T
     return out

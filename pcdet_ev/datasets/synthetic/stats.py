@@ -32,6 +32,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from ...utils.calibration import Calibration
+from ...utils.common_utils import limit_period
 from ...utils.safe_pickle import load_pickle
 
 __all__ = ["TARGETS", "dataset_stats", "split_infos", "format_stats"]
@@ -47,10 +48,6 @@ TARGETS = {
     "sequence_start_boxes": ("<", 0.02),
     "vehicle_image_motion_px_median": (">=", 1.5),
 }
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _objects(anno: Mapping[str, Any]) -> Dict[Any, np.ndarray]:
@@ -124,7 +121,8 @@ def dataset_stats(infos: Sequence[Mapping[str, Any]], period_us: float = 100000.
                 if names0.get(oid) != "Vehicle":
                     continue
                 veh_moving += 1
-                veh_yaw += int(abs(_wrap(float(box1[6] - box0[6]))) / span > 0.15)
+                turn = float(limit_period(np.asarray(box1[6] - box0[6]), 0.5, 2.0 * math.pi))
+                veh_yaw += int(abs(turn) / span > 0.15)
                 if consecutive and oid in prev_vel:
                     veh_accel_known += 1
                     veh_accel += int(np.linalg.norm(v - prev_vel[oid]) / period > 2.0)
