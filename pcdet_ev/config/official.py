@@ -415,7 +415,10 @@ class _Translator:
     def lidar_module(self, section: str, official: Mapping, out: EasyDict) -> None:
         path = f"MODEL.{section}"
         ours = self.module(section, path, _name(official))
-        target = out.setdefault(section, EasyDict())
+        # BACKBONE_3D's widths are the official config's alone (none of the template's kept).
+        target = out[section] = (
+            EasyDict() if section == "BACKBONE_3D" else out.setdefault(section, EasyDict())
+        )
         target.NAME = ours
         carried = {
             "BACKBONE_3D": ("CHANNELS",),
@@ -430,10 +433,6 @@ class _Translator:
                 "TARGET_ASSIGNER_CONFIG", "LOSS_CONFIG", "POST_PROCESSING",
             ),
         }.get(section, ())  # fmt: skip
-        if section == "BACKBONE_3D":  # its widths are the official config's alone
-            for k in list(target):
-                if k != "NAME":
-                    target.pop(k)
         for key in carried:
             if key in official:
                 target[key] = copy.deepcopy(official[key])
