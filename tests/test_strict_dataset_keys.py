@@ -326,7 +326,9 @@ def test_generator_defaults_are_the_declared_ones():
 
     assert read(None, GENERATOR_KEYS, "HFOV_DEG") == GeneratorConfig.hfov_deg
     assert read(None, GENERATOR_KEYS, "MAX_SUBSTEPS") == GeneratorConfig.max_substeps
+    assert read(None, GENERATOR_KEYS, "VERSION") == GeneratorConfig.generator
     assert DEFAULTS == {
+        "version": 1,
         "sequences": 64,
         "val": None,
         "frames": 20,

@@ -96,13 +96,21 @@ GENERATOR_KEYS = {
         },
         mode=True,
     ),
+    "VERSION": Key(
+        "1 or 2",
+        1,
+        "world: 1 the straight road, 2 the city with a causal 1 px event camera "
+        "(--generator-version; docs/DATASETS.md)",
+    ),
     "FRAMES": Key("int >= 1", 20, "active frames (10 Hz) per sequence (--frames)"),
     "SEED": Key("int", 0, "generator seed (--seed)"),
     "IMAGE_SHAPE": Key(
         "[H, W] int >= 8", [240, 320], "image_0 and event sensor size in px (--height, --width)"
     ),
     "HFOV_DEG": Key("float in [10, 150]", 70.0, "camera horizontal field of view (--hfov-deg)"),
-    "MAX_SUBSTEPS": Key("int >= 1", 8, "renders per 100 ms interval fed to ESIM (--max-substeps)"),
+    "MAX_SUBSTEPS": Key(
+        "int >= 1", 8, "version 1: renders per 100 ms interval fed to ESIM (--max-substeps)"
+    ),
     "ORACLE": Key("bool", False, "also write sensors at blind times (--oracle)"),
     "VOXELS": Key("bool", False, "also write voxel/*.npz event grids (--voxels)"),
 }

@@ -25,7 +25,7 @@ from ...config.errors import ConfigError
 from ...config.keys import read
 from ...utils.cli import add_debug_argument, run_cli
 from ..dataset_config import GENERATOR_KEYS, check_section
-from .generate import GeneratorConfig
+from .generate import generator_preset
 from .writer import write_dataset
 
 
@@ -36,6 +36,7 @@ def _default(key: str) -> Any:
 # Built-in settings (used when neither a flag nor GENERATOR states one): the default dataset,
 # GENERATOR_KEYS' defaults (HFOV_DEG and MAX_SUBSTEPS are GeneratorConfig's; a test checks).
 DEFAULTS = {
+    "version": _default("VERSION"),
     "sequences": _default("SEQUENCES"),
     "val": None,  # a quarter of the sequences
     "frames": _default("FRAMES"),
@@ -59,6 +60,14 @@ def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
         "--cfg",
         default=None,
         help="config whose GENERATOR section gives the settings (flags override)",
+    )
+    p.add_argument(
+        "--generator-version",
+        dest="version",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help=f"world version: 1 the straight road, 2 the city (default {d['version']})",
     )
     p.add_argument(
         "--sequences",
@@ -147,6 +156,11 @@ def generator_settings(cfg_file: str) -> Dict[str, Any]:
     for key, name in (("FRAMES", "frames"), ("MAX_SUBSTEPS", "max_substeps")):
         if key in gen:
             out[name] = values.integer(gen[key], at + key, low=1, numpy=False)
+    if "VERSION" in gen:
+        version = values.integer(gen["VERSION"], at + "VERSION", low=1, numpy=False)
+        if version not in (1, 2):
+            raise values.fail(at + "VERSION", "1 or 2", version)
+        out["version"] = version
     if "SEED" in gen:
         out["seed"] = values.integer(gen["SEED"], at + "SEED", numpy=False)
     if "IMAGE_SHAPE" in gen:
@@ -189,7 +203,7 @@ def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
     """Parses argv, writes the dataset, prints a one-line JSON summary; returns the stats."""
     args = build_parser(prog).parse_args(argv)
     s = resolve_settings(args)
-    config = replace(GeneratorConfig(), image_shape=(s["height"], s["width"]),
+    config = replace(generator_preset(s["version"]), image_shape=(s["height"], s["width"]),
                      hfov_deg=s["hfov_deg"], max_substeps=s["max_substeps"])  # fmt: skip
     start = time.perf_counter()
     stats = write_dataset(

@@ -28,6 +28,8 @@ __all__ = [
     "SUN_DIRECTION",
     "ground_albedo",
     "render_intensity",
+    "shade_hits",
+    "value_noise",
     "to_uint8",
 ]
 
@@ -67,7 +69,7 @@ def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
 
 
-def _value_noise(x: np.ndarray, y: np.ndarray, cell: float, seed: int) -> np.ndarray:
+def value_noise(x: np.ndarray, y: np.ndarray, cell: float, seed: int) -> np.ndarray:
     """Smooth value noise in [0, 1) on a square lattice of `cell` metres (smoothstep bilinear)."""
     gx, gy = x / cell, y / cell
     fx, fy = np.floor(gx), np.floor(gy)
@@ -88,7 +90,7 @@ def ground_albedo(
     y = np.asarray(y, dtype=np.float64)
     seed = int(texture_seed)
     # asphalt: fine grain plus larger patches (repairs, wear)
-    albedo = 0.16 + 0.10 * _value_noise(x, y, 0.15, seed) + 0.08 * _value_noise(x, y, 2.0, seed + 1)
+    albedo = 0.16 + 0.10 * value_noise(x, y, 0.15, seed) + 0.08 * value_noise(x, y, 2.0, seed + 1)
     offset = np.abs(y)
     sidewalk = offset >= st.sidewalk_from_m
     albedo = np.where(sidewalk, albedo + 0.15, albedo)
@@ -178,26 +180,47 @@ def render_intensity(
     hits = caster(origins, dirs, b, ground_z, max_range)
     dist, hit = np.asarray(hits[0]), np.asarray(hits[1], dtype=np.int64)
 
+    if len(hits) <= 2 and np.any(hit >= 0):
+        raise ValueError("caster: expected (dist, hit, normals) for box shading")
+    normals = np.asarray(hits[2]) if len(hits) > 2 else None
+
+    def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return ground_albedo(x, y, texture_seed, ground_style)
+
+    radiance = shade_hits(origins, dirs, dist, hit, normals, b, albedo, ground)
+    image = np.clip(brightness * radiance, 0.0, 1.0).astype(np.float32).reshape(h, w)
+    if return_hits:
+        return image, hit.reshape(h, w)
+    return image
+
+
+def shade_hits(
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    dist: np.ndarray,
+    hit: np.ndarray,
+    normals: Optional[np.ndarray],
+    boxes: np.ndarray,
+    box_albedo: np.ndarray,
+    ground: Callable[[np.ndarray, np.ndarray], np.ndarray],
+) -> np.ndarray:
+    """Radiance (R,) float64 of rays origins, dirs (R, 3) with their hits (dist (R,), hit (R,)
+    as ``cast_rays``, normals (R, 3)) against boxes (M, 7) of albedo (M,); ``ground(x, y)``
+    gives the ground's albedo at world points (N,) (see the module docstring)."""
     radiance = 0.55 + 0.35 * np.clip(dirs[:, 2], 0.0, 1.0)  # sky
     on_ground = hit == -1
     on_box = hit >= 0
     points = origins + np.where(np.isfinite(dist), dist, 0.0)[:, None] * dirs
     sun_ground = _AMBIENT + (1 - _AMBIENT) * max(0.0, float(SUN_DIRECTION[2]))
     g = points[on_ground]
-    radiance[on_ground] = ground_albedo(g[:, 0], g[:, 1], texture_seed, ground_style) * sun_ground
+    radiance[on_ground] = ground(g[:, 0], g[:, 1]) * sun_ground
     if np.any(on_box):
         k = hit[on_box]
-        if len(hits) > 2:
-            normals = np.asarray(hits[2])[on_box]
-        else:
-            raise ValueError("caster: expected (dist, hit, normals) for box shading")
-        lambert = np.clip(normals @ SUN_DIRECTION, 0.0, None)
-        pattern = _box_pattern(points[on_box], normals, b[k])
-        radiance[on_box] = albedo[k] * pattern * (_AMBIENT + (1 - _AMBIENT) * lambert)
-    image = np.clip(brightness * radiance, 0.0, 1.0).astype(np.float32).reshape(h, w)
-    if return_hits:
-        return image, hit.reshape(h, w)
-    return image
+        n = np.asarray(normals)[on_box]
+        lambert = np.clip(n @ SUN_DIRECTION, 0.0, None)
+        pattern = _box_pattern(points[on_box], n, boxes[k])
+        radiance[on_box] = box_albedo[k] * pattern * (_AMBIENT + (1 - _AMBIENT) * lambert)
+    return radiance
 
 
 def to_uint8(intensity: np.ndarray, gamma: float = 2.2) -> np.ndarray:

@@ -298,3 +298,129 @@ class EventSimulator:
         if len(parts_pix) == 1:
             return pix, t_rel, pol
         return np.concatenate(parts_pix), np.concatenate(parts_t), np.concatenate(parts_p)
+
+
+@njit(cache=True)
+def _sparse_count(pix, log1, log0, ref, last, t_prev, cpos, cneg, t1, refractory):
+    counts = np.zeros(pix.shape[0], np.int64)
+    dummy = np.zeros(0, np.int64)
+    for q in range(pix.shape[0]):
+        k = pix[q]
+        dt = t1 - t_prev[k]
+        rel = _NO_EVENT if last[k] == _NO_EVENT else last[k] - t_prev[k]
+        cnt, _, _ = _pixel_crossings(
+            log0[k], log1[q], ref[k], rel, cpos[k], cneg[k], dt, refractory, dummy, False
+        )
+        counts[q] = cnt
+    return counts
+
+
+@njit(cache=True)
+def _sparse_write(
+    pix, log1, log0, ref, last, t_prev, cpos, cneg, t1, refractory, offsets, t_out, pix_out, pol_out
+):
+    """Crossings of the pixels pix since each one's own previous sample; updates ref, last,
+    log0 and t_prev in place; event times are absolute."""
+    for q in range(pix.shape[0]):
+        k = pix[q]
+        start = offsets[q]
+        dt = t1 - t_prev[k]
+        rel = _NO_EVENT if last[k] == _NO_EVENT else last[k] - t_prev[k]
+        cnt, new_ref, new_last = _pixel_crossings(
+            log0[k], log1[q], ref[k], rel, cpos[k], cneg[k], dt, refractory, t_out[start:], True
+        )
+        p = 1 if log1[q] >= log0[k] else -1
+        for j in range(start, start + cnt):
+            t_out[j] += t_prev[k]
+            pix_out[j] = k
+            pol_out[j] = p
+        ref[k] = new_ref
+        if new_last != _NO_EVENT:
+            last[k] = new_last + t_prev[k]
+        log0[k] = log1[q]
+        t_prev[k] = t1
+
+
+class PixelEventSimulator:
+    """ESIM (the model of ``EventSimulator``, same crossings, refractory period and thresholds)
+    in which every pixel has its own sampling times: ``step(values, pixels, t_us)`` gives the
+    log intensity of some pixels at t_us, and each of them emits the events since its own
+    previous sample. A pixel sampled at every step of ``EventSimulator`` gives the same
+    events. No noise: the event camera adds it (``event_camera``)."""
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        contrast: float = 0.2,
+        sigma: float = 0.03,
+        refractory_us: int = 0,
+        seed: int = 0,
+        log_eps: float = 1e-3,
+    ) -> None:
+        base = EventSimulator(height, width, contrast, sigma, refractory_us, seed, log_eps=log_eps)
+        self.height, self.width = base.height, base.width
+        self.refractory_us = base.refractory_us
+        self.log_eps = base.log_eps
+        self.contrast_pos, self.contrast_neg = base.contrast_pos, base.contrast_neg
+        n = self.height * self.width
+        self._log0 = np.zeros(n)
+        self._ref = np.zeros(n)
+        self._last = np.full(n, _NO_EVENT, np.int64)
+        self._t_prev = np.zeros(n, np.int64)
+        self._started = False
+
+    def reset(self, first_frame: np.ndarray, t_us: int) -> None:
+        """first_frame (H, W) linear intensity: every pixel's reference and sample at t_us."""
+        arr = np.asarray(first_frame, np.float64)
+        if arr.shape != (self.height, self.width):
+            raise ValueError(
+                f"first_frame: expected shape ({self.height}, {self.width}), got {tuple(arr.shape)}"
+            )
+        self._log0 = np.log(arr.reshape(-1) + self.log_eps)
+        self._ref = self._log0.copy()
+        self._last[:] = _NO_EVENT
+        self._t_prev[:] = int(t_us)
+        self._started = True
+
+    def step(self, values: np.ndarray, pixels: np.ndarray, t_us: int) -> Events:
+        """values (K,) linear intensity of pixels (K,) int64 (row-major flat indices, unique)
+        at t_us, later than each one's previous sample -> events x, y (E,) uint16, t (E,)
+        int64, p (E,) int8, sorted by time (ties in pixel order)."""
+        if not self._started:
+            raise RuntimeError("PixelEventSimulator: call reset(first_frame, t_us) first")
+        pix = np.ascontiguousarray(pixels, np.int64)
+        t1 = int(t_us)
+        if pix.size and int(self._t_prev[pix].max()) >= t1:
+            raise ValueError(f"t_us: expected later than every pixel's previous sample, got {t1}")
+        log1 = np.log(np.asarray(values, np.float64).reshape(-1) + self.log_eps)
+        if log1.shape[0] != pix.shape[0]:
+            raise ValueError(f"values: expected ({pix.shape[0]},) like pixels, got {log1.shape}")
+        args = (
+            pix,
+            log1,
+            self._log0,
+            self._ref,
+            self._last,
+            self._t_prev,
+            self.contrast_pos,
+            self.contrast_neg,
+            np.int64(t1),
+            np.int64(self.refractory_us),
+        )
+        counts = _sparse_count(*args)
+        offsets = np.zeros(counts.shape[0] + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        total = int(offsets[-1])
+        t_out = np.empty(total, np.int64)
+        pix_out = np.empty(total, np.int64)
+        pol_out = np.empty(total, np.int8)
+        _sparse_write(*args, offsets, t_out, pix_out, pol_out)
+        order = np.argsort(t_out, kind="stable")
+        pix_out = pix_out[order]
+        return (
+            (pix_out % self.width).astype(np.uint16),
+            (pix_out // self.width).astype(np.uint16),
+            t_out[order],
+            pol_out[order],
+        )

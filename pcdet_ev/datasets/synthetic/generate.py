@@ -55,9 +55,12 @@ __all__ = [
     "FrameRecord",
     "SequenceSensors",
     "GeneratorConfig",
+    "box_corners",
     "build_sequence",
+    "events_array",
     "camera_model",
     "generate_sequence",
+    "generator_preset",
     "make_sequence_scene",
 ]
 
@@ -86,6 +89,9 @@ class GeneratorConfig:
     oracle: bool = False
     static_ego: bool = False  # ego parked at its start (tests: events of moving actors only)
     scene_kwargs: Dict[str, float] = field(default_factory=dict)
+    generator: int = 1  # 1: the straight road (v1); 2: the city (generate_v2)
+    label_min_points: int = 0  # labels need this many LiDAR points (v2: 1, as Waymo's)
+    event_camera: Dict[str, float] = field(default_factory=dict)  # v2: EventCameraConfig keys
 
     def __post_init__(self) -> None:
         h, w = self.image_shape
@@ -97,6 +103,8 @@ class GeneratorConfig:
             ("max_step_px", self.max_step_px > 0, "> 0"),
             ("label_range_m", self.label_range_m > 0, "> 0"),
             ("night_probability", 0.0 <= self.night_probability <= 1.0, "in [0, 1]"),
+            ("generator", self.generator in (1, 2), "1 or 2"),
+            ("label_min_points", self.label_min_points >= 0, ">= 0"),
         )
         for name, ok, expected in checks:
             if not ok:
@@ -125,6 +133,16 @@ class FrameRecord:
     oracle_images: List[np.ndarray] = field(default_factory=list)
 
 
+def generator_preset(version: int) -> GeneratorConfig:
+    """The GeneratorConfig defaults of world `version`: 1 as the class; 2 the city
+    (``generate_v2``), labels only with LiDAR points (Waymo's), 640 x 480."""
+    if version == 1:
+        return GeneratorConfig()
+    if version == 2:
+        return GeneratorConfig(generator=2, label_min_points=1, image_shape=(480, 640))
+    raise ValueError(f"version: expected 1 or 2, got {version!r}")
+
+
 def camera_model(config: GeneratorConfig) -> Tuple[np.ndarray, np.ndarray, Calibration]:
     """(3, 4) Waymo intrinsic, (4, 4) camera -> vehicle extrinsic and the Calibration."""
     h, w = config.image_shape
@@ -150,7 +168,7 @@ def make_sequence_scene(seed: int, config: GeneratorConfig) -> Scene:
     return scene
 
 
-def _box_corners(boxes: np.ndarray) -> np.ndarray:
+def box_corners(boxes: np.ndarray) -> np.ndarray:
     """(M, 7) boxes -> (M, 8, 3) corners."""
     signs = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).reshape(3, -1).T
     local = signs[None] * boxes[:, None, 3:6]
@@ -208,9 +226,9 @@ class SequenceSensors:
         down = dirs[:, 2] < -1e-6
         ground = origin + dirs[down] * (-origin[2] / dirs[down, 2])[:, None]
         ground = ground[np.linalg.norm(ground - origin, axis=1) < 150.0]
-        static = np.concatenate([ground, _box_corners(scene.clutter_boxes).reshape(-1, 3)])
-        a0 = _box_corners(scene.boxes_world(t0)).reshape(-1, 3)
-        a1 = _box_corners(scene.boxes_world(t1)).reshape(-1, 3)
+        static = np.concatenate([ground, box_corners(scene.clutter_boxes).reshape(-1, 3)])
+        a0 = box_corners(scene.boxes_world(t0)).reshape(-1, 3)
+        a1 = box_corners(scene.boxes_world(t1)).reshape(-1, 3)
         uv0, in0 = self.project_world(np.concatenate([static, a0]), t0)
         uv1, in1 = self.project_world(np.concatenate([static, a1]), t1)
         both = in0 & in1
@@ -219,12 +237,17 @@ class SequenceSensors:
         return float(np.max(np.linalg.norm(uv1[both] - uv0[both], axis=1)))
 
     def annos(self, t: float, ref_t: float, sweep: np.ndarray, seq_name: str) -> dict:
-        """Labels at t in the LiDAR frame at ref_t (official anno fields)."""
+        """Labels at t in the LiDAR frame at ref_t (official anno fields); with
+        ``config.label_min_points`` only boxes with that many points of the sweep at t."""
         scene = self.scene
         own = scene.boxes_in_lidar_frame(t)
         uv, depth, inside = self.calib.project(own[:, :3])
         keep = inside & (np.linalg.norm(own[:, :3], axis=1) <= self.config.label_range_m)
         counts = np.asarray(count_points_in_boxes(sweep[:, :3], own[keep, :7]), dtype=np.int32)
+        if self.config.label_min_points > 0:
+            seen = counts >= self.config.label_min_points
+            keep[np.flatnonzero(keep)[~seen]] = False
+            counts = counts[seen]
         boxes = _boxes_to_frame(
             own[keep], np.linalg.inv(scene.lidar_pose(ref_t)) @ scene.lidar_pose(t)
         )
@@ -248,7 +271,7 @@ def _boxes_to_frame(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return out
 
 
-def _events_array(parts: List[Tuple[np.ndarray, ...]]) -> np.ndarray:
+def events_array(parts: List[Tuple[np.ndarray, ...]]) -> np.ndarray:
     """ESIM outputs [(x, y, t, p)] -> (E, 4) float64 columns (x, y, p in {0, 1}, t us)."""
     if not parts:
         return np.zeros((0, 4))
@@ -305,7 +328,7 @@ def generate_sequence(
         carry = next_carry
         record = FrameRecord(
             index=n, time_stamp_us=t0_us, pose=scene.lidar_pose(t0), points=points, image=image,
-            events=_events_array(parts), annos=annos, pose_at_t=np.stack(poses), substeps=steps,
+            events=events_array(parts), annos=annos, pose_at_t=np.stack(poses), substeps=steps,
         )  # fmt: skip
         if config.oracle:
             for j in range(1, LABEL_STEPS):

@@ -141,6 +141,13 @@ def _ctra_advance_scalar(x, y, psi, v, a, w, tau):
     return x + dx * half, y + dy * half
 
 
+def ctra_advance(x, y, psi, v, a, w, tau):
+    """Position after tau seconds with constant acceleration a and yaw rate w (arrays
+    broadcast): the quadrature ``Trajectory.state_at`` uses, so a trajectory stepped with it
+    samples back exactly."""
+    return _ctra_advance(x, y, psi, v, a, w, tau)
+
+
 _GL_NODES_F = tuple(float(n) for n in _GL_NODES)
 _GL_WEIGHTS_F = tuple(float(w) for w in _GL_WEIGHTS)
 

@@ -119,7 +119,14 @@ def simulate_sweep(
         + dirs_lidar[:, 2:] * rot[:, 2]
     )
     boxes, refl = scene.raycast_boxes_world(t)
-    hits = cast_rays(np.broadcast_to(origin, dirs.shape), dirs, boxes, 0.0, config.max_range_m)
+    near = boxes_within_range(boxes, origin, config.max_range_m)
+    hits = cast_rays(
+        np.broadcast_to(origin, dirs.shape), dirs, boxes[near], 0.0, config.max_range_m
+    )
+    if near.shape[0] < boxes.shape[0]:  # back to indices into all boxes (order kept: same ties)
+        hit = hits.hit.copy()
+        hit[hit >= 0] = near[hit[hit >= 0]]
+        hits = hits._replace(hit=hit)
     keep = (hits.hit != -2) & (rng.random(hits.hit.shape[0]) >= config.dropout)
     idx = np.flatnonzero(keep)
     noise = rng.normal(0.0, config.range_noise_m, idx.shape[0])
@@ -129,16 +136,36 @@ def simulate_sweep(
     rho = np.empty(idx.shape[0])
     rho[is_box] = refl[hit[is_box]]
     ground_xy = origin[:2] + dirs[idx[~is_box], :2] * hits.dist[idx[~is_box], None]
-    rho[~is_box] = _ground_reflectivity(scene, ground_xy)
+    ground = getattr(scene, "ground_reflectivity", None)  # world v2's city ground
+    rho[~is_box] = (
+        ground(ground_xy) if ground is not None else _ground_reflectivity(scene, ground_xy)
+    )
     cos_inc = np.abs(np.sum(hits.normals[idx] * dirs[idx], axis=1))
     points = np.empty((idx.shape[0], 4), dtype=np.float32)
     points[:, :3] = dirs_lidar[idx] * rng_m[:, None]
     points[:, 3] = np.clip(rho * cos_inc, 0.0, 1.0)
     if not return_surface:
         return points
+    owner = getattr(scene, "part_owner", None)  # world v2: actors of several boxes
+    if owner is not None:
+        n_parts = int(np.count_nonzero(owner >= 0))
+        of_box = np.where(hit >= 0, owner[np.maximum(hit, 0)], 0)
+        surface = np.where(
+            hit == HIT_GROUND, -1, np.where(of_box >= 0, of_box, -2 - (hit - n_parts))
+        )
+        return points, surface.astype(np.int64)
     n_act = len(scene.actors)
     surface = np.where(hit == HIT_GROUND, -1, np.where(hit < n_act, hit, -2 - (hit - n_act)))
     return points, surface.astype(np.int64)
+
+
+def boxes_within_range(boxes: np.ndarray, origin: np.ndarray, max_range: float) -> np.ndarray:
+    """Indices (K,) int64, ascending, of the boxes (M, 7) whose bounding sphere comes within
+    max_range of origin (3,): the others cannot be hit (nor hide anything) within range."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 7)
+    radius = 0.5 * np.linalg.norm(b[:, 3:6], axis=1)
+    dist = np.linalg.norm(b[:, :3] - np.asarray(origin, np.float64), axis=1)
+    return np.flatnonzero(dist - radius <= max_range + 1e-6)
 
 
 def count_points_in_boxes(points: ArrayLike, boxes: ArrayLike) -> ArrayLike:

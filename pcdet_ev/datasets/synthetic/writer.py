@@ -28,7 +28,10 @@ Info fields: ``sample_idx`` (int frame index), ``sequence_name``, ``sequence_len
 heading, vx, vy], ``obj_ids`` (G,) str unique in the dataset, ``difficulty`` (G,) int32 (1 or
 2), ``num_points_in_gt`` (G,) int32}. The 100 FPS infos add ``pose_at_t`` (10, 4, 4) and
 ``time_stamp_at_t`` (10,) int us; their boxes at every t are in the LiDAR frame of
-``time_stamp`` (the active frame).
+``time_stamp`` (the active frame). World v2 (``GeneratorConfig.generator == 2``) adds
+``blind_time_births`` (B,) str (the obj_ids labelled at some t > 0 of the interval, with
+LiDAR points, but not at t = 0) and ``event_max_px_per_step`` (float, the largest image
+motion between two samples of any event pixel in the interval).
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ from .generate import (
 __all__ = ["sequence_names", "sequence_seed", "write_dataset", "write_sequence"]
 
 NUM_BINS = 5
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def sequence_seed(seed: int, index: int) -> int:
@@ -122,15 +126,20 @@ def write_sequence(
     root: str, seq: str, seed: int, config: GeneratorConfig, voxels: bool = False
 ) -> dict:
     """Generates and writes one sequence under root/seq; returns stats {frames, substeps,
-    events}. Infos are written last, so a sequence with pkl files is complete."""
+    events} (v2: and max_px_per_step per interval). Infos are written last, so a sequence
+    with pkl files is complete."""
     base = os.path.join(root, seq)
     dirs = ["lidar_fov", "image_0", "raw_events"] + (["voxel"] if voxels else [])
     if config.oracle:
         dirs += [os.path.join("oracle", "lidar_fov"), os.path.join("oracle", "image_0")]
     for d in dirs:
         os.makedirs(os.path.join(base, d), exist_ok=True)
-    infos, infos_100, substeps, n_events = [], [], [], 0
-    for rec in generate_sequence(seed, seq, config):
+    infos, infos_100, substeps, n_events, worst_px = [], [], [], 0, []
+    if config.generator == 2:
+        from .generate_v2 import generate_city_sequence as frames
+    else:
+        frames = generate_sequence
+    for rec in frames(seed, seq, config):
         _save_frame(root, seq, rec, config, voxels)
         info = _info(seq, rec, config, config.frames)
         info_100 = copy.deepcopy(info)
@@ -141,6 +150,10 @@ def write_sequence(
             [rec.time_stamp_us + j * PERIOD_US // LABEL_STEPS for j in range(LABEL_STEPS)],
             dtype=np.int64,
         )
+        if config.generator == 2:
+            info_100["blind_time_births"] = np.array(rec.births, dtype="<U64")
+            info_100["event_max_px_per_step"] = float(rec.max_px_per_step)
+            worst_px.append(float(rec.max_px_per_step))
         infos.append(info)
         infos_100.append(info_100)
         substeps.append(rec.substeps)
@@ -149,7 +162,10 @@ def write_sequence(
                          ("interpolate_fov_bbox_lidar_check", infos_100)):  # fmt: skip
         with open(os.path.join(base, f"{seq}_{suffix}.pkl"), "wb") as f:
             pickle.dump(data, f)
-    return {"frames": len(infos), "substeps": substeps, "events": n_events}
+    out = {"frames": len(infos), "substeps": substeps, "events": n_events}
+    if worst_px:
+        out["max_px_per_step"] = worst_px
+    return out
 
 
 def _init_worker() -> None:
@@ -277,10 +293,22 @@ def _write_all(
             results[seq] = stats
             bar.update(1)
     else:
-        with multiprocessing.get_context("spawn").Pool(workers, _init_worker) as pool:
-            for seq, stats in pool.imap_unordered(_work, tasks):
-                results[seq] = stats
-                bar.update(1)
+        # one BLAS thread per worker (read when a spawned worker imports numpy): the workers
+        # fill the cores, and BLAS threads on top of them spin against each other
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        for k in _THREAD_VARS:
+            os.environ.setdefault(k, "1")
+        try:
+            with multiprocessing.get_context("spawn").Pool(workers, _init_worker) as pool:
+                for seq, stats in pool.imap_unordered(_work, tasks):
+                    results[seq] = stats
+                    bar.update(1)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     bar.close()
     return {name: results[name] for name in names}
 
