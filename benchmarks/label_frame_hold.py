@@ -11,7 +11,8 @@ Rows (mAPH L2 pooled over t = 0 ... 0.9, and per class):
   detector that does not know the ego moved);
 - sensor-frame labels, hold + odometry: the held box moved by the ego's motion over [0, t)
   (inv(pose_at_t) @ pose), i.e. a baseline given the ego's odometry.
-Each sequence's last frame is dropped, as the loaders do.
+Each sequence's last frame is dropped, as the loaders do. Labels stored in the sensor frame
+(world v2's ``label_frame`` 'sensor_at_t') are moved into the active frame first.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from kalman_baseline_eval import load_split_infos
-from tracker_slices import drop_last_frames
+from tracker_slices import drop_last_frames, in_active_frame
 
 from pcdet_ev.evaluation.baselines import gt_detections
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time, frame_id_of, make_prediction
@@ -53,7 +54,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--split", default="val")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    infos = drop_last_frames(load_split_infos(args.root, args.split))
+    infos = in_active_frame(drop_last_frames(load_split_infos(args.root, args.split)))
     sensor = [info_in_frame(i, "active", "sensor_at_t") for i in infos]
     rows = {
         "active labels, hold": evaluate_blind_time(infos, held_predictions(infos, False), CLASSES),

@@ -73,3 +73,118 @@ def test_bad_input_names_the_problem():
         annos_in_frame(info, "active", "active")[3]["gt_boxes_lidar"]
         is info["annos"][3]["gt_boxes_lidar"]
     )
+
+
+def test_odometry_baselines_move_their_boxes_into_the_sensor_frame_at_t():
+    from pcdet_ev.evaluation.baselines import BASELINES, to_label_frame
+    from pcdet_ev.evaluation.blind_time import frame_id_of
+
+    infos = scene()
+    dets = {}
+    for info in infos:
+        a0 = info["annos"][0]
+        dets[frame_id_of(info)] = {
+            "name": np.asarray(a0["name"]),
+            "score": np.full(len(a0["name"]), 0.9),
+            "boxes_lidar": np.asarray(a0["gt_boxes_lidar"], np.float64)[:, :7],
+        }
+    active = BASELINES["online_hold"](infos, dets)
+    # active labels: with or without odometry the same predictions
+    same = BASELINES["online_hold_odometry"](infos, dets)
+    for a, b in zip(active, same):
+        np.testing.assert_array_equal(a["boxes_lidar"], b["boxes_lidar"])
+    sensor = [dict(info, label_frame="sensor_at_t") for info in infos]
+    plain = BASELINES["online_hold"](sensor, dets)
+    moved = BASELINES["online_hold_odometry"](sensor, dets)
+    by_id = {frame_id_of(i): i for i in sensor}
+    turned = 0
+    for p, m in zip(plain, moved):
+        np.testing.assert_array_equal(p["boxes_lidar"], dets[p["frame_id"]]["boxes_lidar"])
+        info = by_id[m["frame_id"]]
+        j = int(m["time_index"])
+        want = transform_boxes(
+            p["boxes_lidar"], frame_transform(info["pose"], info["pose_at_t"][j])
+        )
+        np.testing.assert_allclose(m["boxes_lidar"], want, atol=1e-12)
+        turned += j > 0 and not np.allclose(m["boxes_lidar"], p["boxes_lidar"])
+    assert turned > 0
+    with pytest.raises(ValueError, match="label_frame"):
+        to_label_frame(plain, [dict(sensor[0], label_frame="world")])
+
+
+def test_generated_sensor_frame_labels_move_back_onto_the_active_frame_ones(tmp_path):
+    """The same v2 sequence written with both label frames: moving the sensor-frame labels
+    back with pose / pose_at_t gives the active-frame labels (float32 storage)."""
+    import pickle
+    from dataclasses import replace
+
+    from pcdet_ev.datasets.synthetic.generate import generator_preset
+    from pcdet_ev.datasets.synthetic.writer import write_dataset
+
+    base = replace(generator_preset(2), image_shape=(48, 64), night_probability=0.0,
+                   scene_kwargs={"radius_m": 40.0, "warmup_s": 0.5})  # fmt: skip
+    roots = {}
+    for frame in ("active", "sensor_at_t"):
+        roots[frame] = tmp_path / frame
+        write_dataset(str(roots[frame]), 1, frames=2, seed=4, workers=1, val=0,
+                      config=replace(base, label_frame=frame), progress=False)  # fmt: skip
+    seq = next(p.name for p in roots["active"].iterdir() if p.name.startswith("segment"))
+    name = f"{seq}/{seq}_interpolate_fov_bbox_lidar_check.pkl"
+    with open(roots["active"] / name, "rb") as f:
+        act = pickle.load(f)
+    with open(roots["sensor_at_t"] / name, "rb") as f:
+        sen = pickle.load(f)
+    compared = 0
+    for a, s in zip(act, sen):
+        assert "label_frame" not in a and s["label_frame"] == "sensor_at_t"
+        back = annos_in_frame(s, "sensor_at_t", "active")
+        for j, (x, y) in enumerate(zip(a["annos"], back)):
+            assert list(x["obj_ids"]) == list(y["obj_ids"])
+            got, want = y["gt_boxes_lidar"], x["gt_boxes_lidar"]
+            np.testing.assert_allclose(got[:, :6], want[:, :6], atol=2e-4)
+            turn = (got[:, 6] - want[:, 6] + math.pi) % (2 * math.pi) - math.pi  # +-pi agree
+            np.testing.assert_allclose(turn, 0.0, atol=2e-5)
+            compared += len(x["obj_ids"]) * (j > 0)
+    assert compared > 0
+
+
+def test_the_loader_refuses_labels_of_another_frame(tiny_synth_root):
+    import os
+
+    from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.datasets.ev_waymo import ev_waymo_dataset as loader
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = cfg_from_yaml_file(os.path.join(repo, "cfgs/dataset_configs/ev_synth_dataset.yaml"))
+    cfg.DATA_PATH = str(tiny_synth_root)
+    names = ["Vehicle", "Pedestrian", "Cyclist"]
+    ds = loader.EvWaymoDataset(dataset_cfg=cfg, class_names=names, training=False)
+    assert {info["label_frame"] for info in ds.infos} == {"active"}  # stamped for baselines
+    cfg.LABEL_FRAME = "sensor_at_t"  # v1 infos do not state one: taken as configured
+    ds = loader.EvWaymoDataset(dataset_cfg=cfg, class_names=names, training=False)
+    assert {info["label_frame"] for info in ds.infos} == {"sensor_at_t"}
+    cfg.LABEL_FRAME = "world"
+    with pytest.raises(ValueError, match="LABEL_FRAME"):
+        loader.EvWaymoDataset(dataset_cfg=cfg, class_names=names, training=False)
+
+
+def test_the_loader_refuses_an_info_stating_another_label_frame(tmp_path, tiny_synth_root):
+    import os
+    import pickle
+    import shutil
+
+    from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.datasets.ev_waymo import ev_waymo_dataset as loader
+
+    root = tmp_path / "root"
+    shutil.copytree(tiny_synth_root, root)
+    seq = (root / "ImageSets" / "val_sample.txt").read_text().split()[0]
+    pkl = root / seq / f"{seq}_interpolate_fov_bbox_lidar_check.pkl"
+    infos = pickle.loads(pkl.read_bytes())
+    infos[1]["label_frame"] = "sensor_at_t"
+    pkl.write_bytes(pickle.dumps(infos))
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = cfg_from_yaml_file(os.path.join(repo, "cfgs/dataset_configs/ev_synth_dataset.yaml"))
+    cfg.DATA_PATH = str(root)
+    with pytest.raises(ValueError, match=r"info \[1\].*'label_frame'.*LABEL_FRAME"):
+        loader.EvWaymoDataset(dataset_cfg=cfg, class_names=["Vehicle"], training=False)

@@ -329,6 +329,7 @@ def test_generator_defaults_are_the_declared_ones():
     assert read(None, GENERATOR_KEYS, "VERSION") == GeneratorConfig.generator
     assert DEFAULTS == {
         "version": 1,
+        "label_frame": None,
         "sequences": 64,
         "val": None,
         "frames": 20,

@@ -14,9 +14,10 @@ DATA_PATH: data/ev_synth_v2
 GENERATOR:
   VERSION: 2
   SEQUENCES: {train: 9, val: 3}
-  FRAMES: 80
+  FRAMES: 64
   SEED: 0
   IMAGE_SHAPE: [480, 640]   # (H, W); f = 457 px at HFOV_DEG 70
   HFOV_DEG: 70.0
   ORACLE: False
   VOXELS: False
+LABEL_FRAME: sensor_at_t   # world v2 writes blind-time labels in the LiDAR frame at t

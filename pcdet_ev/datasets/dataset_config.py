@@ -102,6 +102,12 @@ GENERATOR_KEYS = {
         "world: 1 the straight road, 2 the city with a causal 1 px event camera "
         "(--generator-version; docs/DATASETS.md)",
     ),
+    "LABEL_FRAME": Key(
+        "active or sensor_at_t",
+        OPTIONAL,
+        "frame of the blind-time labels written (--label-frame)",
+        default_doc="the version's: 1 active, 2 sensor_at_t",
+    ),
     "FRAMES": Key("int >= 1", 20, "active frames (10 Hz) per sequence (--frames)"),
     "SEED": Key("int", 0, "generator seed (--seed)"),
     "IMAGE_SHAPE": Key(

@@ -128,6 +128,15 @@ class EventDataset(DatasetTemplate):
             "file's pose_at_t (read by a V3D-EF head with EGO_MOTION_INPUT)",
         ),
         "LABEL_STEPS": Key("int >= 1", 10, "label times per 100 FPS info (checked)"),
+        "LABEL_FRAME": Key(
+            "active or sensor_at_t",
+            "active",
+            "the frame the stored blind-time labels are in: the active LiDAR frame, or the "
+            "LiDAR frame at each label time (the real Ev-Waymo's likely convention, "
+            "docs/DATASETS.md). Labels are used as stored (the official loader's rule); each "
+            "info is stamped with it (the baselines' `_odometry` variants and oracle_sensor "
+            "read it), and an info that states another frame is refused",
+        ),
         "IMAGE_SCALE": Key(
             "float > 0",
             1.0,
@@ -224,6 +233,11 @@ class EventDataset(DatasetTemplate):
         self.use_info_paths = bool(key("INFO_PATHS"))
         self.train_with_speed = bool(key("TRAIN_WITH_SPEED"))
         self.ego_motion = bool(key("EGO_MOTION"))
+        self.label_frame = str(key("LABEL_FRAME"))
+        if self.label_frame not in ("active", "sensor_at_t"):
+            raise ValueError(
+                f"LABEL_FRAME: expected 'active' or 'sensor_at_t', got {self.label_frame!r}"
+            )
         self.label_steps = values.integer(
             key("LABEL_STEPS"),
             "LABEL_STEPS",
@@ -279,6 +293,13 @@ class EventDataset(DatasetTemplate):
             check_label_times(info, where, self.label_steps, self.period_us)
             for j, anno in enumerate(info["annos"]):
                 check_anno(anno, f"{where} annos[{j}]", width, hint)
+            stated = info.get("label_frame", self.label_frame)
+            if stated != self.label_frame:
+                raise ValueError(
+                    f"{where}: field 'label_frame' is {stated!r}, but DATA_CONFIG.LABEL_FRAME "
+                    f"is {self.label_frame!r} (set it to the frame the labels are stored in)"
+                )
+            info["label_frame"] = self.label_frame
         return infos
 
     def __len__(self) -> int:

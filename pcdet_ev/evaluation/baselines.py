@@ -22,6 +22,11 @@ score, boxes_lidar (K, 7)), so it is scored exactly like Ev-3DOD:
   It uses the future, so it is an oracle.
 - ``oracle_sensor(detect_fn, infos)``: a detector run on the true sensor data at t (synthetic
   data only, where that data exists).
+- ``<name>_odometry`` (in ``BASELINES``): each of the above given the ego's odometry. The
+  baselines predict in the active LiDAR frame; when an info's labels are in the sensor frame
+  at t (``label_frame`` 'sensor_at_t', docs/DATASETS.md), the plain one leaves its boxes
+  there (it does not know the ego moved) and the ``_odometry`` one moves them into the frame
+  at t with ``pose`` and ``pose_at_t`` (``to_label_frame``). For 'active' labels both agree.
 
 ``detections`` maps frame_id (``blind_time.frame_id_of``) to {name (K,), score (K,), boxes_lidar
 (K, 7 + C)} in that frame's LiDAR frame. Neighbouring frames are found by sequence_name and
@@ -357,10 +362,81 @@ def detections_at_time(
     return {frame_id: det for (frame_id, k), det in preds.items() if k == time_index}
 
 
-BASELINES: Dict[str, Callable[..., List[Dict[str, Any]]]] = {
+def label_frame_of(info: Mapping[str, Any]) -> str:
+    """The frame an info's blind-time labels are in: its ``label_frame`` (stamped by the
+    loaders from DATA_CONFIG.LABEL_FRAME; written by the synthetic generator), else 'active'."""
+    frame = info.get("label_frame", "active")
+    if frame not in ("active", "sensor_at_t"):
+        raise ValueError(
+            f"info of frame '{frame_id_of(info)}': field 'label_frame': expected 'active' or "
+            f"'sensor_at_t', got {frame!r}"
+        )
+    return str(frame)
+
+
+def to_label_frame(
+    preds: List[Dict[str, Any]], infos: Sequence[Mapping[str, Any]], num_steps: int = 10
+) -> List[Dict[str, Any]]:
+    """Predictions made in each active LiDAR frame (the baselines') moved, with the ego's
+    odometry (``pose``, ``pose_at_t``), into the frame the labels are in: the LiDAR frame at
+    t for infos whose labels are 'sensor_at_t', unchanged for 'active' ones."""
+    by_id = {frame_id_of(info): info for info in infos}
+    out = []
+    for pred in preds:
+        info = by_id.get(pred["frame_id"])
+        if info is None or label_frame_of(info) == "active":
+            out.append(pred)
+            continue
+        poses = info.get("pose_at_t")
+        if poses is None:
+            raise ValueError(
+                f"info of frame '{pred['frame_id']}': labels in 'sensor_at_t' need its "
+                "'pose_at_t' (the ego's odometry)"
+            )
+        j = time_to_index(float(pred["t"]), num_steps)
+        where = f"info of frame '{pred['frame_id']}'"
+        pose0 = check_pose(info.get("pose"), f"{where}: field 'pose'")
+        pose_t = check_pose(np.asarray(poses)[j], f"{where}: field 'pose_at_t'[{j}]")
+        moved = dict(pred)
+        moved["boxes_lidar"] = transform_boxes(
+            pred["boxes_lidar"], relative_transform(pose0, pose_t)
+        )
+        out.append(moved)
+    return out
+
+
+def _with_odometry(fn: Callable[..., List[Dict[str, Any]]], name: str):
+    def baseline(infos, detections, times=BLIND_TIMES, *, num_steps: int = 10, **kwargs):
+        preds = fn(infos, detections, times, num_steps=num_steps, **kwargs)
+        return to_label_frame(preds, infos, num_steps)
+
+    baseline.__name__ = name
+    baseline.__doc__ = (
+        f"``{fn.__name__}`` given the ego's odometry: its boxes at t moved into the frame the "
+        "labels are in (``to_label_frame``); the same as the plain one for 'active' labels."
+    )
+    return baseline
+
+
+_PLAIN = {
     "online_hold": online_hold,
     "online_const_velocity": online_const_velocity,
     "online_kalman": online_kalman,
     "online_kalman_motion": online_kalman_motion,
     "offline_box_interp": offline_box_interp,
 }
+# A plain baseline knows nothing of the ego's motion after t = 0 (its boxes stay in the active
+# frame's coordinates, as the paper's online rows); `<name>_odometry` is given it.
+BASELINES: Dict[str, Callable[..., List[Dict[str, Any]]]] = {
+    **_PLAIN,
+    **{f"{k}_odometry": _with_odometry(fn, f"{k}_odometry") for k, fn in _PLAIN.items()},
+}
+
+
+def default_baselines(infos: Sequence[Mapping[str, Any]]) -> List[str]:
+    """The baselines a report scores by default: the plain ones, and their `_odometry` twins
+    when some info's labels are in the sensor frame at t (with 'active' labels they agree)."""
+    names = list(_PLAIN)
+    if any(label_frame_of(info) == "sensor_at_t" for info in infos):
+        names += [f"{k}_odometry" for k in _PLAIN]
+    return names

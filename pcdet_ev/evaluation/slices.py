@@ -19,6 +19,10 @@ from the GT alone (the 100 FPS infos of the split, their `obj_ids` and the LiDAR
   ``unknown`` (no poses);
 - ``range``: xy distance of the box centre from the LiDAR: ``0-30``, ``30-50``, ``>=50`` m.
 
+Labels stored in the sensor frame at t (an info's ``label_frame`` 'sensor_at_t') are read in
+the active frame for these definitions, so a bin means the same in both label frames (the
+ego's own motion has its own slice); the scores compare with the labels as stored.
+
 Per bin: mAPH L2 over the bin's boxes, the other boxes "don't care": they are no FNs, and the
 detections that belong to them are dropped, neither TP nor FP. A detection belongs to the box
 of its best same-class 3D IoU at the class's Waymo threshold, or, matching none (a false
@@ -43,6 +47,7 @@ import numpy as np
 
 from ..utils.common_utils import limit_period
 from ..utils.frames import BLIND_TIMES
+from ..utils.label_frame import info_in_frame
 from .blind_time import DEFAULT_CLASSES, build_eval_lists, num_label_steps
 from .waymo_metric import IOU_THRESHOLDS as WAYMO_IOU_THRESHOLDS
 from .waymo_metric import WAYMO_TYPES
@@ -139,6 +144,12 @@ def slice_labels(
     period = float(period_us) * 1e-6
     steps = num_label_steps(gt_infos)
     indices = [int(round(float(t) * steps)) for t in times]
+    # the slices describe each object's own motion: labels stored in the sensor frame at t are
+    # read in the active frame (the box order is kept)
+    gt_infos = [
+        info_in_frame(i, "sensor_at_t", "active") if i.get("label_frame") == "sensor_at_t" else i
+        for i in gt_infos
+    ]
     by_seq: Dict[str, List[int]] = defaultdict(list)
     for f, info in enumerate(gt_infos):
         by_seq[str(info.get("sequence_name", ""))].append(f)

@@ -25,13 +25,7 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import torch
 
-from ..evaluation.baselines import (
-    offline_box_interp,
-    online_const_velocity,
-    online_hold,
-    online_kalman,
-    online_kalman_motion,
-)
+from ..evaluation.baselines import BASELINES, default_baselines, label_frame_of
 from ..evaluation.blind_time import BLIND_TIMES, evaluate_blind_time, frame_id_of, time_to_index
 from ..evaluation.reports import format_results_table, plot_ap_vs_time, write_metrics_json
 from ..evaluation.slice_reports import format_slices_tables, plot_slices
@@ -44,13 +38,7 @@ from .track_prior import attach_track_prior
 
 __all__ = ["BASELINE_METHODS", "eval_one_epoch", "predict_dataset", "score_predictions"]
 
-BASELINE_METHODS = {
-    "online_hold": online_hold,
-    "online_const_velocity": online_const_velocity,
-    "online_kalman": online_kalman,
-    "online_kalman_motion": online_kalman_motion,
-    "offline_box_interp": offline_box_interp,
-}
+BASELINE_METHODS = dict(BASELINES)  # with the `_odometry` variants
 
 
 def predict_dataset(
@@ -145,8 +133,9 @@ def oracle_predictions(
             else:
                 pred_dicts, _ = model(batch)
         anno = dataset.generate_prediction_dicts(batch, pred_dicts, dataset.class_names)[0]
-        move = relative_transform(info["pose_at_t"][j], info["pose"])
-        anno["boxes_lidar"] = transform_boxes(anno["boxes_lidar"], move)
+        if label_frame_of(info) == "active":  # the sensors at t see the frame at t
+            move = relative_transform(info["pose_at_t"][j], info["pose"])
+            anno["boxes_lidar"] = transform_boxes(anno["boxes_lidar"], move)
         bar.update(1)
         return anno
 
@@ -198,7 +187,7 @@ def score_predictions(
     predictions: Dict[str, List[Mapping[str, Any]]] = {}
     if model_name is not None:
         predictions[model_name] = annos
-    for name in methods or list(BASELINE_METHODS):
+    for name in methods or default_baselines(infos):
         predictions[name] = BASELINE_METHODS[name](infos, detections, BLIND_TIMES)
     if oracle is not None:
         predictions["oracle_sensor"] = oracle

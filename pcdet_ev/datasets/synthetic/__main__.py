@@ -37,6 +37,7 @@ def _default(key: str) -> Any:
 # GENERATOR_KEYS' defaults (HFOV_DEG and MAX_SUBSTEPS are GeneratorConfig's; a test checks).
 DEFAULTS = {
     "version": _default("VERSION"),
+    "label_frame": None,  # the version's (generator_preset)
     "sequences": _default("SEQUENCES"),
     "val": None,  # a quarter of the sequences
     "frames": _default("FRAMES"),
@@ -68,6 +69,12 @@ def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
         choices=(1, 2),
         default=None,
         help=f"world version: 1 the straight road, 2 the city (default {d['version']})",
+    )
+    p.add_argument(
+        "--label-frame",
+        choices=("active", "sensor_at_t"),
+        default=None,
+        help="frame of the blind-time labels (default: version 1 active, 2 sensor_at_t)",
     )
     p.add_argument(
         "--sequences",
@@ -161,6 +168,10 @@ def generator_settings(cfg_file: str) -> Dict[str, Any]:
         if version not in (1, 2):
             raise values.fail(at + "VERSION", "1 or 2", version)
         out["version"] = version
+    if "LABEL_FRAME" in gen:
+        if gen["LABEL_FRAME"] not in ("active", "sensor_at_t"):
+            raise values.fail(at + "LABEL_FRAME", "'active' or 'sensor_at_t'", gen["LABEL_FRAME"])
+        out["label_frame"] = gen["LABEL_FRAME"]
     if "SEED" in gen:
         out["seed"] = values.integer(gen["SEED"], at + "SEED", numpy=False)
     if "IMAGE_SHAPE" in gen:
@@ -203,7 +214,10 @@ def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
     """Parses argv, writes the dataset, prints a one-line JSON summary; returns the stats."""
     args = build_parser(prog).parse_args(argv)
     s = resolve_settings(args)
-    config = replace(generator_preset(s["version"]), image_shape=(s["height"], s["width"]),
+    preset = generator_preset(s["version"])
+    if s["label_frame"] is not None:
+        preset = replace(preset, label_frame=s["label_frame"])
+    config = replace(preset, image_shape=(s["height"], s["width"]),
                      hfov_deg=s["hfov_deg"], max_substeps=s["max_substeps"])  # fmt: skip
     start = time.perf_counter()
     stats = write_dataset(

@@ -3,23 +3,27 @@ several solids (``shapes``), parked vans and trucks that hide pedestrians, build
 
 A ``CityScene`` is a ``scene.Scene`` (the same boxes, poses and frames, documented there) whose
 sensors see the actors' parts instead of their label boxes, and whose ground is the city's.
-The ego drives the grid too: it starts 20-60 m before a signalled node and turns at most nodes
+The ego drives the grid too: it starts 10-40 m before a signalled node and turns at most nodes
 (right or left 70 %), changes lanes before a turn and stops at red lights. Other agents are
 placed on the streets within ``radius_m`` of the ego's route at densities per 100 m, apart from
-each other; the traffic runs a warm-up before t = 0 so queues have formed.
+each other; the traffic runs a warm-up before t = 0 so queues have formed. Births the ego
+sees: vans, trucks and buses parked along its route ahead, each hiding a pedestrian who steps
+out into the street when the ego is 8-28 m behind the vehicle (``ego_births_per_10s``, a
+first pass of the traffic times them; the ego then reacts to them like any driver).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
 from .city import EW, NS, CityMap, lane_offset, make_city, right_of, unit
 from .kinematics import Trajectory, ctra_advance
 from .routes import (
+    Route,
     parking_offset,
     pedestrian_route,
     polyline_route,
@@ -267,6 +271,7 @@ def make_city_scene(
     jaywalker_rate: float = 0.5,
     hard_brake_rate: float = 0.06,
     runner_rate: float = 0.08,
+    ego_births_per_10s: float = 8.0,
     lidar_height: float = 2.0,
     warmup_s: float = 6.0,
 ) -> CityScene:
@@ -293,7 +298,7 @@ def make_city_scene(
     k = j0 if axis == EW else i0
     lane = int(rng.integers(0, city.lanes(axis, k)))
     node_along = city.xs[i0] if axis == EW else city.ys[j0]
-    along0 = node_along - sign * float(rng.uniform(20.0, 60.0))
+    along0 = node_along - sign * float(rng.uniform(10.0, 40.0))
     # the warm-up runs the ego too: start it earlier on its own lane, back along the street
     ego_v = float(rng.uniform(8.0, 13.0))
     ego_route = vehicle_route(
@@ -318,8 +323,10 @@ def make_city_scene(
     ]
     occupied += [b for b in clutter if b[5] < 7.0]  # poles (buildings are off the streets)
 
-    def free(box: np.ndarray, margin: float) -> bool:
-        return not any(bev_overlap(box, o, margin) for o in occupied)
+    def free(box: np.ndarray, margin: float, poles: bool = True) -> bool:
+        return not any(
+            bev_overlap(box, o, margin) for o in occupied if poles or o[3] > 0.3 or o[4] > 0.3
+        )
 
     specs: List[Tuple[str, str, AgentSpec]] = []
     parked: List[Tuple[str, np.ndarray, np.ndarray]] = []
@@ -443,38 +450,27 @@ def make_city_scene(
     for sub, size, box in parked:
         if sub == "car" or rng.random() >= jaywalker_rate:
             continue
-        c, s = math.cos(box[6]), math.sin(box[6])
-        fwd = np.array([c, s])
-        centre = box[:2]
-        # the kerb side: away from the street centre, i.e. the parking strip's outer side
-        axis = EW if abs(c) > 0.5 else NS
-        out = np.array([0.0, 1.0]) if axis == EW else np.array([1.0, 0.0])
-        k = int(
-            np.argmin(np.abs((city.ys if axis == EW else city.xs) - centre[1 if axis == EW else 0]))
+        spec = _stepping_out(
+            rng, city, box, size, float(rng.uniform(-1.0, horizon)), free, occupied
         )
-        line = city.ys[k] if axis == EW else city.xs[k]
-        across = centre[1 if axis == EW else 0] - line
-        out = out * np.sign(across)
-        ped_size = sample_size(rng, "pedestrian")
-        start = centre + out * (0.5 * size[1] + 1.0) + fwd * rng.uniform(-0.3, 0.3) * size[0]
-        ped_box = np.array([*start, ped_size[2] / 2, *ped_size, 0.0])
-        if not free(ped_box, 0.1):
-            continue
-        occupied.append(ped_box)
-        end_of_van = centre + fwd * (0.5 * size[0] + 0.8) * float(rng.choice([-1.0, 1.0]))
-        gap = end_of_van + out * (0.5 * size[1] + 1.0)
-        cross = end_of_van - out * (2.0 * abs(across) + 0.0)
-        route = polyline_route(np.array([start, gap, end_of_van, cross, cross - out * 5.0]))
-        runner = rng.random() < 0.2
-        v_des = float(rng.uniform(2.5, 3.5) if runner else rng.uniform(1.1, 1.6))
-        go = float(rng.uniform(-1.0, horizon))
-        specs.append(
-            (
-                "Pedestrian",
-                "pedestrian",
-                AgentSpec("Pedestrian", ped_size, route, v_des, v0=0.0, go_time=go),
-            )
-        )
+        if spec is not None:
+            specs.append(("Pedestrian", "pedestrian", spec))
+    # births the ego will see: vans parked ahead on its route, each hiding a pedestrian who
+    # steps out as the ego comes near (a first pass of the traffic gives the ego's timing)
+    n_births = int(rng.poisson(ego_births_per_10s * horizon / 10.0))
+    if n_births:
+        obstacles = np.array([b for _, _, b in parked]).reshape(-1, 7)
+        first = simulate_traffic(
+            city, [ego_spec] + [s for _, _, s in specs], obstacles, horizon, warmup_s
+        )[0]
+        for _ in range(n_births):
+            for _try in range(8):  # the kerb there may be taken, or the ego turning
+                spec = _birth_ahead_of_ego(
+                    rng, city, ego_route, first, horizon, free, occupied, parked
+                )
+                if spec is not None:
+                    specs.append(("Pedestrian", "pedestrian", spec))
+                    break
 
     agents = [ego_spec] + [s for _, _, s in specs]
     obstacles = np.array([b for _, _, b in parked]).reshape(-1, 7)
@@ -523,3 +519,107 @@ def make_city_scene(
         parts=parts,
         walked=walked,
     )
+
+
+def _stepping_out(
+    rng,
+    city: CityMap,
+    box: np.ndarray,
+    size: np.ndarray,
+    go: float,
+    free,
+    occupied: list,
+    hidden_from: Optional[np.ndarray] = None,
+) -> Optional[AgentSpec]:
+    """A pedestrian waiting in the parking strip just beyond one end of parked `box` (the end
+    away from a viewer coming along `hidden_from` (2,), else a random end), who steps out at
+    `go` and crosses the street; None when there is no free place."""
+    c, s = math.cos(box[6]), math.sin(box[6])
+    fwd = np.array([c, s])
+    centre = box[:2]
+    axis = EW if abs(c) > 0.5 else NS
+    lines = city.ys if axis == EW else city.xs
+    across_i = 1 if axis == EW else 0
+    k = int(np.argmin(np.abs(lines - centre[across_i])))
+    across = centre[across_i] - lines[k]
+    out = (np.array([0.0, 1.0]) if axis == EW else np.array([1.0, 0.0])) * np.sign(across)
+    if hidden_from is not None:
+        end = 1.0 if float(np.dot(fwd, hidden_from)) > 0 else -1.0
+    else:
+        end = float(rng.choice([-1.0, 1.0]))
+    ped_size = sample_size(rng, "pedestrian")
+    start = centre + fwd * end * (0.5 * size[0] + 0.5 * ped_size[0] + 0.2) + out * 0.3
+    ped_box = np.array([*start, ped_size[2] / 2, *ped_size, 0.0])
+    if not free(ped_box, 0.05):
+        return None
+    occupied.append(ped_box)
+    cross = start - out * (2.0 * abs(across) + 0.6)
+    route = polyline_route(np.array([start, cross, cross - out * 5.0]))
+    runner = rng.random() < 0.2
+    v_des = float(rng.uniform(2.5, 3.5) if runner else rng.uniform(1.1, 1.6))
+    return AgentSpec("Pedestrian", ped_size, route, v_des, v0=0.0, go_time=go)
+
+
+def _birth_ahead_of_ego(
+    rng,
+    city: CityMap,
+    ego_route: Route,
+    ego: Trajectory,
+    horizon: float,
+    free,
+    occupied: list,
+    parked: list,
+) -> Optional[AgentSpec]:
+    """A van (truck, bus) parked 8-28 m ahead of where the ego is at a random time t_b, on
+    the kerb of the ego's street, hiding a pedestrian just beyond its far end who steps out
+    at t_b; None if the place is taken or the ego is turning there."""
+    t_b = float(rng.uniform(0.3, max(horizon - 0.3, 0.31)))
+    i = min(int(round(t_b / ego.dt)), len(ego.x) - 1)
+    p = np.array([ego.x[i], ego.y[i]])
+    k_r = int(np.argmin(np.linalg.norm(ego_route.points - p, axis=1)))
+    s_a = float(ego_route.s[k_r]) + float(rng.uniform(8.0, 28.0))
+    if s_a > ego_route.length - 5.0:
+        return None
+    q = ego_route.at(s_a)
+    h = ego_route.heading_at(s_a)
+    d = np.array([math.cos(h), math.sin(h)])
+    if max(abs(d[0]), abs(d[1])) < 0.99:  # turning there (a lane change bends < 8 deg)
+        return None
+    axis = EW if abs(d[0]) > 0.5 else NS
+    lines = city.ys if axis == EW else city.xs
+    across_i = 1 if axis == EW else 0
+    k = int(np.argmin(np.abs(lines - q[across_i])))
+    right = np.sign(right_of(np.round(d))[across_i])  # + across the street to the ego's right
+    side = right if rng.random() < 0.7 else -right
+    off = side * parking_offset(city, axis, k)
+    centre = q.copy()
+    centre[across_i] = lines[k] + off
+    heading = h if side == right else h + math.pi
+    sub = _choice(rng, {"van": 0.6, "truck": 0.3, "bus": 0.1})
+    size = sample_size(rng, sub)
+    box = np.array([*centre, size[2] / 2, *size, (heading + math.pi) % (2 * math.pi) - math.pi])
+    # the scene is chosen around it: parked vehicles in its place, or in the walker's just
+    # beyond its far end, go away
+    spot = box.copy()
+    spot[3] += 2.0
+    spot[:2] += d * 1.0
+    for entry in [e for e in parked if bev_overlap(e[2], spot, 0.3)]:
+        _remove(parked, entry)
+        _remove(occupied, entry[2])
+    if not free(box, 0.3, poles=False):
+        return None
+    occupied.append(box)
+    spec = _stepping_out(rng, city, box, size, t_b, free, occupied, hidden_from=d)
+    if spec is None:
+        occupied.pop()
+        return None
+    parked.append((sub, size, box))
+    return spec
+
+
+def _remove(items: list, item) -> None:
+    """Removes `item` from `items` by identity (arrays do not compare as one value)."""
+    for i, other in enumerate(items):
+        if other is item:
+            del items[i]
+            return

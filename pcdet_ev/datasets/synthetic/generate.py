@@ -14,7 +14,8 @@ Frames (see docs/DATASETS.md):
   pixel-aligned with image_0.
 - Labels of every t of interval n are in the LiDAR frame of t_n (where B0 lives);
   ``pose_at_t[j]`` is world_from_lidar at t, so ``inv(pose_at_t[j]) @ pose`` maps them into
-  the LiDAR frame at t.
+  the LiDAR frame at t. With ``label_frame="sensor_at_t"`` they are written in the LiDAR
+  frame at their own t instead (``pcdet_ev.utils.label_frame`` moves them back).
 
 Choices:
 - ``lidar_fov``: a sweep over the camera's horizontal FOV plus a margin, then only the points
@@ -91,6 +92,7 @@ class GeneratorConfig:
     scene_kwargs: Dict[str, float] = field(default_factory=dict)
     generator: int = 1  # 1: the straight road (v1); 2: the city (generate_v2)
     label_min_points: int = 0  # labels need this many LiDAR points (v2: 1, as Waymo's)
+    label_frame: str = "active"  # blind-time labels in the active LiDAR frame or "sensor_at_t"
     event_camera: Dict[str, float] = field(default_factory=dict)  # v2: EventCameraConfig keys
 
     def __post_init__(self) -> None:
@@ -105,6 +107,8 @@ class GeneratorConfig:
             ("night_probability", 0.0 <= self.night_probability <= 1.0, "in [0, 1]"),
             ("generator", self.generator in (1, 2), "1 or 2"),
             ("label_min_points", self.label_min_points >= 0, ">= 0"),
+            ("label_frame", self.label_frame in ("active", "sensor_at_t"), "'active' or "
+             "'sensor_at_t'"),
         )
         for name, ok, expected in checks:
             if not ok:
@@ -135,11 +139,14 @@ class FrameRecord:
 
 def generator_preset(version: int) -> GeneratorConfig:
     """The GeneratorConfig defaults of world `version`: 1 as the class; 2 the city
-    (``generate_v2``), labels only with LiDAR points (Waymo's), 640 x 480."""
+    (``generate_v2``), labels only with LiDAR points (Waymo's), 640 x 480, blind-time labels
+    in the LiDAR frame at their own time (the real Ev-Waymo's likely convention)."""
     if version == 1:
         return GeneratorConfig()
     if version == 2:
-        return GeneratorConfig(generator=2, label_min_points=1, image_shape=(480, 640))
+        return GeneratorConfig(
+            generator=2, label_min_points=1, image_shape=(480, 640), label_frame="sensor_at_t"
+        )
     raise ValueError(f"version: expected 1 or 2, got {version!r}")
 
 
@@ -190,6 +197,7 @@ class SequenceSensors:
         self.style = GroundStyle(scene.road.lane_width, scene.road.lanes_per_side,
                                  scene.road.sidewalk_inner)  # fmt: skip
         self.sweep_fov = min(360.0, config.hfov_deg + 40.0)
+        self.seen_ids: set = set()  # objects the LiDAR has seen (label_min_points)
 
     def world_from_cam(self, t: float) -> np.ndarray:
         return self.scene.lidar_pose(t) @ self.lidar_from_cam
@@ -238,16 +246,22 @@ class SequenceSensors:
 
     def annos(self, t: float, ref_t: float, sweep: np.ndarray, seq_name: str) -> dict:
         """Labels at t in the LiDAR frame at ref_t (official anno fields); with
-        ``config.label_min_points`` only boxes with that many points of the sweep at t."""
+        ``config.label_min_points`` only objects that have had that many points of a sweep
+        at some label time so far (call in time order)."""
         scene = self.scene
         own = scene.boxes_in_lidar_frame(t)
         uv, depth, inside = self.calib.project(own[:, :3])
         keep = inside & (np.linalg.norm(own[:, :3], axis=1) <= self.config.label_range_m)
         counts = np.asarray(count_points_in_boxes(sweep[:, :3], own[keep, :7]), dtype=np.int32)
         if self.config.label_min_points > 0:
+            # labelled from the first time the LiDAR sees it, then tracked while in view (a
+            # labeller's track goes on through a brief occlusion; the metric drops 0-point boxes)
+            ids_kept = scene.ids[keep]
             seen = counts >= self.config.label_min_points
-            keep[np.flatnonzero(keep)[~seen]] = False
-            counts = counts[seen]
+            self.seen_ids.update(ids_kept[seen].tolist())
+            tracked = seen | np.isin(ids_kept, list(self.seen_ids))
+            keep[np.flatnonzero(keep)[~tracked]] = False
+            counts = counts[tracked]
         boxes = _boxes_to_frame(
             own[keep], np.linalg.inv(scene.lidar_pose(ref_t)) @ scene.lidar_pose(t)
         )
@@ -312,7 +326,8 @@ def generate_sequence(
             t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
             sweep = points if j == 0 else sensors.sweep(t_j)
             sweeps.append(sweep)
-            annos.append(sensors.annos(t_j, t0, sweep, sequence_name))
+            ref_t = t_j if config.label_frame == "sensor_at_t" else t0
+            annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
             poses.append(scene.lidar_pose(t_j))
         motion = sensors.max_pixel_motion(t0, t1)
         steps = min(config.max_substeps, adaptive_substeps(motion, config.max_step_px))

@@ -9,6 +9,8 @@ differs:
   activity and hot pixels; ``FrameRecord.substeps`` holds the interval's tile renders divided
   by the number of tiles (full-render equivalents) and ``max_px_per_step`` the largest image
   motion between two samples of any pixel;
+- blind-time labels are in the LiDAR frame at their own time with ``config.label_frame``
+  "sensor_at_t" (v2's default; t = 0's are the active frame's either way);
 - labels need ``config.label_min_points`` LiDAR points at their t (v2's default 1: an object
   hidden behind a van is not labelled until it is seen), and each interval records its
   blind-time births (``births``: the obj_ids labelled at some t > 0 but not at t = 0).
@@ -156,7 +158,8 @@ def generate_city_sequence(
             t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
             sweep = points if j == 0 else sensors.sweep(t_j)
             sweeps.append(sweep)
-            annos.append(sensors.annos(t_j, t0, sweep, sequence_name))
+            ref_t = t_j if config.label_frame == "sensor_at_t" else t0
+            annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
             poses.append(scene.lidar_pose(t_j))
         at0 = set(annos[0]["obj_ids"].tolist())
         births = sorted({i for a in annos[1:] for i in a["obj_ids"].tolist()} - at0)

@@ -16,7 +16,9 @@ is the interval's, from the centre at the first and last label time in the fixed
 - blind-time birth: an object at some t > 0 of an interval, with LiDAR points, but not at t = 0;
 - image motion: how far the projected centre of a moving vehicle moves in the t = 0 camera
   between t = 0 and the last label time (its own motion; pixels of image_0 at file size).
-Each figure is printed beside the synthetic v2 target of issue 27.
+Labels stored in the sensor frame at t (an info's ``label_frame`` "sensor_at_t", world v2) are
+moved into the active frame first. Each figure is printed beside the synthetic v2 target of
+issue 27.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import numpy as np
 
 from ...utils.calibration import Calibration
 from ...utils.common_utils import limit_period
+from ...utils.label_frame import info_in_frame
 from ...utils.safe_pickle import load_pickle
 
 __all__ = ["TARGETS", "dataset_stats", "split_infos", "format_stats"]
@@ -73,6 +76,8 @@ def dataset_stats(infos: Sequence[Mapping[str, Any]], period_us: float = 100000.
     period = float(period_us) * 1e-6
     by_seq: Dict[str, List[Mapping[str, Any]]] = defaultdict(list)
     for info in infos:
+        if info.get("label_frame") == "sensor_at_t":  # the figures are the active frame's
+            info = info_in_frame(info, "sensor_at_t", "active")
         by_seq[str(info.get("sequence_name", ""))].append(info)
     veh_moving = veh_yaw = veh_accel = veh_accel_known = 0
     moving_boxes = first = first_near = 0

@@ -31,7 +31,10 @@ heading, vx, vy], ``obj_ids`` (G,) str unique in the dataset, ``difficulty`` (G,
 ``time_stamp`` (the active frame). World v2 (``GeneratorConfig.generator == 2``) adds
 ``blind_time_births`` (B,) str (the obj_ids labelled at some t > 0 of the interval, with
 LiDAR points, but not at t = 0) and ``event_max_px_per_step`` (float, the largest image
-motion between two samples of any event pixel in the interval).
+motion between two samples of any event pixel in the interval). With
+``GeneratorConfig.label_frame == "sensor_at_t"`` (v2's default) the boxes at label time j
+are in the LiDAR frame at that time (``pose_at_t[j]``), and the info says so in
+``label_frame``.
 """
 
 from __future__ import annotations
@@ -150,6 +153,8 @@ def write_sequence(
             [rec.time_stamp_us + j * PERIOD_US // LABEL_STEPS for j in range(LABEL_STEPS)],
             dtype=np.int64,
         )
+        if config.label_frame != "active":
+            info_100["label_frame"] = config.label_frame
         if config.generator == 2:
             info_100["blind_time_births"] = np.array(rec.births, dtype="<U64")
             info_100["event_max_px_per_step"] = float(rec.max_px_per_step)
