@@ -26,6 +26,7 @@ from kalman_baseline_eval import load_split_infos
 from pcdet_ev.evaluation.baselines import gt_detections, online_kalman_motion
 from pcdet_ev.evaluation.blind_time import frame_id_of
 from pcdet_ev.evaluation.slices import SLICE_BINS, slice_labels
+from pcdet_ev.utils.array_utils import box_rows
 from pcdet_ev.utils.label_frame import info_in_frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,10 +72,10 @@ def tracker_errors(infos: Sequence[Dict[str, Any]], sigma: float, seed: int) -> 
     for f, info in enumerate(infos):
         frame = frame_id_of(info)
         anno = info["annos"][last]
-        gt = np.asarray(anno["gt_boxes_lidar"], np.float64).reshape(len(anno["name"]), -1)
+        gt = box_rows(anno["gt_boxes_lidar"], len(anno["name"]))
         row_of = {o: k for k, o in enumerate(np.asarray(anno["obj_ids"]))}
         gt0 = info["annos"][0]
-        b0 = np.asarray(gt0["gt_boxes_lidar"], np.float64).reshape(len(gt0["name"]), -1)
+        b0 = box_rows(gt0["gt_boxes_lidar"], len(gt0["name"]))
         c0 = {o: b0[k, :3] for k, o in enumerate(np.asarray(gt0["obj_ids"]))}
         for oid, box in zip(ids_of[frame], moved[frame]["boxes_lidar"]):
             k = row_of.get(oid)

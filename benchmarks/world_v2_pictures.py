@@ -4,13 +4,13 @@ LiDAR from above.
 
     python benchmarks/world_v2_pictures.py DATA_PATH [--split val] [--out docs/images]
 
-Frames are chosen from the labels alone (the 100 FPS infos): the ego closest to a signalled
-node's centre ("intersection"), the largest ego yaw rate over an interval ("turn"), a
-pedestrian first labelled within 30 m outside a sequence start ("birth"; its box red), the
-most events in an interval ("events"). Image panels: events of [0, 10 ms) of the interval
-(positive red, negative blue) over the grey image, the boxes at t = 0 projected (green) and
-new objects (red). BEV panels: the LiDAR points (grey) and the box footprints, 60 m ahead.
-Prints which frame each picture shows.
+Frames are chosen from the labels alone (the 100 FPS infos, in the active frame): the most
+objects moving across the ego's heading ("intersection"), the largest ego yaw rate over an
+interval ("turn"), a pedestrian first labelled within 30 m outside a sequence start
+("birth"; its box red), the most events in an interval ("events"). Image panels: the events
+of [0, 10 ms) of the interval (positive red, negative blue) over the grey image, the boxes at
+t = 0 projected (green) and the new object (red). BEV panels: the LiDAR points (grey) and the
+box footprints, 60 m ahead. Prints which frame each picture shows.
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pcdet_ev.datasets.synthetic.stats import split_infos  # noqa: E402
+from pcdet_ev.utils.array_utils import box_rows  # noqa: E402
 from pcdet_ev.utils.calibration import Calibration  # noqa: E402
+from pcdet_ev.utils.label_frame import info_in_frame  # noqa: E402
 
 EVENT_WINDOW_US = 10_000
 
@@ -84,7 +86,7 @@ def choose(infos: Sequence[dict], root: Path) -> Dict[str, dict]:
             offer("turn", _yaw_rate(info), info)
             a0 = info["annos"][0]
             ids = list(a0["obj_ids"])
-            boxes = np.asarray(a0["gt_boxes_lidar"], np.float64).reshape(len(ids), -1)
+            boxes = box_rows(a0["gt_boxes_lidar"], len(ids))
             names = np.asarray(a0["name"]).astype(str)
             if prev is not None:
                 for k, oid in enumerate(ids):
@@ -94,9 +96,17 @@ def choose(infos: Sequence[dict], root: Path) -> Dict[str, dict]:
             events = root / info["event_path"]
             if events.exists():
                 offer("events", float(events.stat().st_size), info)
-            # the ego near a junction: many boxes of crossing headings ahead
-            cross = np.sum(np.abs(np.sin(boxes[:, 6])) > 0.7) if len(ids) else 0
-            offer("intersection", float(cross), info)
+            # the ego at a junction: objects crossing its path (moving across its heading)
+            last = info["annos"][-1]
+            at_end = dict(zip(last["obj_ids"], box_rows(last["gt_boxes_lidar"], len(last["name"]))))
+            crossing = sum(
+                1
+                for k, oid in enumerate(ids)
+                if oid in at_end
+                and abs(math.sin(boxes[k, 6])) > 0.7
+                and np.linalg.norm(at_end[oid][:2] - boxes[k, :2]) > 0.1
+            )
+            offer("intersection", float(crossing), info)
             prev = set(ids)
     return {k: (v[1], v[2]) for k, v in picks.items()}
 
@@ -120,7 +130,7 @@ def draw(root: Path, info: dict, title: str, out: Path, new_id: Optional[str] = 
     calib = _calib(info)
     a0 = info["annos"][0]
     ids = list(a0["obj_ids"])
-    boxes = np.asarray(a0["gt_boxes_lidar"], np.float64).reshape(len(ids), -1)
+    boxes = box_rows(a0["gt_boxes_lidar"], len(ids))
     fig, (ax, bev) = plt.subplots(1, 2, figsize=(14, 5), gridspec_kw={"width_ratios": [1.6, 1]})
     ax.imshow(rgb)
     for k, box in enumerate(boxes):
@@ -155,7 +165,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "images")
     args = parser.parse_args(argv)
-    infos = split_infos(args.data_path, args.split)
+    infos = [
+        info_in_frame(i, "sensor_at_t", "active") if i.get("label_frame") == "sensor_at_t" else i
+        for i in split_infos(args.data_path, args.split)
+    ]
     args.out.mkdir(parents=True, exist_ok=True)
     for key, (info, extra) in sorted(choose(infos, args.data_path).items()):
         path = args.out / f"world_v2_{key}.png"

@@ -381,3 +381,26 @@ def test_nearest_same_class_matches_a_loop(seed):
         assert got[i] == (want if best <= 2.0 else -1)
     assert nearest_same_class(boxes[:0], names[:0], gt, gt_names, 2.0).shape == (0,)
     assert np.all(nearest_same_class(boxes, names, gt[:0], gt_names[:0], 2.0) == -1)
+
+
+def test_frames_without_boxes_stored_as_empty_arrays_of_any_shape():
+    """A frame with no labels may store gt_boxes_lidar as (0, 9), (0,) or []; the baselines,
+    the trackers and box_rows take each as no boxes (world v2 writes (0, 9))."""
+    from pcdet_ev.evaluation.baselines import BASELINES, gt_detections
+    from pcdet_ev.utils.array_utils import box_rows
+
+    for empty in (np.zeros((0, 9), np.float32), np.zeros(0), []):
+        assert box_rows(empty, 0).shape == (0, 9 if np.ndim(empty) == 2 else 7)
+    assert box_rows(np.arange(14.0), 2).shape == (2, 7)
+    infos = []
+    for k in range(3):
+        anno = {"name": np.array([], dtype="<U10"), "gt_boxes_lidar": np.zeros((0, 9), np.float32),
+                "obj_ids": np.array([], dtype="<U64"), "difficulty": np.zeros(0, np.int32),
+                "num_points_in_gt": np.zeros(0, np.int32)}  # fmt: skip
+        infos.append({"sequence_name": "s", "sample_idx": k, "pose": np.eye(4),
+                      "annos": [dict(anno) for _ in range(10)]})  # fmt: skip
+    dets = gt_detections(infos)
+    assert all(len(d["name"]) == 0 for d in dets.values())
+    for name in ("online_hold", "online_kalman_motion", "offline_box_interp"):
+        preds = BASELINES[name](infos, dets)
+        assert len(preds) == 30 and all(len(p["name"]) == 0 for p in preds)

@@ -357,3 +357,24 @@ def test_the_ev_waymo_loader_reads_v2(v2_root):
     sample = ds[0]
     assert sample["event_voxels"].shape[0] == 10
     assert sample["points"].shape[0] > 100
+
+
+def test_labels_only_writes_the_labels_of_the_full_dataset(v2_root, tmp_path):
+    only = tmp_path / "labels_only"
+    write_dataset(str(only), 2, frames=2, seed=3, workers=1, val=1,
+                  config=small_config(labels_only=True), progress=False)  # fmt: skip
+    for seq in sorted(p.name for p in v2_root.iterdir() if p.name.startswith("segment")):
+        assert sorted(p.name for p in (only / seq).iterdir()) == [
+            f"{seq}_fov_bbox_lidar_check.pkl",
+            f"{seq}_interpolate_fov_bbox_lidar_check.pkl",
+        ]
+        name = f"{seq}_interpolate_fov_bbox_lidar_check.pkl"
+        full = pickle.loads((v2_root / seq / name).read_bytes())
+        labels = pickle.loads((only / seq / name).read_bytes())
+        for a, b in zip(full, labels):
+            np.testing.assert_array_equal(a["pose_at_t"], b["pose_at_t"])
+            assert list(a["blind_time_births"]) == list(b["blind_time_births"])
+            for x, y in zip(a["annos"], b["annos"]):
+                for key in x:
+                    np.testing.assert_array_equal(x[key], y[key])
+    assert (only / "stats.json").read_text() == (v2_root / "stats.json").read_text()

@@ -62,6 +62,7 @@ from ..tracking.kalman import (
 )
 from ..tracking.motion import extrapolate_ctrv, interpolate_boxes
 from ..tracking.sequences import FrameTable
+from ..utils.array_utils import box_rows
 from .blind_time import BLIND_TIMES, frame_id_of, index_to_time, time_to_index
 
 DetectFn = Callable[[Mapping[str, Any], float], Mapping[str, Any]]
@@ -339,7 +340,7 @@ def gt_detections(
         keep = np.asarray(anno["num_points_in_gt"]).reshape(-1) >= min_points
         if class_names is not None:
             keep &= np.isin(names, list(class_names))
-        boxes = np.asarray(anno["gt_boxes_lidar"], dtype=np.float64).reshape(len(names), -1)
+        boxes = box_rows(anno["gt_boxes_lidar"], len(names))
         out[frame_id] = check_detections(
             {
                 "name": names[keep],

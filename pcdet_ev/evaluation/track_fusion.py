@@ -30,6 +30,7 @@ import numpy as np
 
 from ..tracking.association import nearest_same_class, wrap_half_turn
 from ..tracking.kalman import kalman_motion_prior
+from ..utils.array_utils import box_rows
 from .blind_time import evaluate_blind_time, frame_id_of
 from .reports import metric_key
 
@@ -104,10 +105,10 @@ def fusion_samples(
         gt0 = info["annos"][0]
         if len(names0) == 0 or len(gt0["name"]) == 0:
             continue  # no box, or no object to match it to
-        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(len(names0), -1)[:, :7]
+        boxes0 = box_rows(p0["boxes_lidar"], len(names0))[:, :7]
         motion = prior[frame_id].astype(np.float64)
         annos = info["annos"]
-        gt_boxes0 = np.asarray(gt0["gt_boxes_lidar"], np.float64).reshape(len(gt0["name"]), -1)
+        gt_boxes0 = box_rows(gt0["gt_boxes_lidar"], len(gt0["name"]))
         rows = nearest_same_class(boxes0, names0, gt_boxes0, gt0["name"], match_distance)
         keep = np.nonzero((rows >= 0) & np.isin(names0, names))[0]
         if len(keep) == 0:
@@ -129,7 +130,7 @@ def fusion_samples(
             ids_k = np.asarray(annos[k]["obj_ids"]).reshape(-1)
             if len(ids_k) == 0:
                 continue  # every object has left the labels by t
-            gt_k = np.asarray(annos[k]["gt_boxes_lidar"], np.float64).reshape(len(ids_k), -1)
+            gt_k = box_rows(annos[k]["gt_boxes_lidar"], len(ids_k))
             row_k = {obj: r for r, obj in enumerate(ids_k.tolist())}
             at_k = np.array([row_k.get(obj, -1) for obj in ids0.tolist()], dtype=np.int64)
             present = at_k >= 0  # the object may have left the labels by t
@@ -224,7 +225,7 @@ def fused_predictions(
         frame_id = str(p["frame_id"])
         p0 = by_frame[frame_id][0]
         names0 = np.asarray(p0["name"]).reshape(-1)
-        boxes0 = np.asarray(p0["boxes_lidar"], np.float64).reshape(len(names0), -1)[:, :7]
+        boxes0 = box_rows(p0["boxes_lidar"], len(names0))[:, :7]
         boxes_t = np.asarray(p["boxes_lidar"], np.float64).reshape(-1, 7)
         if len(boxes_t) != len(boxes0):
             raise ValueError(

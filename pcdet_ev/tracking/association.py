@@ -16,7 +16,7 @@ from typing import Any, Dict, Mapping, Tuple, Union
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..utils.array_utils import as_numpy
+from ..utils.array_utils import as_numpy, box_rows
 from ..utils.common_utils import limit_period
 
 MaxDistance = Union[float, Mapping[str, float]]
@@ -94,8 +94,8 @@ def nearest_same_class(
     out = np.full(len(names), -1, dtype=np.int64)
     if len(names) == 0 or len(gt_names) == 0:
         return out
-    boxes = np.asarray(boxes, np.float64).reshape(len(names), -1)
-    gt_boxes = np.asarray(gt_boxes, np.float64).reshape(len(gt_names), -1)
+    boxes = box_rows(boxes, len(names))
+    gt_boxes = box_rows(gt_boxes, len(gt_names))
     dist = np.linalg.norm(boxes[:, None, 0:2] - gt_boxes[None, :, 0:2], axis=-1)
     dist[np.asarray(names)[:, None] != np.asarray(gt_names)[None, :]] = np.inf
     j = np.argmin(dist, axis=1)

@@ -78,3 +78,14 @@ def as_float_vector(values: Sequence[float], name: str, length: int) -> np.ndarr
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: values must be finite, got {arr.tolist()}")
     return arr
+
+
+def box_rows(values: Any, count: int, min_width: int = 7) -> np.ndarray:
+    """Boxes values (count, C) as float64 (count, C); with no boxes (count 0, or any shape
+    holding no element: ``[]``, (0,), (0, 9)) a (0, max(C, min_width)) array, which numpy's
+    ``reshape(0, -1)`` cannot infer."""
+    arr = np.asarray(values, np.float64)
+    if count == 0 or arr.size == 0:
+        width = arr.shape[-1] if arr.ndim == 2 else 0
+        return np.zeros((0, max(width, min_width)))
+    return arr.reshape(int(count), -1)

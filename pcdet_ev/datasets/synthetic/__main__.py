@@ -121,6 +121,11 @@ def build_parser(prog: Optional[str] = None) -> argparse.ArgumentParser:
         default=None,
         help=f"cap on the renders per 100 ms interval fed to ESIM (default {d['max_substeps']})",
     )
+    p.add_argument(
+        "--labels-only",
+        action="store_true",
+        help="version 2: write the infos and stats.json only (no sensor files; statistics)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--overwrite",
@@ -217,6 +222,10 @@ def main(argv: Optional[List[str]] = None, prog: Optional[str] = None) -> dict:
     preset = generator_preset(s["version"])
     if s["label_frame"] is not None:
         preset = replace(preset, label_frame=s["label_frame"])
+    if args.labels_only:
+        if s["version"] != 2:
+            raise ValueError("--labels-only: needs --generator-version 2 (or GENERATOR.VERSION 2)")
+        preset = replace(preset, labels_only=True)
     config = replace(preset, image_shape=(s["height"], s["width"]),
                      hfov_deg=s["hfov_deg"], max_substeps=s["max_substeps"])  # fmt: skip
     start = time.perf_counter()

@@ -94,6 +94,7 @@ class GeneratorConfig:
     label_min_points: int = 0  # labels need this many LiDAR points (v2: 1, as Waymo's)
     label_frame: str = "active"  # blind-time labels in the active LiDAR frame or "sensor_at_t"
     event_camera: Dict[str, float] = field(default_factory=dict)  # v2: EventCameraConfig keys
+    labels_only: bool = False  # v2: infos only (no LiDAR, image or event files; statistics)
 
     def __post_init__(self) -> None:
         h, w = self.image_shape
@@ -107,8 +108,11 @@ class GeneratorConfig:
             ("night_probability", 0.0 <= self.night_probability <= 1.0, "in [0, 1]"),
             ("generator", self.generator in (1, 2), "1 or 2"),
             ("label_min_points", self.label_min_points >= 0, ">= 0"),
-            ("label_frame", self.label_frame in ("active", "sensor_at_t"), "'active' or "
-             "'sensor_at_t'"),
+            (
+                "label_frame",
+                self.label_frame in ("active", "sensor_at_t"),
+                "'active' or 'sensor_at_t'",
+            ),
         )
         for name, ok, expected in checks:
             if not ok:

@@ -118,11 +118,52 @@ def build_city_sequence(seed: int, config: GeneratorConfig) -> Tuple[CityScene, 
     return scene, CitySensors(scene, config, brightness), int(rng.integers(0, 2**31 - 1))
 
 
+def _frame_labels(scene, sensors, sequence_name: str, config: GeneratorConfig, n: int):
+    """(points at t_n, annos (10), poses (10, 4, 4), sweeps (10), births) of interval n."""
+    t0_us = n * PERIOD_US
+    t0 = t0_us * 1e-6
+    points = sensors.sweep(t0)
+    annos, poses, sweeps = [], [], []
+    for j in range(LABEL_STEPS):
+        t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
+        sweep = points if j == 0 else sensors.sweep(t_j)
+        sweeps.append(sweep)
+        ref_t = t_j if config.label_frame == "sensor_at_t" else t0
+        annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
+        poses.append(scene.lidar_pose(t_j))
+    at0 = set(annos[0]["obj_ids"].tolist())
+    births = sorted({i for a in annos[1:] for i in a["obj_ids"].tolist()} - at0)
+    return points, annos, np.stack(poses), sweeps, births
+
+
+def _labels_only(scene, sensors, sequence_name: str, config: GeneratorConfig):
+    """The frames' labels, poses and births without rendering (empty points, image and
+    events): the labels the full generator writes (they depend on the scene and the LiDAR)."""
+    h, w = config.image_shape
+    for n in range(config.frames):
+        _, annos, poses, _, births = _frame_labels(scene, sensors, sequence_name, config, n)
+        yield CityFrameRecord(
+            index=n,
+            time_stamp_us=n * PERIOD_US,
+            pose=scene.lidar_pose(n * PERIOD_US * 1e-6),
+            points=np.zeros((0, 4), np.float32),
+            image=np.zeros((h, w, 3), np.uint8),
+            events=np.zeros((0, 4)),
+            annos=annos,
+            pose_at_t=poses,
+            substeps=0,
+            births=births,
+        )
+
+
 def generate_city_sequence(
     seed: int, sequence_name: str, config: GeneratorConfig
 ) -> Iterator[CityFrameRecord]:
     """Frames 0..frames-1 of one v2 sequence, in order; deterministic per (seed, config)."""
     scene, sensors, cam_seed = build_city_sequence(seed, config)
+    if config.labels_only:
+        yield from _labels_only(scene, sensors, sequence_name, config)
+        return
     camera = EventCamera(
         sensors.renderer,
         EventCameraConfig(**config.event_camera),
@@ -152,17 +193,9 @@ def generate_city_sequence(
         carry = next_carry
         frame = camera.last_image  # the full render at t_{n+1}
         t0 = t0_us * 1e-6
-        points = sensors.sweep(t0)
-        annos, poses, sweeps = [], [], []
-        for j in range(LABEL_STEPS):
-            t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
-            sweep = points if j == 0 else sensors.sweep(t_j)
-            sweeps.append(sweep)
-            ref_t = t_j if config.label_frame == "sensor_at_t" else t0
-            annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
-            poses.append(scene.lidar_pose(t_j))
-        at0 = set(annos[0]["obj_ids"].tolist())
-        births = sorted({i for a in annos[1:] for i in a["obj_ids"].tolist()} - at0)
+        points, annos, poses, sweeps, births = _frame_labels(
+            scene, sensors, sequence_name, config, n
+        )
         record = CityFrameRecord(
             index=n,
             time_stamp_us=t0_us,
@@ -171,7 +204,7 @@ def generate_city_sequence(
             image=image,
             events=events_array(parts),
             annos=annos,
-            pose_at_t=np.stack(poses),
+            pose_at_t=poses,
             substeps=int(round(renders / n_tiles)),
             max_px_per_step=worst,
             births=births,

@@ -19,6 +19,10 @@ OUT/
   stats.json                      per split, pcdet_ev.datasets.synthetic.stats (manoeuvres,
                                   ego turns, births, image motion)
 ```
+With ``GeneratorConfig.labels_only`` (world v2, ``--labels-only``) only ImageSets/, the two
+info pkls and stats.json are written: the labels and poses the full dataset would hold (they
+depend on the scene and the LiDAR, not on the cameras), for statistics and tracker benchmarks
+on many sequences; the loaders cannot read such a root (no sensor files).
 
 Info fields: ``sample_idx`` (int frame index), ``sequence_name``, ``sequence_len``,
 ``time_stamp`` (int us), ``pose`` (4, 4) float64 world_from_lidar, ``lidar_path`` /
@@ -133,7 +137,9 @@ def write_sequence(
     with pkl files is complete."""
     base = os.path.join(root, seq)
     dirs = ["lidar_fov", "image_0", "raw_events"] + (["voxel"] if voxels else [])
-    if config.oracle:
+    if config.labels_only:
+        dirs = []
+    elif config.oracle:
         dirs += [os.path.join("oracle", "lidar_fov"), os.path.join("oracle", "image_0")]
     for d in dirs:
         os.makedirs(os.path.join(base, d), exist_ok=True)
@@ -143,7 +149,8 @@ def write_sequence(
     else:
         frames = generate_sequence
     for rec in frames(seed, seq, config):
-        _save_frame(root, seq, rec, config, voxels)
+        if not config.labels_only:
+            _save_frame(root, seq, rec, config, voxels)
         info = _info(seq, rec, config, config.frames)
         info_100 = copy.deepcopy(info)
         info["annos"] = rec.annos[0]
