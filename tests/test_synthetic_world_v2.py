@@ -70,19 +70,27 @@ def test_drivers_brake_start_and_turn_within_their_limits(scene):
     assert np.max(np.abs(pacc)) <= 3.0 + 1e-9
 
 
-def test_vehicles_do_not_drive_into_each_other(scene):
+def test_followers_do_not_drive_into_the_vehicle_ahead(scene):
+    """Car following (IDM): two wheeled agents driving straight the same way never overlap.
+    Junction
+    conflicts between approaches are not excluded (no yielding at junctions; one pair in this
+    scene, a vehicle clearing the junction on yellow and a turning one: docs/DATASETS.md)."""
     from pcdet_ev.datasets.synthetic.scene import bev_overlap
 
     wheeled = [i for i, a in enumerate(scene.actors) if a.name != "Pedestrian"]
     hits = checks = 0
     for t in np.arange(0.0, 2.0, 0.25):
         boxes = scene.boxes_world(t)[wheeled]
+        yaw = np.array([abs(scene.actors[i].trajectory.state_at(t)[5]) for i in wheeled])
         for a in range(len(boxes)):
             near = np.flatnonzero(np.linalg.norm(boxes[:, :2] - boxes[a, :2], axis=1) < 15.0)
             for b in near[near > a]:
+                turn = (boxes[a, 6] - boxes[b, 6] + math.pi) % (2 * math.pi) - math.pi
+                if abs(turn) > math.radians(20) or max(yaw[a], yaw[b]) > 0.05:
+                    continue  # not one behind the other on a straight
                 checks += 1
                 hits += bev_overlap(boxes[a], boxes[b], -0.3)
-    assert checks > 50 and hits / checks < 0.01
+    assert checks > 50 and hits == 0
 
 
 # -- shapes ----

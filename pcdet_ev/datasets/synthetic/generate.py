@@ -59,6 +59,7 @@ __all__ = [
     "box_corners",
     "build_sequence",
     "events_array",
+    "frame_labels",
     "camera_model",
     "generate_sequence",
     "generator_preset",
@@ -306,6 +307,25 @@ def build_sequence(seed: int, config: GeneratorConfig) -> Tuple[Scene, SequenceS
     return scene, SequenceSensors(scene, config, brightness), int(rng.integers(0, 2**31 - 1))
 
 
+def frame_labels(
+    scene: Scene, sensors: SequenceSensors, sequence_name: str, config: GeneratorConfig, n: int
+) -> Tuple[np.ndarray, List[dict], np.ndarray, List[np.ndarray]]:
+    """Interval n's LiDAR at t_n (N, 4), its 10 label dicts (in ``config.label_frame``), the
+    poses at the label times (10, 4, 4) and the 10 sweeps the labels counted points in."""
+    t0_us = n * PERIOD_US
+    t0 = t0_us * 1e-6
+    points = sensors.sweep(t0)
+    annos, poses, sweeps = [], [], []
+    for j in range(LABEL_STEPS):
+        t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
+        sweep = points if j == 0 else sensors.sweep(t_j)
+        sweeps.append(sweep)
+        ref_t = t_j if config.label_frame == "sensor_at_t" else t0
+        annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
+        poses.append(scene.lidar_pose(t_j))
+    return points, annos, np.stack(poses), sweeps
+
+
 def generate_sequence(
     seed: int, sequence_name: str, config: GeneratorConfig
 ) -> Iterator[FrameRecord]:
@@ -324,15 +344,7 @@ def generate_sequence(
         t0_us, t1_us = n * PERIOD_US, (n + 1) * PERIOD_US
         t0, t1 = t0_us * 1e-6, t1_us * 1e-6  # seconds, for the scene
         image = np.repeat(to_uint8(frame)[..., None], 3, axis=2)
-        points = sensors.sweep(t0)
-        annos, poses, sweeps = [], [], []
-        for j in range(LABEL_STEPS):
-            t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
-            sweep = points if j == 0 else sensors.sweep(t_j)
-            sweeps.append(sweep)
-            ref_t = t_j if config.label_frame == "sensor_at_t" else t0
-            annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
-            poses.append(scene.lidar_pose(t_j))
+        points, annos, poses, sweeps = frame_labels(scene, sensors, sequence_name, config, n)
         motion = sensors.max_pixel_motion(t0, t1)
         steps = min(config.max_substeps, adaptive_substeps(motion, config.max_step_px))
         parts, next_carry = list(carry), []
@@ -347,7 +359,7 @@ def generate_sequence(
         carry = next_carry
         record = FrameRecord(
             index=n, time_stamp_us=t0_us, pose=scene.lidar_pose(t0), points=points, image=image,
-            events=events_array(parts), annos=annos, pose_at_t=np.stack(poses), substeps=steps,
+            events=events_array(parts), annos=annos, pose_at_t=poses, substeps=steps,
         )  # fmt: skip
         if config.oracle:
             for j in range(1, LABEL_STEPS):

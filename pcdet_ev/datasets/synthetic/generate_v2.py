@@ -34,6 +34,7 @@ from .generate import (
     SequenceSensors,
     box_corners,
     events_array,
+    frame_labels,
 )
 
 __all__ = ["CityFrameRecord", "build_city_sequence", "generate_city_sequence"]
@@ -119,21 +120,11 @@ def build_city_sequence(seed: int, config: GeneratorConfig) -> Tuple[CityScene, 
 
 
 def _frame_labels(scene, sensors, sequence_name: str, config: GeneratorConfig, n: int):
-    """(points at t_n, annos (10), poses (10, 4, 4), sweeps (10), births) of interval n."""
-    t0_us = n * PERIOD_US
-    t0 = t0_us * 1e-6
-    points = sensors.sweep(t0)
-    annos, poses, sweeps = [], [], []
-    for j in range(LABEL_STEPS):
-        t_j = (t0_us + j * PERIOD_US // LABEL_STEPS) * 1e-6
-        sweep = points if j == 0 else sensors.sweep(t_j)
-        sweeps.append(sweep)
-        ref_t = t_j if config.label_frame == "sensor_at_t" else t0
-        annos.append(sensors.annos(t_j, ref_t, sweep, sequence_name))
-        poses.append(scene.lidar_pose(t_j))
+    """``generate.frame_labels`` and the interval's blind-time births (sorted obj_ids)."""
+    points, annos, poses, sweeps = frame_labels(scene, sensors, sequence_name, config, n)
     at0 = set(annos[0]["obj_ids"].tolist())
     births = sorted({i for a in annos[1:] for i in a["obj_ids"].tolist()} - at0)
-    return points, annos, np.stack(poses), sweeps, births
+    return points, annos, poses, sweeps, births
 
 
 def _labels_only(scene, sensors, sequence_name: str, config: GeneratorConfig):

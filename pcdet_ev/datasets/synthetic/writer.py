@@ -141,6 +141,7 @@ def write_sequence(
         dirs = []
     elif config.oracle:
         dirs += [os.path.join("oracle", "lidar_fov"), os.path.join("oracle", "image_0")]
+    os.makedirs(base, exist_ok=True)
     for d in dirs:
         os.makedirs(os.path.join(base, d), exist_ok=True)
     infos, infos_100, substeps, n_events, worst_px = [], [], [], 0, []
