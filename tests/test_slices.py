@@ -141,3 +141,21 @@ def test_a_false_positive_is_charged_to_the_bin_of_its_nearest_object():
     assert res["motion"]["static"]["mAPH_L2"] < 0.9
     assert res["motion"]["cruising"]["mAPH_L2"] == pytest.approx(1.0)
     assert res["motion"]["manoeuvring"]["mAPH_L2"] == pytest.approx(1.0)
+
+
+def test_a_frame_without_boxes_charges_its_detections_to_every_bin():
+    """World v2 has frames with no labels: their detections are false positives in every bin
+    (no owner), and the other frames' scores are computed as usual."""
+    infos = scene()
+    for anno in infos[3]["annos"]:
+        for key in ("name", "obj_ids", "difficulty", "num_points_in_gt"):
+            anno[key] = anno[key][:0]
+        anno["gt_boxes_lidar"] = np.zeros((0, 9), np.float32)
+    empty_frame = frame_id_of(infos[3])
+    preds = [p for p in perfect_predictions(infos) if p["frame_id"] != empty_frame]
+    box = np.array([[130.0, -45.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
+    for j in range(10):  # a false positive in the empty frame
+        preds.append(make_prediction(empty_frame, j, np.array(["Vehicle"]),
+                                     np.ones(1), box))  # fmt: skip
+    res = evaluate_slices(infos, preds, ["Vehicle", "Pedestrian"])
+    assert res["track_age"]["1-2"]["mAPH_L2"] is not None

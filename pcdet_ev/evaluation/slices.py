@@ -264,7 +264,8 @@ def _bin_metric(
     present: Dict[str, int] = {}
     for gt, det, owner, mask in zip(gts, dets, owners, masks):
         g = {k: np.asarray(v)[mask] for k, v in gt.items()}
-        keep = (owner < 0) | mask[np.maximum(owner, 0)]
+        # a frame without GT boxes has no owners: its detections count in every bin
+        keep = (owner < 0) | (mask[np.maximum(owner, 0)] if mask.size else False)
         kept_gt.append(g)
         kept_det.append({k: np.asarray(v)[keep] for k, v in det.items()})
         for name in np.asarray(g["name"])[np.asarray(g["num_points_in_gt"]) > 0]:
