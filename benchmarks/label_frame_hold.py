@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from kalman_baseline_eval import load_split_infos
-from tracker_slices import drop_last_frames, in_active_frame
+from tracker_slices import drop_last_frames, infos_in_active_frame
 
 from pcdet_ev.evaluation.baselines import gt_detections
 from pcdet_ev.evaluation.blind_time import evaluate_blind_time, frame_id_of, make_prediction
@@ -54,7 +54,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--split", default="val")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    infos = in_active_frame(drop_last_frames(load_split_infos(args.root, args.split)))
+    infos = infos_in_active_frame(drop_last_frames(load_split_infos(args.root, args.split)))
     sensor = [info_in_frame(i, "active", "sensor_at_t") for i in infos]
     rows = {
         "active labels, hold": evaluate_blind_time(infos, held_predictions(infos, False), CLASSES),

@@ -27,19 +27,16 @@ from pcdet_ev.evaluation.baselines import gt_detections, online_kalman_motion
 from pcdet_ev.evaluation.blind_time import frame_id_of
 from pcdet_ev.evaluation.slices import SLICE_BINS, slice_labels
 from pcdet_ev.utils.array_utils import box_rows
-from pcdet_ev.utils.label_frame import info_in_frame
+from pcdet_ev.utils.label_frame import in_active_frame
 
 REPO = Path(__file__).resolve().parents[1]
 SLICES = ("track_age", "motion", "ego")
 
 
-def in_active_frame(infos: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
+def infos_in_active_frame(infos: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
     """The infos with blind-time labels stored in the sensor frame at t (``label_frame``
     'sensor_at_t', world v2) moved into the active frame, where these benchmarks work."""
-    return [
-        info_in_frame(i, "sensor_at_t", "active") if i.get("label_frame") == "sensor_at_t" else i
-        for i in infos
-    ]
+    return [in_active_frame(i) for i in infos]
 
 
 def drop_last_frames(infos: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
@@ -98,7 +95,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    infos = in_active_frame(drop_last_frames(load_split_infos(args.root, args.split)))
+    infos = infos_in_active_frame(drop_last_frames(load_split_infos(args.root, args.split)))
     res = tracker_errors(infos, args.sigma, args.seed)
     print(
         f"online_kalman_motion on GT + {args.sigma} m noise, {args.root} {args.split} "

@@ -26,20 +26,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from pcdet_ev.datasets.synthetic.generate import box_corners  # noqa: E402
 from pcdet_ev.datasets.synthetic.stats import split_infos  # noqa: E402
 from pcdet_ev.utils.array_utils import box_rows  # noqa: E402
 from pcdet_ev.utils.calibration import Calibration  # noqa: E402
-from pcdet_ev.utils.label_frame import info_in_frame  # noqa: E402
+from pcdet_ev.utils.label_frame import in_active_frame  # noqa: E402
 
 EVENT_WINDOW_US = 10_000
-
-
-def _corners(box: np.ndarray) -> np.ndarray:
-    """(7,) box -> (8, 3) corners."""
-    local = _SIGNS * box[3:6]
-    c, s = math.cos(box[6]), math.sin(box[6])
-    xy = np.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], 1)
-    return np.concatenate([xy + box[:2], local[:, 2:3] + box[2]], axis=1)
 
 
 def _footprint(box: np.ndarray) -> np.ndarray:
@@ -51,7 +44,7 @@ def _footprint(box: np.ndarray) -> np.ndarray:
 
 
 _SIGNS = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).reshape(3, -1).T
-# the 12 edges join corners that differ in one coordinate
+# the 12 edges join corners that differ in one coordinate (box_corners' corner order)
 _EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8)
           if np.sum(_SIGNS[a] != _SIGNS[b]) == 1]  # fmt: skip
 
@@ -134,7 +127,7 @@ def draw(root: Path, info: dict, title: str, out: Path, new_id: Optional[str] = 
     fig, (ax, bev) = plt.subplots(1, 2, figsize=(14, 5), gridspec_kw={"width_ratios": [1.6, 1]})
     ax.imshow(rgb)
     for k, box in enumerate(boxes):
-        corners = _corners(box[:7])
+        corners = box_corners(box[None, :7])[0]
         uv, depth = calib.lidar_to_img(corners)
         if np.any(np.asarray(depth) <= 0.1):
             continue
@@ -165,10 +158,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "images")
     args = parser.parse_args(argv)
-    infos = [
-        info_in_frame(i, "sensor_at_t", "active") if i.get("label_frame") == "sensor_at_t" else i
-        for i in split_infos(args.data_path, args.split)
-    ]
+    infos = [in_active_frame(i) for i in split_infos(args.data_path, args.split)]
     args.out.mkdir(parents=True, exist_ok=True)
     for key, (info, extra) in sorted(choose(infos, args.data_path).items()):
         path = args.out / f"world_v2_{key}.png"

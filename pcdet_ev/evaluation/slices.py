@@ -47,7 +47,7 @@ import numpy as np
 
 from ..utils.common_utils import limit_period
 from ..utils.frames import BLIND_TIMES
-from ..utils.label_frame import info_in_frame
+from ..utils.label_frame import in_active_frame
 from .blind_time import DEFAULT_CLASSES, build_eval_lists, num_label_steps
 from .waymo_metric import IOU_THRESHOLDS as WAYMO_IOU_THRESHOLDS
 from .waymo_metric import WAYMO_TYPES
@@ -146,10 +146,7 @@ def slice_labels(
     indices = [int(round(float(t) * steps)) for t in times]
     # the slices describe each object's own motion: labels stored in the sensor frame at t are
     # read in the active frame (the box order is kept)
-    gt_infos = [
-        info_in_frame(i, "sensor_at_t", "active") if i.get("label_frame") == "sensor_at_t" else i
-        for i in gt_infos
-    ]
+    gt_infos = [in_active_frame(i) for i in gt_infos]
     by_seq: Dict[str, List[int]] = defaultdict(list)
     for f, info in enumerate(gt_infos):
         by_seq[str(info.get("sequence_name", ""))].append(f)

@@ -15,7 +15,14 @@ import numpy as np
 
 from .common_utils import limit_period
 
-__all__ = ["LABEL_FRAMES", "annos_in_frame", "frame_transform", "info_in_frame", "transform_boxes"]
+__all__ = [
+    "LABEL_FRAMES",
+    "annos_in_frame",
+    "frame_transform",
+    "in_active_frame",
+    "info_in_frame",
+    "transform_boxes",
+]
 
 LABEL_FRAMES = ("active", "sensor_at_t")
 
@@ -83,3 +90,11 @@ def info_in_frame(info: Mapping[str, Any], source: str, target: str) -> Dict[str
     out = copy.copy(dict(info))
     out["annos"] = annos_in_frame(info, source, target)
     return out
+
+
+def in_active_frame(info: Mapping[str, Any]) -> Mapping[str, Any]:
+    """`info` with its blind-time labels in the active frame: moved there when its
+    ``label_frame`` says 'sensor_at_t' (world v2), else `info` itself."""
+    if info.get("label_frame") == "sensor_at_t":
+        return info_in_frame(info, "sensor_at_t", "active")
+    return info

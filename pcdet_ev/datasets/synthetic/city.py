@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import List, Tuple
 
 import numpy as np
 
@@ -76,10 +76,8 @@ class CityMap:
         return out
 
     def signalled(self, i: int, j: int) -> bool:
+        """Whether node (i, j) has 3 or 4 arms (and so signals)."""
         return len(self.arms(i, j)) >= 3
-
-    def node(self, i: int, j: int) -> np.ndarray:
-        return np.array([self.xs[i], self.ys[j]])
 
     # -- signals ---------------------------------------------------------------------------------
     @property
@@ -185,12 +183,6 @@ def lane_offset(k: int) -> float:
     return (k + 0.5) * LANE_WIDTH
 
 
-def nearest_node(city: CityMap, p: np.ndarray) -> Tuple[int, int]:
-    i = int(np.argmin(np.abs(city.xs - p[0])))
-    j = int(np.argmin(np.abs(city.ys - p[1])))
-    return i, j
-
-
 def unit(axis: int, sign: int) -> np.ndarray:
     return np.array([float(sign), 0.0]) if axis == EW else np.array([0.0, float(sign)])
 
@@ -201,13 +193,3 @@ def right_of(d: np.ndarray) -> np.ndarray:
 
 def heading_of(d: np.ndarray) -> float:
     return math.atan2(float(d[1]), float(d[0]))
-
-
-def next_node(city: CityMap, axis: int, k: int, along: float, sign: int) -> Optional[int]:
-    """Index (along the street) of the next node ahead of position `along`, or None."""
-    nodes = city.xs if axis == EW else city.ys
-    if sign > 0:
-        ahead = np.flatnonzero(nodes > along + 1e-6)
-        return int(ahead[0]) if ahead.size else None
-    ahead = np.flatnonzero(nodes < along - 1e-6)
-    return int(ahead[-1]) if ahead.size else None

@@ -31,7 +31,7 @@ from .routes import (
     vehicle_route,
 )
 from .scene import Actor, Scene, bev_overlap
-from .shapes import MARGIN, STRIDE_M, part_boxes, sample_size
+from .shapes import leg_swing, part_boxes, sample_size
 from .traffic import AgentSpec, simulate_traffic
 
 __all__ = ["CityScene", "make_city_scene"]
@@ -152,12 +152,7 @@ class CityScene(Scene):
             i = min(int(u), st["k"] - 2)
             walked = st["walked"][:, i] + (st["walked"][:, i + 1] - st["walked"][:, i]) * (u - i)
             length = st["size"][owner, 0]
-            swing = (
-                0.3
-                * (0.5 * length - MARGIN - 0.08)
-                * np.sin(2.0 * np.pi * walked[owner] / STRIDE_M)
-            )
-            p[:, 0] += st["leg_sign"] * swing
+            p[:, 0] += st["leg_sign"] * leg_swing(length, walked[owner])
         c, si = np.cos(s[owner, 2]), np.sin(s[owner, 2])
         out = p.copy()
         out[:, 0] = s[owner, 0] + c * p[:, 0] - si * p[:, 1]

@@ -16,7 +16,7 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-__all__ = ["VEHICLE_TYPES", "part_boxes", "parts_world", "sample_size"]
+__all__ = ["VEHICLE_TYPES", "leg_swing", "part_boxes", "parts_world", "sample_size"]
 
 MARGIN = 0.05
 STRIDE_M = 1.4  # one gait cycle (two steps)
@@ -107,6 +107,12 @@ def part_boxes(subtype: str, size: np.ndarray) -> np.ndarray:
     )
 
 
+def leg_swing(length, walked_m):
+    """A walker's leg offset along its heading (m): +-0.3 of the leg's free travel inside a
+    box of `length`, one cycle per STRIDE_M walked; arrays broadcast."""
+    return 0.3 * (0.5 * length - MARGIN - 0.08) * np.sin(2.0 * np.pi * walked_m / STRIDE_M)
+
+
 def parts_world(
     parts: np.ndarray,
     pose: np.ndarray,
@@ -118,7 +124,7 @@ def parts_world(
     pedestrian's legs (parts 0, 1) swing +-0.3 of its length with the distance walked."""
     p = np.array(parts, dtype=np.float64, copy=True)
     if legs and p.shape[0] >= 2:
-        swing = 0.3 * (0.5 * length - MARGIN - 0.08) * math.sin(2.0 * math.pi * walked_m / STRIDE_M)
+        swing = float(leg_swing(np.float64(length), np.float64(walked_m)))
         p[0, 0] += swing
         p[1, 0] -= swing
     x, y, h = float(pose[0]), float(pose[1]), float(pose[2])

@@ -35,7 +35,7 @@ import numpy as np
 
 from ...utils.calibration import Calibration
 from ...utils.common_utils import limit_period
-from ...utils.label_frame import info_in_frame
+from ...utils.label_frame import in_active_frame
 from ...utils.safe_pickle import load_pickle
 
 __all__ = ["TARGETS", "dataset_stats", "split_infos", "format_stats"]
@@ -76,8 +76,7 @@ def dataset_stats(infos: Sequence[Mapping[str, Any]], period_us: float = 100000.
     period = float(period_us) * 1e-6
     by_seq: Dict[str, List[Mapping[str, Any]]] = defaultdict(list)
     for info in infos:
-        if info.get("label_frame") == "sensor_at_t":  # the figures are the active frame's
-            info = info_in_frame(info, "sensor_at_t", "active")
+        info = in_active_frame(info)  # the figures are the active frame's
         by_seq[str(info.get("sequence_name", ""))].append(info)
     veh_moving = veh_yaw = veh_accel = veh_accel_known = 0
     moving_boxes = first = first_near = 0
