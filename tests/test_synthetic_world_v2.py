@@ -18,6 +18,7 @@ from pcdet_ev.datasets.synthetic.event_camera import (
     EventCamera,
     EventCameraConfig,
     TiledRenderer,
+    slot_steps,
 )
 from pcdet_ev.datasets.synthetic.generate import generator_preset
 from pcdet_ev.datasets.synthetic.generate_v2 import CitySensors
@@ -325,11 +326,14 @@ def test_v2_labels_are_seen_by_the_lidar_and_births_are_recorded(v2_root):
     for seq in seqs:
         with open(seq / f"{seq.name}_interpolate_fov_bbox_lidar_check.pkl", "rb") as f:
             infos = pickle.load(f)
+        seen = set()  # labelled from the first time with LiDAR points, then tracked in view
         for info in infos:
             at0 = set(info["annos"][0]["obj_ids"].tolist())
             later = set()
             for anno in info["annos"]:
-                assert np.all(anno["num_points_in_gt"] >= 1)
+                for oid, pts in zip(anno["obj_ids"].tolist(), anno["num_points_in_gt"]):
+                    assert oid in seen or pts >= 1, oid
+                    seen.add(oid)
                 n_boxes += len(anno["name"])
             for anno in info["annos"][1:]:
                 later |= set(anno["obj_ids"].tolist())
@@ -386,3 +390,17 @@ def test_labels_only_writes_the_labels_of_the_full_dataset(v2_root, tmp_path):
                 for key in x:
                     np.testing.assert_array_equal(x[key], y[key])
     assert (only / "stats.json").read_text() == (v2_root / "stats.json").read_text()
+
+
+def test_slot_steps_are_the_fewest_divisors_that_keep_one_pixel_per_step():
+    motion = np.array([0.0, 0.5, 1.0, 1.01, 3.2, 15.9, 16.0, 16.5, 39.0, 80.0, 200.0])
+    steps = slot_steps(motion, 1.0, 80)
+    # divisors of 80: 1 2 4 5 8 10 16 20 40 80
+    assert steps.tolist() == [1, 1, 1, 2, 4, 16, 16, 20, 40, 80, 80]
+    assert np.all(80 % steps == 0)
+    ok = motion <= 80.0
+    assert np.all(motion[ok] / steps[ok] <= 1.0 + 1e-9)
+    # a power-of-2 cap gives powers of 2 (the old rule)
+    assert slot_steps(motion, 1.0, 16).tolist() == [1, 1, 1, 2, 4, 16, 16, 16, 16, 16, 16]
+    with pytest.raises(ValueError, match="divisor of 10000"):
+        EventCameraConfig(max_steps_per_slot=64)

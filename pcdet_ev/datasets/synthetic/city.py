@@ -30,7 +30,8 @@ __all__ = ["CityMap", "make_city", "EW", "NS"]
 
 EW, NS = 0, 1  # street axes: along x, along y
 
-GREEN_S, YELLOW_S, ALL_RED_S = 9.0, 2.5, 1.0
+# a short urban cycle; yellow and all-red as traffic engineers set them for ~50 km/h
+GREEN_S, YELLOW_S, ALL_RED_S = 12.0, 3.5, 2.0
 
 
 @dataclass

@@ -31,7 +31,7 @@ from .routes import (
     vehicle_route,
 )
 from .scene import Actor, Scene, bev_overlap
-from .shapes import leg_swing, part_boxes, sample_size
+from .shapes import PEDESTRIAN_SWING, leg_swing, part_boxes, sample_size
 from .traffic import AgentSpec, simulate_traffic
 
 __all__ = ["CityScene", "make_city_scene"]
@@ -76,21 +76,14 @@ class CityScene(Scene):
         owner = np.concatenate(
             [np.full(len(p), i, np.int64) for i, p in enumerate(parts)] + [np.zeros(0, np.int64)]
         )
-        legs = np.concatenate(
+        leg_sign = np.concatenate(
             [
-                np.isin(np.arange(len(p)), (0, 1)) & (self.subtypes[i] == "pedestrian")
+                np.array(PEDESTRIAN_SWING)
+                if self.subtypes[i] == "pedestrian" and len(p) == len(PEDESTRIAN_SWING)
+                else np.zeros(len(p))
                 for i, p in enumerate(parts)
             ]
-            + [np.zeros(0, bool)]
-        )
-        leg_sign = np.where(
-            legs,
-            np.where(
-                np.concatenate([np.arange(len(p)) for p in parts] + [np.zeros(0, np.int64)]) == 0,
-                1.0,
-                -1.0,
-            ),
-            0.0,
+            + [np.zeros(0)]
         )
         walked = np.array([pad(w) for w in self.walked]).reshape(len(trajs), k)
         cache = dict(
@@ -266,7 +259,7 @@ def make_city_scene(
     jaywalker_rate: float = 0.5,
     hard_brake_rate: float = 0.06,
     runner_rate: float = 0.08,
-    ego_births_per_10s: float = 8.0,
+    ego_births_per_10s: float = 12.0,
     lidar_height: float = 2.0,
     warmup_s: float = 6.0,
 ) -> CityScene:
@@ -314,7 +307,10 @@ def make_city_scene(
     clutter, kinds, clutter_refl = _make_clutter(rng, city, lo - 30, hi + 30)
 
     occupied: List[np.ndarray] = [
-        np.array([*ego_route.points[0], 0.9, *_EGO_SIZE[:2], 1.8, ego_route.heading_at(0.5)])
+        _with_room_to_stop(
+            np.array([*ego_route.points[0], 0.9, *_EGO_SIZE[:2], 1.8, ego_route.heading_at(0.5)]),
+            ego_spec.v0,
+        )
     ]
     occupied += [b for b in clutter if b[5] < 7.0]  # poles (buildings are off the streets)
 
@@ -345,12 +341,16 @@ def make_city_scene(
                     along = float(rng.uniform(a, b))
                     p = _point(city, axis, k, along, side * lane_offset(lane))
                     box = np.array([*p, size[2] / 2, *size, math.atan2(d[1], d[0])])
-                    if not free(box, 3.0):
-                        continue
-                    occupied.append(box)
                     v_des = float(rng.uniform(8.0, 14.0)) * (
                         0.8 if sub in ("truck", "bus") else 1.0
                     )
+                    v0 = float(rng.uniform(0.0, 1.0)) * v_des
+                    # 2 m apart (each box grown by 1 m) beyond the room to stop in, so the
+                    # start is safe; the kerb's poles are off the lanes
+                    box = _with_room_to_stop(box, v0)
+                    if not free(box, 1.0, poles=False):
+                        continue
+                    occupied.append(box)
                     route = vehicle_route(
                         city, rng, axis, k, sign, lane, along, v_des * sim_s + 60.0
                     )
@@ -368,7 +368,7 @@ def make_city_scene(
                         size,
                         route,
                         v_des,
-                        v0=float(rng.uniform(0.0, 1.0)) * v_des,
+                        v0=v0,
                         a_max=float(rng.uniform(1.5, 3.0)),
                         b_comf=float(rng.uniform(2.0, 4.0)),
                         headway_s=float(rng.uniform(1.0, 1.8)),
@@ -381,7 +381,7 @@ def make_city_scene(
                 lane = lanes - 1
                 p = _point(city, axis, k, along, side * lane_offset(lane))
                 box = np.array([*p, size[2] / 2, *size, math.atan2(d[1], d[0])])
-                if not free(box, 2.0):
+                if not free(box, 1.0, poles=False):
                     continue
                 occupied.append(box)
                 v_des = float(rng.uniform(4.0, 7.0))
@@ -514,6 +514,17 @@ def make_city_scene(
         parts=parts,
         walked=walked,
     )
+
+
+def _with_room_to_stop(box: np.ndarray, v0: float, decel: float = 4.0) -> np.ndarray:
+    """(7,) box lengthened forwards by what a vehicle at v0 needs to stop at `decel` after
+    0.5 s: the space its start takes, so no agent is placed where it must collide."""
+    room = 0.5 * v0 + v0 * v0 / (2.0 * decel)
+    out = np.array(box, np.float64, copy=True)
+    out[0] += 0.5 * room * math.cos(out[6])
+    out[1] += 0.5 * room * math.sin(out[6])
+    out[3] += room
+    return out
 
 
 def _stepping_out(

@@ -7,11 +7,11 @@ cost, and any set of tiles can be rendered alone. The result equals a full ``cas
 all boxes (the culling is conservative and keeps box order, so ties resolve the same).
 
 Events: each 10 ms slot [tau, tau + 10 ms) of an interval (the label times' grid) is cut into
-``2**k`` equal steps per tile, the fewest for which the tile's largest image motion over the
-slot (ground points, building corners and the actors' part corners, projected with the
-camera at both ends; an actor's motion covers all the tiles of its image footprint) is at most
-``max_step_px`` per step, up to ``max_steps_per_slot``. Each tile is rendered at its own steps
-and every pixel emits the ESIM events since its own previous sample
+equal steps per tile (a divisor of ``max_steps_per_slot``), the fewest for which the tile's
+largest image motion over the slot (ground points, building corners and the actors' part
+corners, projected with the camera at both ends; an actor's motion covers all the tiles of its
+image footprint) is at most ``max_step_px`` per step, up to ``max_steps_per_slot``. Each tile
+is rendered at its own steps and every pixel emits the ESIM events since its own previous sample
 (``esim.PixelEventSimulator``), so a pixel sees at most ``max_step_px`` of motion between
 samples. The steps of a slot depend only on the scene within the slot, and every slot ends
 with all tiles rendered at the slot's end: the events before a label time t depend on the
@@ -33,7 +33,7 @@ from .camera import shade_hits
 from .esim import PixelEventSimulator
 from .raycast import cast_rays_kernel
 
-__all__ = ["EventCameraConfig", "TiledRenderer", "EventCamera", "SLOT_US"]
+__all__ = ["EventCameraConfig", "TiledRenderer", "EventCamera", "SLOT_US", "slot_steps"]
 
 SLOT_US = 10_000
 
@@ -44,7 +44,7 @@ class EventCameraConfig:
 
     tile_px: int = 32
     max_step_px: float = 1.0
-    max_steps_per_slot: int = 16  # a power of 2 dividing SLOT_US
+    max_steps_per_slot: int = 80  # divides SLOT_US (80: 125 us steps for the fastest tiles)
     contrast: float = 0.25
     contrast_sigma: float = 0.03
     refractory_us: int = 500
@@ -54,13 +54,21 @@ class EventCameraConfig:
 
     def __post_init__(self) -> None:
         m = self.max_steps_per_slot
-        if m < 1 or m & (m - 1) or SLOT_US % m:
+        if m < 1 or SLOT_US % m:
             raise ValueError(
-                f"EventCameraConfig.max_steps_per_slot: expected a power of 2 "
-                f"dividing {SLOT_US}, got {m}"
+                f"EventCameraConfig.max_steps_per_slot: expected a divisor of {SLOT_US}, got {m}"
             )
         if self.tile_px < 4:
             raise ValueError(f"EventCameraConfig.tile_px: expected >= 4, got {self.tile_px}")
+
+
+def slot_steps(motion: np.ndarray, max_step_px: float, max_steps: int) -> np.ndarray:
+    """(T,) int64 steps per tile for its motion over a slot (T,) px: the fewest divisors of
+    `max_steps` (so every tile's samples fall on the slot's max_steps sub-times) that keep the
+    motion per step <= max_step_px, else max_steps."""
+    divisors = np.array([d for d in range(1, max_steps + 1) if max_steps % d == 0], np.int64)
+    need = np.maximum(np.asarray(motion, np.float64) / max_step_px, 1.0)
+    return divisors[np.minimum(np.searchsorted(divisors, need - 1e-9), len(divisors) - 1)]
 
 
 class TiledRenderer:
@@ -168,8 +176,8 @@ class EventCamera:
     """Events of a renderer's scene, slot by slot (see the module docstring).
 
     ``project(xyz (N, 3) world, t) -> (uv (N, 2), depth (N,))``, ``static_points()`` (S, 3)
-    world points that never move, ``actor_corners(ta, tb)`` [(corners at ta (8P, 3), the same
-    corners at tb)] per actor near the camera."""
+    world points that never move, ``actor_corners(ta, tb)`` the corners of the actors near the
+    camera at ta (N, 3), the same corners at tb (N, 3) and each corner's actor (N,) int64."""
 
     def __init__(
         self,
@@ -233,25 +241,28 @@ class EventCamera:
                 axis=0,
             )
             motion = dil.reshape(-1)
-        for pa, pb in self.actor_corners(ta, tb):
-            ua, da = self.project(pa, ta)
-            ub, db = self.project(pb, tb)
-            good = (da > 0.3) & (db > 0.3)
-            if not np.any(good):
-                continue
-            disp = float(np.max(np.linalg.norm(ub[good] - ua[good], axis=1)))
-            both = np.concatenate([ua[good], ub[good]])
-            lo = np.floor(np.clip(both.min(axis=0), 0, [r.w - 1, r.h - 1]) / r.tile).astype(int)
-            hi = np.floor(np.clip(both.max(axis=0), 0, [r.w - 1, r.h - 1]) / r.tile).astype(int)
-            if (
-                both[:, 0].max() < 0
-                or both[:, 0].min() >= r.w
-                or both[:, 1].max() < 0
-                or both[:, 1].min() >= r.h
-            ):
-                continue
-            sub = motion.reshape(r.tiles_y, r.tiles_x)[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
-            np.maximum(sub, disp, out=sub)
+        pa, pb, group = self.actor_corners(ta, tb)
+        ua, da = self.project(pa, ta)
+        ub, db = self.project(pb, tb)
+        good = (da > 0.3) & (db > 0.3)
+        ua, ub, group = ua[good], ub[good], group[good]
+        if group.size:
+            # per actor: its largest corner motion over its footprint at both ends
+            ids = np.unique(group)
+            order = np.argsort(group, kind="stable")
+            ua, ub = ua[order], ub[order]
+            starts = np.searchsorted(group[order], ids)
+            disp = np.maximum.reduceat(np.linalg.norm(ub - ua, axis=1), starts)
+            lo_uv = np.minimum(np.minimum.reduceat(ua, starts), np.minimum.reduceat(ub, starts))
+            hi_uv = np.maximum(np.maximum.reduceat(ua, starts), np.maximum.reduceat(ub, starts))
+            size = np.array([r.w, r.h])
+            seen = np.all(hi_uv >= 0, axis=1) & np.all(lo_uv < size, axis=1)
+            lo = np.floor(np.clip(lo_uv, 0, size - 1) / r.tile).astype(int)
+            hi = np.floor(np.clip(hi_uv, 0, size - 1) / r.tile).astype(int)
+            grid = motion.reshape(r.tiles_y, r.tiles_x)
+            for g in np.flatnonzero(seen):
+                sub = grid[lo[g, 1] : hi[g, 1] + 1, lo[g, 0] : hi[g, 0] + 1]
+                np.maximum(sub, disp[g], out=sub)
         return motion
 
     def _tile_of_uv(self, uv: np.ndarray) -> np.ndarray:
@@ -266,13 +277,9 @@ class EventCamera:
         cfg = self.config
         ta, tb = tau_us * 1e-6, (tau_us + SLOT_US) * 1e-6
         motion = self.tile_motion(ta, tb)
-        need = np.maximum(motion / cfg.max_step_px, 1.0)
-        steps = np.minimum(
-            2 ** np.ceil(np.log2(need - 1e-9)).astype(np.int64), cfg.max_steps_per_slot
-        )
-        steps = np.maximum(steps, 1)
-        worst = float(np.max(motion / steps))
         m = cfg.max_steps_per_slot
+        steps = slot_steps(motion, cfg.max_step_px, m)
+        worst = float(np.max(motion / steps))
         parts: List[Tuple[np.ndarray, ...]] = []
         renders = 0
         for q in range(1, m + 1):

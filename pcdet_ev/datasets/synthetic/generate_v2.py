@@ -94,19 +94,18 @@ class CitySensors(SequenceSensors):
         near = np.linalg.norm(clutter[:, :2] - o[:2], axis=1) < 150.0
         return np.concatenate([ground, box_corners(clutter[near]).reshape(-1, 3)])
 
-    def actor_corners(self, ta: float, tb: float) -> List[Tuple[np.ndarray, np.ndarray]]:
-        """Per actor within 120 m of the camera at ta: its parts' corners (8P, 3) at ta, tb."""
+    def actor_corners(self, ta: float, tb: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The parts' corners of the actors within 120 m of the camera at ta: (8P, 3) at ta,
+        (8P, 3) at tb and each corner's actor (8P,) int64."""
         n_parts = int(np.count_nonzero(self._owner >= 0))
         owner = self._owner[:n_parts]
         boxes_a = self.scene.raycast_boxes_world(ta)[0][:n_parts]
         boxes_b = self.scene.raycast_boxes_world(tb)[0][:n_parts]
         o = self.world_from_cam(ta)[:3, 3]
-        near = np.linalg.norm(boxes_a[:, :2] - o[:2], axis=1) < 120.0
-        ca, cb = box_corners(boxes_a), box_corners(boxes_b)
-        return [
-            (ca[owner == k].reshape(-1, 3), cb[owner == k].reshape(-1, 3))
-            for k in np.unique(owner[near])
-        ]
+        near = np.isin(owner, owner[np.linalg.norm(boxes_a[:, :2] - o[:2], axis=1) < 120.0])
+        ca = box_corners(boxes_a[near]).reshape(-1, 3)
+        cb = box_corners(boxes_b[near]).reshape(-1, 3)
+        return ca, cb, np.repeat(owner[near], 8)
 
 
 def build_city_sequence(seed: int, config: GeneratorConfig) -> Tuple[CityScene, CitySensors, int]:

@@ -3,10 +3,10 @@
 Each actor's label stays its full 3D box ``[length, width, height]``; the sensors see parts that
 lie inside it (``MARGIN`` inside, bottoms on or above the ground): a car's low body with a cabin
 set back from the hood; a van's cabin nearly to its front; a truck's cab ahead of a taller
-cargo box; a bus with its roof unit at the rear; a pedestrian's two legs (swinging as it walks),
-torso and head; a cyclist's two wheels, frame, and a rider leaning forwards. Parts are boxes
-``[x, y, z, dx, dy, dz, yaw]`` in the actor's frame (x forward, z up from the ground, z the
-part's centre height).
+cargo box; a bus with its roof unit at the rear; a pedestrian's two legs and feet (swinging as
+it walks, toes forwards), hips, a chest leaning forwards and the head ahead of it; a cyclist's
+two wheels, frame, and a rider leaning forwards. Parts are boxes ``[x, y, z, dx, dy, dz, yaw]``
+in the actor's frame (x forward, z up from the ground, z the part's centre height).
 """
 
 from __future__ import annotations
@@ -16,10 +16,19 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-__all__ = ["VEHICLE_TYPES", "leg_swing", "part_boxes", "parts_world", "sample_size"]
+__all__ = [
+    "PEDESTRIAN_SWING",
+    "VEHICLE_TYPES",
+    "leg_swing",
+    "part_boxes",
+    "parts_world",
+    "sample_size",
+]
 
 MARGIN = 0.05
 STRIDE_M = 1.4  # one gait cycle (two steps)
+# per part of a pedestrian (part_boxes' order): +1 swings with the left leg, -1 with the right
+PEDESTRIAN_SWING = (1.0, -1.0, 1.0, -1.0, 0.0, 0.0, 0.0)
 
 # mean (length, width, height), std; mixture weights for moving and for parked vehicles
 VEHICLE_TYPES: Dict[str, Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = {
@@ -85,10 +94,13 @@ def part_boxes(subtype: str, size: np.ndarray) -> np.ndarray:
         leg_h = 0.47 * H
         return np.array(
             [
-                _box(-0.08, 0.08, 0.03, 0.19, m, leg_h),  # left leg
-                _box(-0.08, 0.08, -0.19, -0.03, m, leg_h),  # right leg
-                _box(-0.14, 0.12, -0.24, 0.24, leg_h, 0.82 * H),  # torso
-                _box(-0.07, 0.13, -0.09, 0.09, 0.84 * H, top),  # head
+                _box(-0.08, 0.08, 0.03, 0.19, 0.1, leg_h),  # left leg
+                _box(-0.08, 0.08, -0.19, -0.03, 0.1, leg_h),  # right leg
+                _box(-0.06, 0.20, 0.05, 0.17, m, 0.1),  # left foot, toes forwards
+                _box(-0.06, 0.20, -0.17, -0.05, m, 0.1),  # right foot
+                _box(-0.14, 0.12, -0.24, 0.24, leg_h, 0.62 * H),  # hips
+                _box(-0.10, 0.18, -0.24, 0.24, 0.62 * H, 0.82 * H),  # chest, leaning forwards
+                _box(0.0, 0.22, -0.09, 0.09, 0.84 * H, top),  # head, forwards of the chest
             ]
         )
     if subtype == "cyclist":
@@ -121,12 +133,11 @@ def parts_world(
     length: float = 0.85,
 ) -> np.ndarray:
     """Parts (P, 7) in the actor frame -> world boxes (P, 7) for pose (x, y, heading); a
-    pedestrian's legs (parts 0, 1) swing +-0.3 of its length with the distance walked."""
+    pedestrian's legs and feet swing (PEDESTRIAN_SWING) with the distance walked."""
     p = np.array(parts, dtype=np.float64, copy=True)
-    if legs and p.shape[0] >= 2:
+    if legs and p.shape[0] == len(PEDESTRIAN_SWING):
         swing = float(leg_swing(np.float64(length), np.float64(walked_m)))
-        p[0, 0] += swing
-        p[1, 0] -= swing
+        p[:, 0] += np.array(PEDESTRIAN_SWING) * swing
     x, y, h = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(h), math.sin(h)
     out = p.copy()
