@@ -293,6 +293,26 @@ def test_gt_annos_as_an_object_array_read_like_the_list(tmp_path):
         )
 
 
+def test_label_frame_flag_stamps_real_infos_and_refuses_a_disagreeing_one(tmp_path, capsys):
+    # real Ev-Waymo infos do not say their label frame: --label-frame states it, and the
+    # _odometry baselines then move the held boxes into the frame at t
+    gt_paths, pred_path = write_fixture(tmp_path)
+    tool = _tool()
+    got = tool.load_gt_infos([str(p) for p in gt_paths], label_frame="sensor_at_t")
+    assert {i["label_frame"] for i in got} == {"sensor_at_t"}
+    assert all("label_frame" not in i for i in tool.load_gt_infos([str(gt_paths[0])]))
+    infos = pickle.loads(gt_paths[0].read_bytes())
+    infos[1]["label_frame"] = "active"
+    gt_paths[0].write_bytes(pickle.dumps(infos))
+    with pytest.raises(ValueError, match=r"gt_infos\[1\].*'label_frame' is 'active'"):
+        tool.load_gt_infos([str(p) for p in gt_paths], label_frame="sensor_at_t")
+    rc = tool.main(
+        ["--gt", *map(str, gt_paths), "--pred", str(pred_path), "--out", str(tmp_path / "e"),
+         "--label-frame", "sensor_at_t", "--no-plots", "--no-slices"]
+    )  # fmt: skip
+    assert rc == 2 and "--label-frame is 'sensor_at_t'" in capsys.readouterr().err
+
+
 def test_cli_subprocess(tmp_path):
     gt_paths, pred_path = write_fixture(tmp_path)
     proc = subprocess.run(

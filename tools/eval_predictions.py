@@ -75,11 +75,15 @@ def load_gt_infos(
     label_steps: Optional[int] = 10,
     period_us: float = 100000.0,
     drop_last_frame: bool = False,
+    label_frame: Optional[str] = None,
 ) -> List[dict]:
     """100 FPS info dicts from pickles of info lists (or folders holding them), in order; each
     info has `label_steps` label times (None: any), matching its time_stamp_at_t if present.
     drop_last_frame: each file's last info left out, as the loaders' DROP_LAST_FRAME (what
-    tools/test.py evaluates)."""
+    tools/test.py evaluates). label_frame ('active' | 'sensor_at_t', the loaders'
+    DATA_CONFIG.LABEL_FRAME): the frame the blind-time labels are stored in, stamped on each
+    info (real Ev-Waymo infos do not say); an info stating another frame is refused. None:
+    each info's own ``label_frame``, else 'active'."""
     infos: List[dict] = []
     for path in _gt_files(paths):
         data = _load_pickle(path, "--gt")
@@ -98,6 +102,14 @@ def load_gt_infos(
         for k, info in enumerate(data):
             where = f"--gt {path}: gt_infos[{k}] (frame '{frame_id_of(info)}')"
             check_label_times(info, where, label_steps, period_us)
+            if label_frame is not None:
+                stated = info.get("label_frame", label_frame)
+                if stated != label_frame:
+                    raise ValueError(
+                        f"{where}: field 'label_frame' is {stated!r}, but --label-frame is "
+                        f"{label_frame!r} (give the frame the labels are stored in)"
+                    )
+                info["label_frame"] = label_frame
         infos.extend(data)
     if not infos:
         raise ValueError("--gt: the files hold no frames")
@@ -159,6 +171,13 @@ def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
         help="leave out each --gt file's last frame, as the loaders' DROP_LAST_FRAME (the "
         "frames tools/test.py evaluates: use it for a test.py result.pkl)",
     )
+    parser.add_argument(
+        "--label-frame",
+        choices=("active", "sensor_at_t"),
+        default=None,
+        help="frame the blind-time labels are stored in, as DATA_CONFIG.LABEL_FRAME (default: "
+        "each info's own label_frame field, else active; docs/DATASETS.md 'Label frames')",
+    )
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument(
         "--no-slices",
@@ -188,7 +207,11 @@ def _evaluate(gt_infos, predictions, classes, times, label) -> Dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out, args.overwrite, marker=MARKER)
     gt_infos = load_gt_infos(
-        args.gt, args.label_steps or None, args.period_ms * 1000.0, args.drop_last_frame
+        args.gt,
+        args.label_steps or None,
+        args.period_ms * 1000.0,
+        args.drop_last_frame,
+        args.label_frame,
     )
     num_steps = num_label_steps(gt_infos)
     if args.times is None:
