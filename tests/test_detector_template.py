@@ -186,3 +186,92 @@ def test_oracle_sample_is_the_sensor_data_at_t(built, tiny_synth_root):
     assert np.isin(pts[:, 0], raw[:, 0].astype(np.float32)).all()
     n_t = len(info["annos"][j]["name"])
     assert oracle["gt_boxes"].shape[1] == 8 and len(oracle["gt_boxes"]) <= n_t
+
+
+# -- checkpoints are verified when loaded (pcdet_ev.utils.checkpoint_check) ----------------------
+def _flip_record_bytes(path, n=64):
+    """Flips n bytes inside the data of the zip checkpoint's largest record."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        info = max(z.infolist(), key=lambda i: i.compress_size)
+    raw = bytearray(path.read_bytes())
+    name_len = int.from_bytes(raw[info.header_offset + 26 : info.header_offset + 28], "little")
+    extra_len = int.from_bytes(raw[info.header_offset + 28 : info.header_offset + 30], "little")
+    start = info.header_offset + 30 + name_len + extra_len + info.compress_size // 2
+    for i in range(start, start + n):
+        raw[i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    return info.filename
+
+
+def _bad_state(model, kind):
+    state = checkpoint_state(model, None, 3, 30)
+    ms = state["model_state"]
+    key = "dense_head.heads_list.0.center.1.weight"
+    if kind == "inf":
+        ms[key] = ms[key].clone()
+        ms[key].view(-1)[0] = float("inf")
+    elif kind == "nan":
+        ms[key] = torch.full_like(ms[key], float("nan"))
+    elif kind == "int":
+        ms[key] = ms[key].to(torch.int32)
+    elif kind == "list":
+        state["model_state"] = list(ms.values())
+    elif kind == "tensor":
+        state["model_state"] = torch.zeros(3)
+    elif kind == "not_a_tensor":
+        ms[key] = "weights"
+    return state, key
+
+
+@pytest.mark.parametrize(
+    "kind, match",
+    [
+        ("inf", r"\['dense_head.heads_list.0.center.1.weight'\] holds 1 non-finite"),
+        ("nan", r"\['dense_head.heads_list.0.center.1.weight'\] holds \d+ non-finite"),
+        ("int", r"\['dense_head.heads_list.0.center.1.weight'\] is torch.int32, but the model"),
+        ("list", r"'model_state' is a list, expected a dict"),
+        ("tensor", r"'model_state' is a Tensor, expected a dict"),
+        ("not_a_tensor", r"\['dense_head.heads_list.0.center.1.weight'\] is a str"),
+    ],
+)
+def test_a_checkpoint_with_bad_weights_is_refused_naming_file_and_key(built, tmp_path, kind, match):
+    from pcdet_ev.training.checkpoint import read_checkpoint
+
+    _, _, model = built
+    state, _ = _bad_state(model, kind)
+    path = save_checkpoint(state, tmp_path / f"{kind}.pth")
+    for load in (model.load_params_for_eval, model.load_params_from_file):
+        with pytest.raises(ValueError, match=match) as err:
+            load(str(path))
+        assert f"{kind}.pth" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ValueError, match=match):
+        model.load_params_with_optimizer(str(path))
+    if kind != "int":  # resume's reader checks what needs no model (the dtype check does)
+        with pytest.raises(ValueError, match=match):
+            read_checkpoint(path)
+
+
+def test_a_damaged_or_foreign_checkpoint_file_is_refused_before_loading(built, tmp_path):
+    from pcdet_ev.training.checkpoint import find_resume_checkpoint, read_checkpoint
+
+    _, _, model = built
+    good = save_checkpoint(checkpoint_state(model, None, 3, 30), tmp_path / "good.pth")
+    model.load_params_for_eval(str(good))  # the untouched copy loads
+    flipped = tmp_path / "ckpt" / "checkpoint_epoch_4.pth"
+    flipped.parent.mkdir()
+    flipped.write_bytes(good.read_bytes())
+    record = _flip_record_bytes(flipped)
+    for load in (model.load_params_for_eval, model.load_params_with_optimizer, read_checkpoint):
+        with pytest.raises(
+            ValueError, match=rf"checkpoint_epoch_4.pth: .*'{record}' fails its CRC"
+        ):
+            load(str(flipped))
+    # resume skips it (logged) rather than training on from damaged weights
+    assert find_resume_checkpoint(flipped.parent) is None
+    text = tmp_path / "notes.pth"
+    text.write_text("epoch 3, lr 0.003\n")
+    for load in (model.load_params_for_eval, read_checkpoint):
+        with pytest.raises(ValueError, match=r"notes.pth: not a PyTorch checkpoint"):
+            load(str(text))

@@ -12,12 +12,14 @@ from __future__ import annotations
 import glob
 import logging
 import os
+import pickle
 import re
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
 import torch
 
+from ..utils.checkpoint_check import CorruptCheckpointError, check_model_state
 from ..utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..version import __version__
 from .distributed import unwrap_model
@@ -84,14 +86,18 @@ def read_checkpoint(filename: PathLike) -> Dict[str, Any]:
     try:
         # weights only: a checkpoint holding code is refused (ValueError naming the file)
         state = load_checkpoint_file(path, map_location="cpu")
-    except RefusedInputError:
+    except (RefusedInputError, CorruptCheckpointError):
         raise
-    except (RuntimeError, EOFError, OSError, ValueError, AttributeError, ImportError) as err:
+    except (
+        RuntimeError, EOFError, OSError, ValueError, AttributeError, ImportError, KeyError,
+        pickle.UnpicklingError,
+    ) as err:  # fmt: skip
         raise ValueError(
             f"{path}: not a readable checkpoint ({type(err).__name__}: {err})"
         ) from None
     if not isinstance(state, dict) or "model_state" not in state:
         raise ValueError(f"{path}: not a checkpoint dict with 'model_state'")
+    check_model_state(state["model_state"], str(path))  # tensors, finite
     return state
 
 

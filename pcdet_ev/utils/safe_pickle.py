@@ -424,11 +424,15 @@ def load_checkpoint_file(path: PathLike, map_location: Any = "cpu") -> Any:
     types torch admits (optimizer state included), never code.
 
     A checkpoint holding anything else raises RefusedInputError (a ValueError) "<path>: refused
-    to load the checkpoint: it holds 'module.name' ...", before it is called; other failures
-    (a truncated zip) propagate as
-    torch raises them (RuntimeError, EOFError, ...) for the caller to name the file."""
+    to load the checkpoint: it holds 'module.name' ...", before it is called; a file that is not
+    a torch checkpoint, or a zip record failing its CRC check, a ValueError naming the file and
+    the record (``checkpoint_check.check_archive``); other failures (a truncated zip) propagate
+    as torch raises them (RuntimeError, EOFError, ...) for the caller to name the file."""
     import torch  # lazily: the pickle readers above need no torch
 
+    from .checkpoint_check import check_archive
+
+    check_archive(path)  # a damaged record or a non-checkpoint file: one ValueError
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:

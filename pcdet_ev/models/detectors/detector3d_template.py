@@ -20,6 +20,7 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import pickle
 from collections.abc import Mapping
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -41,6 +42,7 @@ from ...registry import (
     Registry,
     accepted_kwargs,
 )
+from ...utils.checkpoint_check import CorruptCheckpointError, check_dtypes, check_model_state
 from ...utils.safe_pickle import RefusedInputError, load_checkpoint_file
 from ..module_config import check_module_cfg
 from ..post_processing_config import (
@@ -388,9 +390,16 @@ class Detector3DTemplate(nn.Module):
         return recall_dict
 
     # ------------------------------------------------------------------------------ checkpoints
-    def _load_state_dict(self, model_state: Mapping[str, torch.Tensor]) -> Dict[str, List[str]]:
-        """Loads matching keys; returns {'loaded', 'missing', 'unexpected', 'mismatched'}."""
+    def _load_state_dict(
+        self, model_state: Mapping[str, torch.Tensor], source: str = "checkpoint"
+    ) -> Dict[str, List[str]]:
+        """Loads matching keys; returns {'loaded', 'missing', 'unexpected', 'mismatched'}.
+        Refuses (ValueError naming `source` and the key) a state that is not a dict of
+        tensors, a non-finite floating tensor, and a dtype of another kind than the model's
+        (pcdet_ev.utils.checkpoint_check)."""
+        check_model_state(model_state, source)
         own = self.state_dict()
+        check_dtypes(model_state, own, source)
         update: Dict[str, torch.Tensor] = {}
         report: Dict[str, List[str]] = {"missing": [], "unexpected": [], "mismatched": []}
         for key, val in model_state.items():
@@ -426,9 +435,16 @@ class Detector3DTemplate(nn.Module):
         try:
             # weights only: a checkpoint holding code is refused (ValueError naming the file)
             checkpoint = load_checkpoint_file(filename, map_location=location)
-        except RefusedInputError:
+        except (RefusedInputError, CorruptCheckpointError):
             raise
-        except (RuntimeError, EOFError, OSError, ValueError) as err:
+        except (
+            RuntimeError,
+            EOFError,
+            OSError,
+            ValueError,
+            KeyError,
+            pickle.UnpicklingError,
+        ) as err:
             raise ValueError(
                 f"{filename}: cannot read the checkpoint (truncated?): {err}"
             ) from None
@@ -464,7 +480,7 @@ class Detector3DTemplate(nn.Module):
                 len(model_state),
                 ", ".join(f"{p} ({n})" for p, n in skipped.items()) or "none",
             )
-        report = self._load_state_dict(model_state)
+        report = self._load_state_dict(model_state, filename)
         report["unexpected"] += [f"{p}* ({n} tensors)" for p, n in skipped.items()]
         for kind in ("missing", "unexpected", "mismatched"):
             if report[kind]:
@@ -501,7 +517,9 @@ class Detector3DTemplate(nn.Module):
         logger = logger or logging.getLogger(__name__)
         checkpoint = self._read_checkpoint(filename, to_cpu)
         logger.info("==> Resuming from %s", filename)
-        report = self._load_state_dict(checkpoint["model_state"])
+        if "model_state" not in checkpoint:
+            raise ValueError(f"{filename}: cannot resume, the checkpoint has no 'model_state'")
+        report = self._load_state_dict(checkpoint["model_state"], filename)
         if report["missing"] or report["mismatched"]:
             raise ValueError(
                 f"{filename}: cannot resume, the checkpoint does not match the model "
