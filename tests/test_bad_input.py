@@ -677,12 +677,69 @@ def test_ship_checkpoint_missing_source(tmp_path, capsys):
     assert not dst.exists()
 
 
+def test_ship_checkpoint_and_benchmark_do_not_replace_a_file_unasked(tmp_path, capsys):
+    from pcdet_ev.training.checkpoint import save_checkpoint
+
+    src = save_checkpoint({"model_state": {"w": __import__("torch").zeros(2)}}, tmp_path / "a.pth")
+    dst = tmp_path / "shipped.pth"
+    dst.write_bytes(b"someone else's file")
+    assert run_cli(_tool("ship_checkpoint").main, [str(src), str(dst)]) == 2
+    assert "shipped.pth: exists (pass --overwrite" in capsys.readouterr().err
+    assert dst.read_bytes() == b"someone else's file"
+    assert run_cli(_tool("ship_checkpoint").main, [str(src), str(dst), "--overwrite"]) == 0
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}\n')
+    argv = ["--cfg_file", "a.yaml", "--ckpt", "a.pth", "--out", str(notes)]
+    assert run_cli(_tool("benchmark").main, argv) == 2
+    assert "notes.json: exists and was not written by tools/benchmark.py" in capsys.readouterr().err
+    assert notes.read_text() == '{"mine": 1}\n'
+
+
 def test_ablate_missing_split_file(tmp_path, capsys):
     argv = ["--cfg_file", str(REPO / "cfgs/ev_synth_models/ev3dod_small.yaml"),
             "--pretrained_model", "x.pth", "--data", str(tmp_path / "nodata"),
             "--out_dir", str(tmp_path / "abl"), "--out", str(tmp_path / "t.md")]  # fmt: skip
     assert run_cli(_tool("ablate").main, argv) == 2
     assert "train_sample.txt: split file not found" in capsys.readouterr().err
+
+
+def test_ablate_does_not_replace_a_file_it_did_not_write(tmp_path, capsys):
+    notes = tmp_path / "notes.md"
+    notes.write_text("# my notes\nkeep me\n")
+    argv = ["--cfg_file", str(REPO / "cfgs/ev_synth_models/ev3dod_small.yaml"),
+            "--pretrained_model", "x.pth", "--data", str(tmp_path / "nodata"),
+            "--out_dir", str(tmp_path / "abl"), "--out", str(notes)]  # fmt: skip
+    assert run_cli(_tool("ablate").main, argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "notes.md: exists and was not written by tools/ablate.py" in err
+    assert "--overwrite" in err and notes.read_text() == "# my notes\nkeep me\n"
+    assert not (tmp_path / "abl").exists()  # refused before any work
+    # its own earlier output, or --overwrite, passes the check (the run then fails on the data)
+    own = tmp_path / "ABLATIONS.md"
+    own.write_text("# Ev-3DOD ablations\n\nold table\n")
+    for out, extra in ((own, []), (notes, ["--overwrite"])):
+        argv[-1] = str(out)
+        assert run_cli(_tool("ablate").main, argv + extra) == 2
+        assert "split file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flag, value, why",
+    [
+        ("--max_ckpt_save_num", "0", "would delete every checkpoint"),
+        ("--max_ckpt_save_num", "-1", "would delete every checkpoint"),
+        ("--ckpt_save_interval", "0", "save no epoch"),
+    ],
+)
+def test_train_refuses_bounds_that_would_keep_no_checkpoint(tmp_path, capsys, flag, value, why):
+    argv = ["--cfg_file", str(REPO / "cfgs/ev_synth_models/ev3dod_small.yaml"),
+            "--output_dir", str(tmp_path / "run"), flag, value]  # fmt: skip
+    with pytest.raises(SystemExit) as exit_:
+        _tool("train").main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}: expected >= 1" in err and why in err and f"got {value}" in err
+    assert not (tmp_path / "run").exists()
 
 
 # --------------------------------------------------------------------------- issue 13's matrix

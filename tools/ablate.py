@@ -39,9 +39,15 @@ sys.path.insert(0, str(ROOT))
 from pcdet_ev.config import load_config  # noqa: E402
 from pcdet_ev.datasets.validation import read_split_file  # noqa: E402
 from pcdet_ev.evaluation.reports import format_results_table  # noqa: E402
-from pcdet_ev.utils.cli import add_debug_argument, run_cli  # noqa: E402
+from pcdet_ev.utils.cli import (  # noqa: E402
+    add_debug_argument,
+    add_overwrite_argument,
+    check_output_file,
+    run_cli,
+)
 
 HEAD = "MODEL.EVENT_ROI_HEAD"
+TITLE = "# Ev-3DOD ablations"  # the first line of every --out ablate writes
 VARIANTS: Dict[str, Dict[str, str]] = {
     "after": {"label": "fusion after pooling (ours)", "set": f"{HEAD}.FUSION after"},
     "before": {"label": "fusion before pooling", "set": f"{HEAD}.FUSION before"},
@@ -68,7 +74,12 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
     parser.add_argument("--jobs", type=int, default=2, help="variants trained at once")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per job")
     parser.add_argument("--out_dir", default=str(ROOT / "output" / "ablations"))
-    parser.add_argument("--out", default=str(ROOT / "docs" / "ABLATIONS.md"))
+    parser.add_argument(
+        "--out",
+        default=str(ROOT / "docs" / "ABLATIONS.md"),
+        help="the Markdown file written (an existing one only if ablate wrote it, or --overwrite)",
+    )
+    add_overwrite_argument(parser, "--out")
     parser.add_argument("--data", default=None, help="DATA_CONFIG.DATA_PATH override")
     add_debug_argument(parser)
     parser.add_argument(
@@ -154,7 +165,7 @@ def write_table(results: List[Dict[str, object]], args: argparse.Namespace, clas
         over_t.append(f"| {label} | " + " | ".join(cells) + " |")
     minutes = ", ".join(f"{r['name']} {r['train_min']:.0f}" for r in results)
     text = (
-        "# Ev-3DOD ablations\n\n"
+        f"{TITLE}\n\n"
         f"`python tools/ablate.py --cfg_file {args.cfg_file} --pretrained_model "
         f"{args.pretrained_model} --train_sequences {args.train_sequences} --val_sequences "
         f"{args.val_sequences} --epochs {args.epochs}`: each variant trained from the same frozen "
@@ -173,6 +184,8 @@ def write_table(results: List[Dict[str, object]], args: argparse.Namespace, clas
 
 def main(argv: Optional[List[str]] = None) -> None:
     args = parse_args(argv)
+    # before any training: a file ablate did not write is not replaced unasked
+    check_output_file(args.out, TITLE, args.overwrite, "tools/ablate.py")
     cfg = load_config(args.cfg_file)
     data = Path(args.data or cfg.DATA_CONFIG.DATA_PATH)
     data = data if data.is_absolute() else ROOT / data

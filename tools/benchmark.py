@@ -31,7 +31,13 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from pcdet_ev.config import ROOT_DIR
-from pcdet_ev.utils.cli import add_debug_argument, repo_path, run_cli
+from pcdet_ev.utils.cli import (
+    add_debug_argument,
+    add_overwrite_argument,
+    check_output_file,
+    repo_path,
+    run_cli,
+)
 
 DEFAULT_CFGS = ["cfgs/ev_synth_models/ev3dod.yaml", "cfgs/ev_synth_models/ev3dod_small.yaml"]
 DEFAULT_CKPTS = [
@@ -49,7 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=6, help="timed frames (9 queries each)")
     p.add_argument("--warmup", type=int, default=2, help="untimed frames first")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
-    p.add_argument("--out", default=None, help="also write the results as JSON here")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="also write the results as JSON here (an existing file only if benchmark.py wrote "
+        "it, or --overwrite)",
+    )
+    add_overwrite_argument(p, "--out")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     add_debug_argument(p)
     return p
@@ -160,6 +172,17 @@ def _data_root(args, cfg_file: Path) -> Path:
     return gen
 
 
+def _is_results_json(text: str) -> bool:
+    """Whether `text` is a --out file of this tool (a JSON list of result rows)."""
+    try:
+        rows = json.loads(text)
+    except ValueError:
+        return False
+    return isinstance(rows, list) and all(
+        isinstance(r, dict) and {"cfg", "blind_hz"} <= set(r) for r in rows
+    )
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
@@ -168,6 +191,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0
     if len(args.cfg_file) != len(args.ckpt):
         raise ValueError(f"--ckpt: expected one per --cfg_file ({len(args.cfg_file)})")
+    if args.out:  # checked before the timing runs: a file benchmark.py did not write stays
+        check_output_file(args.out, _is_results_json, args.overwrite, "tools/benchmark.py")
     import torch
 
     device = args.device

@@ -8,8 +8,8 @@ optimizer_state None), so `tools/test.py --ckpt` and `--pretrained_model` read i
 resume training (no optimizer state). `--half` stores the float weights as float16 (half the
 size; loading casts them back to the model's float32), for models above the 20 MB the
 repository ships; evaluate the shipped file itself for the figures you publish. A missing or
-unreadable checkpoint prints one `error: ...` line and exits with code 2 (--debug or
-PCDET_EV_DEBUG=1: with the traceback).
+unreadable checkpoint, or an existing dst without `--overwrite`, prints one `error: ...` line
+and exits with code 2 (--debug or PCDET_EV_DEBUG=1: with the traceback).
 """
 
 from __future__ import annotations
@@ -28,9 +28,13 @@ def main(argv: list) -> None:
     parser.add_argument("src")
     parser.add_argument("dst")
     parser.add_argument("--half", action="store_true", help="store float weights as float16")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dst")
     add_debug_argument(parser)
     args = parser.parse_args(argv)
     state = read_checkpoint(args.src)
+    dst = Path(args.dst)
+    if dst.exists() and not args.overwrite:
+        raise FileExistsError(f"{dst}: exists (pass --overwrite to replace it)")
     state["optimizer_state"] = None
     # pcdet_ev < 0.2 also stored every module under module_list.N: the weights once suffice
     state["model_state"] = {

@@ -42,6 +42,7 @@ from pcdet_ev.training.tool_utils import (
 )
 from pcdet_ev.training.track_prior import attach_track_prior
 from pcdet_ev.training.train_loop import train_model
+from pcdet_ev.utils.cli import int_at_least
 from pcdet_ev.utils.common_utils import create_logger, set_random_seed
 
 
@@ -61,9 +62,17 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
         action="store_true",
         help="seed Python, numpy and torch (666 + rank) for repeatable runs",
     )
-    parser.add_argument("--ckpt_save_interval", type=int, default=1, help="epochs per checkpoint")
     parser.add_argument(
-        "--max_ckpt_save_num", type=int, default=30, help="epoch checkpoints kept (oldest deleted)"
+        "--ckpt_save_interval",
+        type=int_at_least(1, "0 would divide by zero and save no epoch"),
+        default=1,
+        help="epochs per checkpoint",
+    )
+    parser.add_argument(
+        "--max_ckpt_save_num",
+        type=int_at_least(1, "0 or less would delete every checkpoint, the newest included"),
+        default=30,
+        help="epoch checkpoints kept (oldest deleted)",
     )
     parser.add_argument(
         "--ckpt_save_time_interval",

@@ -11,7 +11,12 @@ traceback of a user mistake. A tool's `__main__` block is `sys.exit(run_cli(main
 Output folders (`check_output_dir` / `mark_output_dir`): a tool that writes a folder refuses an
 existing non-empty folder unless it holds the tool's own marker file (it is the tool's earlier
 output) or the override flag (`--overwrite`) is given; then files of the same name are replaced
-and other files stay. Check first (no side effects), mark when about to write.
+and other files stay. Check first (no side effects), mark when about to write. Output files
+(`check_output_file`): an existing file is replaced only when it begins as the tool's own output
+does, or with the override flag.
+
+Numeric flags that bound what a tool keeps or how often it saves (`int_at_least`) refuse values
+that would keep or save nothing, at parsing.
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ __all__ = [
     "add_debug_argument",
     "add_overwrite_argument",
     "check_output_dir",
+    "check_output_file",
     "error_line",
+    "int_at_least",
     "mark_output_dir",
     "marker_path",
     "repo_path",
@@ -139,6 +146,56 @@ def check_output_dir(
             f"(files of the same name are replaced) or choose another folder"
         )
     return out
+
+
+def check_output_file(
+    path: PathLike,
+    own: Union[str, Callable[[str], bool]],
+    overwrite: bool = False,
+    tool: str = "this tool",
+    flag: str = "--overwrite",
+    what: str = "--out",
+) -> Path:
+    """Checks that a tool may write file `path`; changes nothing on disk. Allowed: it does not
+    exist, it is the tool's own earlier output (`own`: its first line, or a test of the file's
+    text), or `overwrite`. Otherwise FileExistsError naming `what`, the file and `flag`; a
+    folder is refused always."""
+    out = Path(path)
+    if out.is_dir():
+        raise FileExistsError(f"{what} {out}: is a folder, expected a file")
+    if not out.exists() or overwrite:
+        return out
+    try:
+        text = out.read_text(encoding="utf-8", errors="replace")
+    except OSError as err:
+        raise FileExistsError(f"{what} {out}: exists and cannot be read ({err})") from None
+    if isinstance(own, str):
+        mine, how = text.split("\n", 1)[0] == own, f" (its first line is not {own!r})"
+    else:
+        mine, how = bool(own(text)), ""
+    if not mine:
+        raise FileExistsError(
+            f"{what} {out}: exists and was not written by {tool}{how}; pass {flag} to "
+            "replace it or choose another file"
+        )
+    return out
+
+
+def int_at_least(minimum: int, why: str = "") -> Callable[[str], int]:
+    """An argparse `type`: an int >= minimum, else one error line saying so (and `why`)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            because = f" ({why})" if why else ""
+            raise argparse.ArgumentTypeError(f"expected >= {minimum}{because}, got {value}")
+        return value
+
+    parse.__name__ = f"int >= {minimum}"
+    return parse
 
 
 def mark_output_dir(path: PathLike, marker: str) -> Path:
