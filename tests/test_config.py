@@ -712,3 +712,22 @@ def test_describe_prints_a_modules_declared_keys(tmp_path):
         check=False,
     )
     assert bad.returncode == 2 and "CenterHead" in bad.stderr and bad.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("typo", ["OPTIMISATION", "MODELS", "Data_Config", "CLASSNAMES"])
+def test_a_model_config_with_an_unknown_top_level_key_is_refused(tmp_path, typo):
+    # below the top level unknown keys were refused already; a top-level typo used to train
+    # silently with the default OPTIMIZATION
+    from pcdet_ev.config import load_config
+
+    path = tmp_path / "typo.yaml"
+    base = REPO_ROOT / "cfgs" / "ev_synth_models" / "centerpoint_res.yaml"
+    path.write_text(f"_BASE_CONFIG_: {base}\n{typo}:\n  LR: 0.1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: unknown key '{typo}' for a model config's top level")
+    assert "OPTIMIZATION" in msg and "\n" not in msg
+    ok = tmp_path / "ok.yaml"
+    ok.write_text(f"_BASE_CONFIG_: {base}\nOPTIMIZATION:\n  LR: 0.1\n")
+    assert load_config(ok).OPTIMIZATION.LR == 0.1

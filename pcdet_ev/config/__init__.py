@@ -42,6 +42,7 @@ from .loader import (
     save_config_to_file,
 )
 from .official import is_official_config, translate_official_config
+from .values import check_keys
 
 __all__ = [
     "BASE_KEY",
@@ -71,8 +72,13 @@ def _model_name(config: Mapping) -> str:
     return f"{config.get('DATASET')} (a dataset config)"
 
 
+# The top level of a model config (OpenPCDet's): anything else is a typo.
+MODEL_CONFIG_KEYS = ("CLASS_NAMES", "DATA_CONFIG", "MODEL", "OPTIMIZATION", "CUSTOM_IMPORTS")
+
+
 def check_loaded_config(config: Any, where: str = "") -> None:
-    """Every declared key of a loaded config: DATA_CONFIG (or a dataset config file's top
+    """Every declared key of a loaded config: a model config's top level (MODEL_CONFIG_KEYS),
+    DATA_CONFIG (or a dataset config file's top
     level) against its DATASET class, MODEL against its DETECTOR and each section's module,
     OPTIMIZATION against the optimizer builder's keys. One-line ConfigError naming `where` (the
     file), the key path and the allowed keys; names pcdet_ev does not have are left to fail when
@@ -82,6 +88,15 @@ def check_loaded_config(config: Any, where: str = "") -> None:
     from ..models.module_config import check_model_keys
     from ..training.optimization import check_optimization_cfg
 
+    if isinstance(config, Mapping) and "MODEL" in config:
+        # a typo here (OPTIMISATION:) would otherwise train silently with the defaults
+        check_keys(
+            config,
+            MODEL_CONFIG_KEYS,
+            where or "config",
+            owner="a model config's top level",
+            also=("TAG", "EXP_GROUP_PATH", "ROOT_DIR", "LOCAL_RANK"),  # set by the tools
+        )
     check_config_keys(config, where=where)
     check_model_keys(config, where=where)
     if isinstance(config, Mapping) and config.get("OPTIMIZATION") is not None:
