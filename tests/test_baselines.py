@@ -360,8 +360,11 @@ def test_baseline_input_errors():
         online_hold(infos + infos[:1], dets)
     with pytest.raises(ValueError, match="not a label time"):
         online_hold(infos, dets, times=[0.05])
-    dets["seq_a_001"] = {"name": ["Vehicle"], "score": [1.0], "boxes_lidar": np.zeros((2, 7))}
+    dets["seq_a_001"] = {"name": ["Vehicle"], "score": [1.0], "boxes_lidar": np.ones((2, 7))}
     with pytest.raises(ValueError, match=r"detections\['seq_a_001'\].*name"):
+        offline_box_interp(infos, dets)
+    dets["seq_a_001"] = {"name": ["Vehicle"], "score": [1.0], "boxes_lidar": np.zeros((1, 7))}
+    with pytest.raises(ValueError, match=r"detections\['seq_a_001'\].*size .* > 0"):
         offline_box_interp(infos, dets)
 
 

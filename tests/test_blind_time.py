@@ -260,7 +260,7 @@ def test_torch_inputs_and_detector_output_conversion():
     assert isinstance(dets[0][0]["boxes_lidar"], np.ndarray)
     np.testing.assert_allclose(dets[2][0]["boxes_lidar"], gts[2][0]["gt_boxes_lidar"][:, :7])
     out = {
-        "pred_boxes": torch.zeros(3, 7),
+        "pred_boxes": torch.ones(3, 7),
         "pred_scores": torch.tensor([0.9, 0.8, 0.7]),
         "pred_labels": torch.tensor([1, 3, 2]),
     }

@@ -389,3 +389,37 @@ def test_drop_last_frame_scores_the_frames_test_py_scores(tmp_path, capsys):
     full = json.loads((tmp_path / "all" / "metrics.json").read_text())["meta"]["counts"]
     kept = json.loads((tmp_path / "dropped" / "metrics.json").read_text())["meta"]["counts"]
     assert kept["frames"] == full["frames"] - len(gt_paths) == len(gt_paths) * 2
+
+
+@pytest.mark.parametrize(
+    "field, change, match",
+    [
+        ("score", lambda a: a * 10, r"field 'score': expected confidences in \[0, 1\], got 9\.0"),
+        ("score", lambda a: a * 0 - 1, r"field 'score': expected confidences in \[0, 1\], got -1"),
+        ("score", lambda a: np.log(a / (1 - a)), r"'score': .*logits\? apply a sigmoid"),
+        ("name", lambda a: np.array(["Truck", "Pedestrian"]), r"field 'name': 'Truck' is not a"),
+        ("name", lambda a: np.array(["vehicle", "Pedestrian"]), r"did you mean 'Vehicle'\?"),
+        ("boxes_lidar", lambda a: a * np.array([1, 1, 1, 0, 1, 1, 1.0]), r"size .* > 0"),
+        ("boxes_lidar", lambda a: a * np.array([1, 1, 1, 1, -1, 1, 1.0]), r"size .* > 0"),
+    ],
+)
+def test_predictions_that_cannot_be_scored_are_refused_naming_frame_field_value(
+    tmp_path, capsys, field, change, match
+):
+    gt_paths, pred_path = write_fixture(tmp_path)
+    preds = pickle.loads(pred_path.read_bytes())
+    preds[13] = dict(
+        preds[13],
+        **{
+            field: change(
+                np.asarray(preds[13][field], np.float64) if field != "name" else preds[13][field]
+            )
+        },
+    )
+    pred_path.write_bytes(pickle.dumps(preds))
+    rc = _tool().main(["--gt", str(tmp_path), "--pred", str(pred_path), "--out",
+                       str(tmp_path / "e"), "--no-plots"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1, err
+    assert re.search(match, err), err
+    assert "frame 'segment-0_001'" in err

@@ -135,7 +135,7 @@ def test_a_false_positive_is_charged_to_the_bin_of_its_nearest_object():
         static = p["boxes_lidar"][0].copy()
         static[1] += 3.0
         p["name"] = np.append(p["name"], "Vehicle")
-        p["score"] = np.append(p["score"], 2.0)
+        p["score"] = np.append(0.5 * np.asarray(p["score"]), 0.9)  # above the true ones
         p["boxes_lidar"] = np.vstack([p["boxes_lidar"], static])
     res = evaluate_slices(infos, preds, class_names=["Vehicle"])
     assert res["motion"]["static"]["mAPH_L2"] < 0.9

@@ -203,8 +203,11 @@ def build_eval_lists(
     times: Sequence[float] = BLIND_TIMES,
     *,
     warn: bool = True,
+    class_names: Sequence[str] = (),
 ) -> Tuple[List[List[dict]], List[List[dict]], Dict[str, Any]]:
     """GT and detection lists per time for the metric, sample-major as the official code.
+    A detection named neither as a GT box of the split nor as one of `class_names` is refused
+    (ValueError naming the entry, the field and the name: 'vehicle', 'Truck' would score 0).
 
     Returns (gt_by_time, det_by_time, counts): gt_by_time[j][f] is the GT of frame f at times[j]
     {name, gt_boxes_lidar, num_points_in_gt[, difficulty]}, det_by_time[j][f] its detections
@@ -246,6 +249,7 @@ def build_eval_lists(
             else:
                 used.add((frame_id, index))
             det_by_time[j].append(det)
+    _check_names(gt_by_time, det_by_time, frame_ids, indices, class_names)
     extra = len(preds) - len(used)
     if warn and missing:
         warnings.warn(
@@ -268,6 +272,27 @@ def build_eval_lists(
         "extra_predictions": extra,
     }
     return gt_by_time, det_by_time, counts
+
+
+def _check_names(gt_by_time, det_by_time, frame_ids, indices, class_names) -> None:
+    """Every detection's name is a GT class of the split or one of class_names."""
+    known = {str(c) for c in class_names}
+    for gts in gt_by_time:
+        for gt in gts:
+            known.update(np.asarray(gt["name"]).astype(str).tolist())
+    for j, dets in enumerate(det_by_time):
+        for f, det in enumerate(dets):
+            names = np.asarray(det["name"]).astype(str)
+            unknown = sorted(set(names.tolist()) - known)
+            if not unknown:
+                continue
+            name = unknown[0]
+            near = [k for k in sorted(known) if k.lower() == name.lower()]
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ValueError(
+                f"predictions (frame '{frame_ids[f]}', time_index {indices[j]}): field 'name': "
+                f"{name!r} is not a class of the GT or the evaluation ({sorted(known)}){hint}"
+            )
 
 
 def _class_counts(annos: Sequence[dict], key: str, class_names: Sequence[str]) -> Dict[str, int]:
@@ -312,7 +337,9 @@ def evaluate_blind_time(
     times = [float(t) for t in times]
     if not times:
         raise ValueError("times: expected at least one blind time")
-    gt_by_time, det_by_time, counts = build_eval_lists(gt_infos, predictions, times, warn=warn)
+    gt_by_time, det_by_time, counts = build_eval_lists(
+        gt_infos, predictions, times, warn=warn, class_names=class_names
+    )
     metric = metric_fn if metric_fn is not None else _default_metric_fn()
     all_gt = [gt for f in range(counts["frames"]) for gt in (g[f] for g in gt_by_time)]
     all_det = [det for f in range(counts["frames"]) for det in (d[f] for d in det_by_time)]

@@ -314,7 +314,9 @@ def evaluate_slices(
 
     metric = metric_fn or compute_waymo_metrics
     class_names = [str(c) for c in class_names]
-    gt_by_time, det_by_time, counts = build_eval_lists(gt_infos, predictions, times, warn=warn)
+    gt_by_time, det_by_time, counts = build_eval_lists(
+        gt_infos, predictions, times, warn=warn, class_names=class_names
+    )
     labels = slice_labels(gt_infos, times, period_us)
     frames = counts["frames"]
     last = int(np.argmax([float(t) for t in times]))

@@ -55,11 +55,19 @@ def check_box_array(value: Any, where: str, field: str) -> np.ndarray:
         raise ValueError(f"{where}: field '{field}': expected shape (K, >=7), got {arr.shape}")
     if not np.all(np.isfinite(arr[:, :7])):
         raise ValueError(f"{where}: field '{field}': contains non-finite values")
+    bad = np.flatnonzero(np.any(arr[:, 3:6] <= 0, axis=1))
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(
+            f"{where}: field '{field}': box {k} has size (dx, dy, dz) = "
+            f"{tuple(float(v) for v in arr[k, 3:6])}, expected every size > 0 ({bad.size} such)"
+        )
     return arr
 
 
 def check_detections(det: Any, where: str) -> Dict[str, np.ndarray]:
-    """Validates one detection dict {name (K,), score (K,), boxes_lidar (K, >=7)}.
+    """Validates one detection dict {name (K,), score (K,) in [0, 1], boxes_lidar (K, >=7),
+    finite, sizes > 0}.
 
     Returns {name (K,) str, score (K,) float64, boxes_lidar (K, 7) float64}; `where` names the
     entry in error messages.
@@ -74,6 +82,12 @@ def check_detections(det: Any, where: str) -> Dict[str, np.ndarray]:
     scores = check_field_1d(det["score"], where, "score", len(boxes))
     if not np.issubdtype(scores.dtype, np.number) or not np.all(np.isfinite(scores)):
         raise ValueError(f"{where}: field 'score': expected finite numbers, got {scores[:5]}")
+    out = np.flatnonzero((scores < 0) | (scores > 1))
+    if out.size:
+        raise ValueError(
+            f"{where}: field 'score': expected confidences in [0, 1], got {float(scores[out[0]])} "
+            f"(box {int(out[0])}; {out.size} outside; logits? apply a sigmoid first)"
+        )
     return {"name": names, "score": scores.astype(np.float64), "boxes_lidar": boxes[:, :7]}
 
 
