@@ -553,3 +553,13 @@ def test_nms_torch_in_torch_out():
 def test_nms_bad_input_raises(boxes, scores, kwargs, match):
     with pytest.raises(ValueError, match=match):
         iou3d_nms_utils.nms_rotated(boxes, scores, 0.5, **kwargs)
+
+
+@pytest.mark.parametrize("thresh", [-1.0, 1.5, float("nan")])
+def test_nms_refuses_a_threshold_outside_0_1(thresh):
+    boxes = np.array([[0, 0, 0, 2, 2, 2, 0], [5, 0, 0, 2, 2, 2, 0]], np.float64)
+    for fn in (iou3d_nms_utils.nms_rotated, iou3d_nms_utils.nms_normal):
+        with pytest.raises(ValueError, match=r"thresh: expected an IoU threshold in \[0, 1\]"):
+            fn(boxes, np.array([0.9, 0.8]), thresh)
+    # the bounds themselves are valid: 0 suppresses any overlap, 1 nothing
+    assert list(iou3d_nms_utils.nms_rotated(boxes, np.array([0.9, 0.8]), 0.0)) == [0, 1]

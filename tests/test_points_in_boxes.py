@@ -119,3 +119,8 @@ def test_torch_openpcdet_aliases_and_errors():
         points_in_boxes(pts[:, :2], boxes)
     with pytest.raises(ValueError, match="boxes: expected finite"):
         points_in_boxes(pts, np.full((1, 7), np.nan))
+    # a box of 1e155 m used to hold no point (its squared radius overflowed): refused
+    huge = np.array([[0.0, 0.0, 0.0, 1e155, 1e155, 1e155, 0.0]])
+    for fn in (points_in_boxes, points_in_boxes_mask, num_points_in_boxes):
+        with pytest.raises(ValueError, match=r"boxes: box 0 has a centre or size beyond 1e\+06 m"):
+            fn(pts, huge)

@@ -161,6 +161,24 @@ def test_nan_inf_and_out_of_range_points_are_dropped():
     np.testing.assert_array_equal(num, [1])
 
 
+def test_a_point_with_a_non_finite_feature_is_dropped_as_a_non_finite_coordinate_is():
+    pts = np.array(
+        [
+            [0.5, 0.5, 0.5, np.nan],
+            [0.6, 0.5, 0.5, 0.3],
+            [0.5, 0.6, 0.5, np.inf],
+            [1.5, 0.5, 0.5, 0.1],
+        ],
+        dtype=np.float32,
+    )
+    voxels, coords, num = points_to_voxels(pts, VOXEL, PCR, 5, 10)
+    assert np.isfinite(voxels).all()
+    np.testing.assert_array_equal(num.sum(), 2)
+    ref, ref_coords, ref_num = points_to_voxels(pts[[1, 3]], VOXEL, PCR, 5, 10)
+    np.testing.assert_array_equal(voxels, ref)
+    np.testing.assert_array_equal(coords, ref_coords)
+
+
 def test_empty_input():
     voxels, coords, num = points_to_voxels(np.zeros((0, 4), np.float32), VOXEL, PCR, 5, 100)
     assert voxels.shape == (0, 5, 4) and voxels.dtype == np.float32

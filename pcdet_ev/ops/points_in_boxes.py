@@ -167,6 +167,9 @@ def num_points_in_boxes_kernel(points, boxes):
     return counts
 
 
+MAX_EXTENT_M = 1e6  # |centre| and size bound of a box: squares of larger ones overflow
+
+
 def _prepare(points: ArrayLike, boxes: ArrayLike) -> tuple:
     pts = as_numpy(points, "points")
     bxs = as_numpy(boxes, "boxes")
@@ -177,6 +180,13 @@ def _prepare(points: ArrayLike, boxes: ArrayLike) -> tuple:
     bxs = np.ascontiguousarray(bxs[:, :7], dtype=np.float64)
     if not np.all(np.isfinite(bxs)):
         raise ValueError("boxes: expected finite values, got NaN or inf")
+    if bxs.size and np.abs(bxs[:, :6]).max() > MAX_EXTENT_M:
+        k = int(np.argmax(np.abs(bxs[:, :6]).max(axis=1)))
+        raise ValueError(
+            f"boxes: box {k} has a centre or size beyond {MAX_EXTENT_M:g} m "
+            f"({bxs[k, :6].tolist()}): not a box of a driving scene (its squared radius would "
+            "overflow)"
+        )
     return np.ascontiguousarray(pts[:, :3], dtype=np.float64), bxs
 
 

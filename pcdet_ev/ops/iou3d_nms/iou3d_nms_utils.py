@@ -129,8 +129,8 @@ def _nms(
     if np.isnan(s).any():
         raise ValueError("scores: NaN scores have no order")
     thresh = float(thresh)
-    if np.isnan(thresh):
-        raise ValueError("thresh: expected a number, got NaN")
+    if not 0.0 <= thresh <= 1.0:  # an IoU threshold; NaN fails too
+        raise ValueError(f"thresh: expected an IoU threshold in [0, 1], got {thresh}")
     pre = _as_size(pre_maxsize, "pre_maxsize")
     post = _as_size(post_max_size, "post_max_size")
     # Stable sort of -score: equal scores keep the lower index first.

@@ -96,6 +96,12 @@ def points_to_voxels(
         )
     grid = compute_grid_size(voxel_size, point_cloud_range)
     bx, by, _ = _checked_key_bits(grid, 0)
+    if pts.shape[1] > 3 and pts.shape[0]:
+        # a point with a NaN / inf feature is dropped as one with a NaN coordinate is, so no
+        # non-finite value reaches a voxel (and the VFE's mean)
+        finite = np.isfinite(pts[:, 3:]).all(axis=1)
+        if not finite.all():
+            pts = pts[finite]
     vs = np.asarray(voxel_size, dtype=pts.dtype)
     pc_min = np.asarray(point_cloud_range, dtype=pts.dtype)[:3]
     table_buf, keys_buf = (_scratch or _Scratch()).get(pts.shape[0], int(max_voxels))
