@@ -731,3 +731,27 @@ def test_a_model_config_with_an_unknown_top_level_key_is_refused(tmp_path, typo)
     ok = tmp_path / "ok.yaml"
     ok.write_text(f"_BASE_CONFIG_: {base}\nOPTIMIZATION:\n  LR: 0.1\n")
     assert load_config(ok).OPTIMIZATION.LR == 0.1
+
+
+def test_hostile_yaml_is_one_line_in_bounded_time(tmp_path):
+    import time
+
+    from pcdet_ev.config import load_config
+
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    for i in range(1, 10):  # 9**10 values once expanded, in about 500 bytes
+        lines.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]")
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join(lines) + "\n")
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("A: " + "[" * 5000 + "]" * 5000 + "\n")
+    for path, match in ((bomb, "alias bomb"), (deep, "nested too deeply")):
+        start = time.perf_counter()
+        with pytest.raises(ConfigError, match=match) as err:
+            load_config(path)
+        assert time.perf_counter() - start < 30
+        assert str(err.value).startswith(f"{path}: invalid YAML") and "\n" not in str(err.value)
+    # a few aliases, as real configs use them, still load
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("A: &a {B: 1, C: [1, 2]}\nD: *a\n")
+    assert load_config(ok).D.C == [1, 2]

@@ -130,14 +130,51 @@ def _load_yaml(path: Path) -> dict:
         data = yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError(_yaml_error_message(path, exc)) from exc
+    except RecursionError:
+        raise ConfigError(
+            f"{path}: invalid YAML: nested too deeply to read (thousands of levels of brackets "
+            "or keys; a config is a few levels deep)"
+        ) from None
     if data is None:
         return {}
+    _check_expanded_size(data, path)
     if not isinstance(data, dict):
         raise ConfigError(
             f"{path}: the top level of a config must be a mapping of KEY: value, "
             f"got {type(data).__name__}"
         )
     return data
+
+
+MAX_CONFIG_NODES = 200_000  # values of a config once its aliases are expanded
+
+
+def _check_expanded_size(data: Any, path: Path) -> None:
+    """Refuses a YAML whose aliases expand it beyond MAX_CONFIG_NODES values (an "alias bomb":
+    460 bytes can stand for billions), counted without expanding (each shared node once)."""
+    sizes: dict = {}
+
+    def size(value: Any, depth: int) -> int:
+        key = id(value)
+        if key in sizes:
+            return sizes[key]
+        if depth > 500:
+            raise ConfigError(f"{path}: invalid YAML: nested more than 500 levels deep")
+        if isinstance(value, dict):
+            n = 1 + sum(size(k, depth + 1) + size(v, depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            n = 1 + sum(size(v, depth + 1) for v in value)
+        else:
+            return 1
+        sizes[key] = n
+        if n > MAX_CONFIG_NODES:
+            raise ConfigError(
+                f"{path}: invalid YAML: its aliases expand it to more than {MAX_CONFIG_NODES:,} "
+                "values (an alias bomb?); a config holds a few thousand"
+            )
+        return n
+
+    size(data, 0)
 
 
 def _to_plain(value: Any, key_path: str) -> Any:
