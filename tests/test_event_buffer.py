@@ -178,6 +178,7 @@ def test_memory_is_bounded_over_a_long_stream():
         (([0.5], [0], [1], [1]), r"x, y: expected integer pixels"),
         (([0, 1], [0], [1], [1]), r"same length"),
         (([0], [0], [1.5], [1]), r"t: expected integer microseconds"),
+        ((np.array([2**32 + 5], np.int64), [0], [1], [1]), r"x: pixel 4294967301 is beyond"),
     ],
 )
 def test_bad_events_are_refused_with_the_field(args, match):
@@ -195,3 +196,30 @@ def test_empty_chunk_and_bad_options():
         EventBuffer(H, W, late_policy="ignore")
     with pytest.raises(ValueError, match="tolerance_us"):
         EventBuffer(H, W, tolerance_us=-1)
+
+
+def test_an_event_far_ahead_never_moves_the_lateness_clock():
+    # one glitch 10 s ahead used to make every following real event "late" (all dropped)
+    buf = EventBuffer(H, W, tolerance_us=10_000, late_policy="drop")
+    buf.start_interval(0, 100_000)
+    buf.push([0], [0], [10_000_000], [1])
+    assert buf.stats.ahead_dropped == 1 and buf.stats.received == 1 and len(buf) == 0
+    assert buf.push([1, 2, 3], [1, 2, 3], [10_000, 20_000, 30_000], [1, 1, 1]) == 3
+    assert buf.stats.late_dropped == 0
+    # the next interval's events (within max_ahead_us of the end) still wait for it
+    assert buf.push([4], [4], [150_000], [1]) == 1
+    strict = EventBuffer(H, W)
+    strict.start_interval(0, 100_000)
+    with pytest.raises(ValueError, match=r"1 event\(s\) more than max_ahead_us = 1000000 us past"):
+        strict.push([0, 1], [0, 1], [5_000, 10_000_000], [1, 1])
+    assert len(strict) == 0 and strict.stats.received == 0
+
+
+@pytest.mark.parametrize(
+    "option, value",
+    [("tolerance_us", 0.5), ("tolerance_us", "10"), ("max_events", 0), ("max_ahead_us", -1)],
+)
+def test_integer_options_are_not_truncated(option, value):
+    with pytest.raises(ValueError, match=rf"{option}: expected an integer >= "):
+        EventBuffer(H, W, **{option: value})
+    assert EventBuffer(H, W, tolerance_us=5000.0).tolerance_us == 5000

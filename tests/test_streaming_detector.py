@@ -237,6 +237,15 @@ def test_threads_may_push_and_query_concurrently(frame, streamed):
         (dict(calib={"K": np.eye(3)}), r"calib: missing 'T_cam_lidar'"),
         (dict(calib=None), r"calib: needed for the first frame"),
         (dict(t_us=1.5), r"t_us: expected an integer timestamp"),
+        (dict(t_us=2**63), r"t_us: timestamp 9223372036854775808 us is beyond int64"),
+        (dict(pose=np.vstack([np.eye(4)[:3], [0.0, 0.0, 1.0, 1.0]])), r"pose: bottom row"),
+        (dict(pose=np.diag([2.0, 2.0, 2.0, 1.0])), r"pose: the rotation block is not"),
+        (dict(pose="eye"), r"push_frame: pose: expected a numeric array"),
+        (dict(image=np.zeros((3, 1, 1), np.float32)), r"calib: its image size \(240, 320\)"),
+        (
+            dict(calib=None, image=np.zeros((3, 1, 1), np.float32)),
+            r"calib: needed for the first frame",
+        ),
     ],
 )
 def test_bad_frames_are_refused_with_the_field(frame, streamed, change, match):
@@ -291,3 +300,47 @@ def test_a_head_that_reads_odometry_is_refused():
 
     with pytest.raises(ValueError, match="EGO_MOTION_INPUT"):
         StreamingDetector(Model(), dataset=None)
+
+
+def test_a_principal_point_outside_the_image_is_refused(frame, streamed):
+    det = StreamingDetector(streamed.model, streamed.dataset)
+    calib = {"K": frame["calib"].K, "T_cam_lidar": frame["calib"].T_cam_lidar}  # no size
+    with pytest.raises(ValueError, match=r"calib: principal point .* outside the 1 x 1 image"):
+        det.push_frame(frame["points"], np.zeros((3, 1, 1), np.float32), frame["t0"], calib,
+                       pose=frame["pose"])  # fmt: skip
+
+
+def test_answers_are_the_callers_to_change(frame, streamed):
+    t = frame["t0"] + 50_000
+    first = streamed.query(t)
+    keep = first["boxes"].copy()
+    first["boxes"][:] = 0
+    first["scores"][:] = -1
+    again = streamed.query(t)  # from the cache
+    np.testing.assert_array_equal(again["boxes"], keep)
+    assert np.all(again["scores"] >= 0)
+
+
+@pytest.mark.parametrize(
+    "option, match",
+    [
+        (dict(tolerance_us=0.5), r"tolerance_us: expected an integer >= 0, got 0.5"),
+        (dict(cache_size=-1), r"cache_size: expected an integer >= 0"),
+        (dict(max_events=0), r"max_events: expected an integer >= 1"),
+    ],
+)
+def test_options_that_would_be_truncated_or_keep_nothing_are_refused(streamed, option, match):
+    with pytest.raises(ValueError, match=match):
+        StreamingDetector(streamed.model, streamed.dataset, **option)
+
+
+def test_events_before_the_first_frame_are_checked_then_dropped(streamed):
+    det = StreamingDetector(streamed.model, streamed.dataset)
+    with pytest.raises(ValueError, match=r"push_events: t: expected integer microseconds"):
+        det.push_events([0], [0], [0.5], [1])
+    with pytest.raises(ValueError, match=r"push_events: x, y: expected pixels >= 0"):
+        det.push_events([-3], [0], [5], [1])
+    with pytest.raises(ValueError, match=r"x: pixel 4294967301 is beyond"):
+        det.push_events(np.array([2**32 + 5], np.int64), [0], [5], [1])
+    assert det.push_events([1, 2], [1, 2], [5, 6], [1, 0]) == 0
+    assert det.stats["before_frame_dropped"] == 2 and det.stats["received"] == 2

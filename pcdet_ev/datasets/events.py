@@ -54,6 +54,11 @@ def _coordinate(value: Any, name: str) -> np.ndarray:
     if arr.ndim != 1:
         raise ValueError(f"{name}: expected a 1-D array, got shape {tuple(arr.shape)}")
     if arr.dtype.kind in "iub":
+        if arr.dtype.itemsize > 4 or arr.dtype == np.uint32:
+            lo, hi = (int(arr.min()), int(arr.max())) if arr.size else (0, 0)
+            if lo < -(2**31) or hi >= 2**31:  # int32 would wrap (2**32 + 5 -> 5)
+                bad = lo if lo < -(2**31) else hi
+                raise ValueError(f"{name}: pixel {bad} is beyond any sensor (and int32)")
         # int32 avoids uint16 wrap-around in arithmetic downstream (x - 1, x * stride).
         return arr.astype(np.int32, copy=False)
     if arr.dtype.kind == "f":
@@ -184,9 +189,12 @@ def as_timestamp_us(value: Any, name: str) -> int:
     if isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}")
     try:
-        return operator.index(value)
+        t = operator.index(value)
     except TypeError:
         raise ValueError(f"{name}: expected an integer timestamp (us), got {value!r}") from None
+    if not -(2**63) <= t < 2**63:
+        raise ValueError(f"{name}: timestamp {t} us is beyond int64 (the event clock's range)")
+    return t
 
 
 def history_periods(value: Any, name: str = "history") -> float:

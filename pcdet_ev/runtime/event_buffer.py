@@ -12,7 +12,10 @@ Rules (what `EventBuffer.push` does with each event, in this order):
 3. **duplicate** (only with `drop_duplicates`): an event equal in (x, y, t, p) to one already
    held or earlier in the chunk: dropped and counted (`stats.duplicates_dropped`). Off by
    default, because a sensor can fire twice at a pixel within one microsecond;
-4. **future**: t at or past the interval's end waits (pending) for the next interval;
+4. **future**: t at or past the interval's end waits (pending) for the next interval; t at or
+   past the end + `max_ahead_us` (default 1 s) is a glitch, checked before rule 1 so that it
+   never moves the lateness clock: "raise" refuses the chunk, "drop" drops and counts it
+   (`stats.ahead_dropped`);
 5. otherwise the event is merged into the interval **in time order** (an out-of-order event
    within the tolerance is inserted where it belongs; `stats.reordered` counts the events that
    arrived behind the newest one, whatever the chunking).
@@ -48,6 +51,7 @@ class EventStreamStats:
     before_frame_dropped: int = 0
     duplicates_dropped: int = 0
     overflow_dropped: int = 0
+    ahead_dropped: int = 0
 
     def as_dict(self) -> Dict[str, int]:
         return asdict(self)
@@ -113,6 +117,18 @@ class _SortedStore:
         return out
 
 
+def _count(value: Any, name: str, minimum: int) -> int:
+    """An integer option >= minimum (an int-valued float too), else ValueError naming it."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    number = float(value)
+    if not number.is_integer() or number < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(number)
+
+
 def _duplicate_mask(held: Dict[str, np.ndarray], chunk: Dict[str, np.ndarray]) -> np.ndarray:
     """(M,) bool: chunk events equal in (x, y, t, p) to a held one or an earlier chunk event."""
     n_held = held["t"].shape[0]
@@ -142,13 +158,13 @@ class EventBuffer:
         late_policy: str = "raise",
         drop_duplicates: bool = False,
         max_events: int = 10_000_000,
+        max_ahead_us: int = 1_000_000,
     ) -> None:
         if late_policy not in LATE_POLICIES:
             raise ValueError(f"late_policy: expected one of {LATE_POLICIES}, got {late_policy!r}")
-        if int(tolerance_us) < 0:
-            raise ValueError(f"tolerance_us: expected >= 0, got {tolerance_us}")
-        if int(max_events) < 1:
-            raise ValueError(f"max_events: expected >= 1, got {max_events}")
+        tolerance_us = _count(tolerance_us, "tolerance_us", 0)
+        max_events = _count(max_events, "max_events", 1)
+        self.max_ahead_us = _count(max_ahead_us, "max_ahead_us", 0)
         self.height, self.width = int(height), int(width)
         self.tolerance_us = int(tolerance_us)
         self.late_policy = late_policy
@@ -197,6 +213,25 @@ class EventBuffer:
         Events(chunk["x"], chunk["y"], np.sort(chunk["t"]), chunk["p"]).validate(
             self.height, self.width, "push_events"
         )
+        if self.t_end is not None:
+            # an event implausibly far ahead (a glitch) would move the lateness clock and make
+            # every real event after it late: quarantined, never clocked
+            ahead = chunk["t"] >= self.t_end + self.max_ahead_us
+            n_ahead = int(np.count_nonzero(ahead))
+            if n_ahead and self.late_policy == "raise":
+                i = int(np.argmax(ahead))
+                raise ValueError(
+                    f"push_events: {n_ahead} event(s) more than max_ahead_us = "
+                    f"{self.max_ahead_us} us past the interval's end {self.t_end} (the first, "
+                    f"t = {int(chunk['t'][i])}); nothing of this chunk was kept"
+                )
+            if n_ahead:
+                self.stats.received += n_ahead
+                self.stats.ahead_dropped += n_ahead
+                chunk = {k: v[~ahead] for k, v in chunk.items()}
+                m -= n_ahead
+                if m == 0:
+                    return 0
         previous = int(chunk["t"][0]) if self.newest is None else self.newest
         running = np.maximum.accumulate(np.concatenate([[previous], chunk["t"]]))[:-1]
         late = chunk["t"] < running - self.tolerance_us

@@ -44,7 +44,7 @@ import torch
 from pcdet_ev.config import load_config
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
 from pcdet_ev.datasets.event_dataset import EventDataset
-from pcdet_ev.datasets.events import as_timestamp_us
+from pcdet_ev.datasets.events import Events, as_timestamp_us
 from pcdet_ev.datasets.pipeline import collate_batch, event_grid_to_image
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
@@ -79,6 +79,12 @@ def _as_image(image: Any) -> np.ndarray:
 
 def _as_calibration(calib: CalibLike, image_shape: Sequence[int]) -> Calibration:
     if isinstance(calib, Calibration):
+        own = calib.image_shape
+        if own is not None and tuple(own) != tuple(image_shape):
+            raise ValueError(
+                f"push_frame: calib: its image size {tuple(own)} differs from the image's "
+                f"{tuple(image_shape)} (a calibration of another camera or scale?)"
+            )
         return calib
     if isinstance(calib, Mapping):
         try:
@@ -137,10 +143,24 @@ class StreamingDetector:
         self.tracker = KalmanTracker() if needs_track_prior(model) else None
         self.device = torch.device(device)
         self.period_us = int(round(dataset.period_us))
-        self.buffer_options = {"tolerance_us": int(tolerance_us), "late_policy": late_policy,
-                               "drop_duplicates": bool(drop_duplicates),
-                               "max_events": int(max_events)}  # fmt: skip
-        EventBuffer(1, 1, **self.buffer_options)  # checks the options now, not at the 1st frame
+        # checked now, not at the first frame (an int-valued option that is not one is refused)
+        check = EventBuffer(
+            1,
+            1,
+            tolerance_us=tolerance_us,
+            late_policy=late_policy,
+            drop_duplicates=bool(drop_duplicates),
+            max_events=max_events,
+        )
+        self.buffer_options = {"tolerance_us": check.tolerance_us, "late_policy": late_policy,
+                               "drop_duplicates": check.drop_duplicates,
+                               "max_events": check.current.max_events}  # fmt: skip
+        if (
+            isinstance(cache_size, bool)
+            or not isinstance(cache_size, (int, np.integer))
+            or (cache_size < 0)
+        ):
+            raise ValueError(f"cache_size: expected an integer >= 0, got {cache_size!r}")
         self.cache_size = int(cache_size)
         self.events: Optional[EventBuffer] = None
         # EVENTS.HISTORY: the closed intervals' events of [t0 - HISTORY * PERIOD_US, t0)
@@ -217,12 +237,12 @@ class StreamingDetector:
         t_us = as_timestamp_us(t_us, "push_frame: t_us")
         pts = self._as_points(points)
         img = _as_image(image)
-        if self.tracker is not None:
-            if pose is None:
-                raise ValueError(
-                    "push_frame: pose: this model uses a tracker over the frames' boxes "
-                    "(MOTION_PRIOR / TRACK_FUSION): give each frame's LiDAR-to-world pose (4, 4)"
-                )
+        if self.tracker is not None and pose is None:
+            raise ValueError(
+                "push_frame: pose: this model uses a tracker over the frames' boxes "
+                "(MOTION_PRIOR / TRACK_FUSION): give each frame's LiDAR-to-world pose (4, 4)"
+            )
+        if pose is not None:  # checked whether or not this model reads it
             pose = check_pose(pose, "push_frame: pose")
         with self._lock:
             if self.frame_t_us is not None and t_us <= self.frame_t_us:
@@ -235,6 +255,12 @@ class StreamingDetector:
             if calib is None and self.calib is None:
                 raise ValueError("push_frame: calib: needed for the first frame")
             raw_calib = self.calib if calib is None else _as_calibration(calib, shape)
+            cx, cy = float(raw_calib.K[0, 2]), float(raw_calib.K[1, 2])
+            if not (0.0 < cx < shape[1] and 0.0 < cy < shape[0]):
+                raise ValueError(
+                    f"push_frame: calib: principal point ({cx:g}, {cy:g}) lies outside the "
+                    f"{shape[1]} x {shape[0]} image: a calibration of another image size?"
+                )
             start = time.perf_counter()
             pipeline = self.dataset.pipeline
             image_in, calib_in = pipeline.scale_image(img, raw_calib)
@@ -273,7 +299,18 @@ class StreamingDetector:
         `stats["before_frame_dropped"]` and dropped."""
         with self._lock:
             if self.events is None:
-                self._early_dropped += int(np.asarray(t_us).size)
+                # no sensor size yet: the format is checked all the same, then they are dropped
+                try:
+                    early = Events(x, y, t_us, p)
+                except ValueError as err:
+                    raise ValueError(f"push_events: {err}") from None
+                if early.x.dtype.kind != "i" or early.y.dtype.kind != "i":
+                    raise ValueError(
+                        "push_events: x, y: expected integer pixels of the event sensor"
+                    )
+                if len(early) and (min(early.x.min(), early.y.min()) < 0):
+                    raise ValueError("push_events: x, y: expected pixels >= 0")
+                self._early_dropped += len(early)
                 return 0
             return self.events.push(x, y, t_us, p)
 
@@ -299,7 +336,7 @@ class StreamingDetector:
             if cached is not None:
                 self._answers.move_to_end(key)
                 self.timings = {"grid_ms": 0.0, "model_ms": 0.0, "cached": 1.0}
-                return dict(cached)
+                return _copied(cached)
             start = time.perf_counter()
             grid = self.event_grid(t_us)
             mid = time.perf_counter()
@@ -312,7 +349,7 @@ class StreamingDetector:
             self._answers[key] = answer
             while len(self._answers) > self.cache_size:
                 self._answers.popitem(last=False)
-            return dict(answer)
+            return _copied(answer)
 
     def event_grid(self, t_us: int) -> np.ndarray:
         """(bins, H, W) float32: the model's event voxel grid of [t0 - HISTORY * PERIOD_US,
@@ -400,6 +437,11 @@ class StreamingDetector:
             "frame_t_us": int(self.frame_t_us),
             "elapsed": (int(t_us) - int(self.frame_t_us)) / self.period_us,
         }
+
+
+def _copied(answer: Mapping[str, Any]) -> Dict[str, Any]:
+    """An answer whose arrays the caller owns: changing them leaves the cache as it was."""
+    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in answer.items()}
 
 
 def _empty_columns() -> Dict[str, np.ndarray]:

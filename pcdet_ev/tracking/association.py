@@ -53,6 +53,11 @@ def check_pose(pose: Any, name: str) -> np.ndarray:
         raise ValueError(f"{name}: expected a (4, 4) pose matrix, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: pose contains non-finite values")
+    if np.abs(arr[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
+        raise ValueError(f"{name}: bottom row {arr[3].tolist()}, expected [0, 0, 0, 1] (rigid)")
+    rot = arr[:3, :3]
+    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-3 or np.linalg.det(rot) < 0:
+        raise ValueError(f"{name}: the rotation block is not a rotation (R^T R != I or det < 0)")
     return arr
 
 

@@ -53,7 +53,12 @@ def as_numpy(
     if min_cols is not None and arr.shape[-1] < min_cols:
         raise ValueError(f"{name}: expected at least {min_cols} columns, got {tuple(arr.shape)}")
     if dtype is not None and arr.dtype != dtype:
-        arr = arr.astype(dtype)
+        try:
+            arr = arr.astype(dtype)
+        except (TypeError, ValueError) as err:  # 'eye', objects: name the argument
+            raise ValueError(
+                f"{name}: expected a numeric array, got {arr.dtype} {tuple(arr.shape)} ({err})"
+            ) from None
     return np.ascontiguousarray(arr)
 
 
