@@ -821,3 +821,46 @@ def test_sixteen_bit_grey_image_keeps_its_range(tmp_path):
     Image.fromarray(np.zeros((2, 2), np.float32)).save(bad)
     with pytest.raises(ValueError, match=rf"{bad}: .*mode 'F'"):
         read_png(bad)
+
+
+@pytest.mark.parametrize(
+    "tool, argv, flag, why",
+    [
+        ("demo", ["--max_frames", "0"], "--max_frames", "expected >= 1"),
+        ("demo", ["--frames", "1"], "--frames", "expected >= 2"),
+        ("benchmark", ["--frames", "0"], "--frames", "expected >= 1"),
+        ("benchmark", ["--threads", "0"], "--threads", "expected >= 1"),
+        ("benchmark", ["--device", "tpu"], "--device", "invalid choice: 'tpu'"),
+        ("eval_predictions", ["--gt", "g", "--pred", "p", "--out", "o", "--period-ms", "0"],
+         "--period-ms", "expected a finite number > 0"),
+        ("eval_predictions", ["--gt", "g", "--pred", "p", "--out", "o", "--label-steps", "-1"],
+         "--label-steps", "expected >= 0"),
+        ("ablate", ["--cfg_file", "c", "--pretrained_model", "m", "--train_sequences", "0"],
+         "--train_sequences", "expected >= 1"),
+    ],
+)  # fmt: skip
+def test_numeric_flags_that_would_do_nothing_are_refused_at_parsing(
+    tmp_path, capsys, tool, argv, flag, why
+):
+    with pytest.raises(SystemExit) as exit_:
+        _tool(tool).main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}: {why}" in err, err
+
+
+@pytest.mark.parametrize(
+    "events, match",
+    [
+        ({"PERIOD_US": 0}, r"EVENTS.PERIOD_US: expected the active period in us \(>= 1"),
+        ({"PERIOD_US": -100000}, r"EVENTS.PERIOD_US: expected"),
+        ({"PERIOD_US": float("nan")}, r"EVENTS.PERIOD_US: expected"),
+        ({"NUM_BINS": 0}, r"EVENTS.NUM_BINS: expected >= 1, got 0"),
+    ],
+)
+def test_an_event_period_or_bin_count_no_query_could_use_is_refused(dataset, events, match):
+    # PERIOD_US 0 used to build a detector whose push_frame divided by zero
+    cfg = make_cfg(dataset)
+    cfg.EVENTS = {**dict(cfg.EVENTS), **events}
+    with pytest.raises(ValueError, match=match):
+        EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)

@@ -755,3 +755,13 @@ def test_hostile_yaml_is_one_line_in_bounded_time(tmp_path):
     ok = tmp_path / "ok.yaml"
     ok.write_text("A: &a {B: 1, C: [1, 2]}\nD: *a\n")
     assert load_config(ok).D.C == [1, 2]
+
+
+@pytest.mark.parametrize("value", ["1e999", "-1e999", "nan"])
+def test_no_config_number_is_infinite_or_nan(value):
+    # --set OPTIMIZATION.LR 1e999 used to be accepted and fail later on box values
+    from pcdet_ev.config import load_config
+
+    cfg = REPO_ROOT / "cfgs" / "ev_synth_models" / "centerpoint_res.yaml"
+    with pytest.raises(ConfigError, match=r"OPTIMIZATION.LR: expected (a number > 0|float)"):
+        load_config(cfg, ["OPTIMIZATION.LR", value])

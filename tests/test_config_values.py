@@ -4,7 +4,6 @@ pcdet_ev.config.keys (the typed declarations: Key rendering, defaults read from 
 from __future__ import annotations
 
 import copy
-import math
 
 import numpy as np
 import pytest
@@ -113,7 +112,10 @@ def test_integer_bounds_numpy_and_conversion():
 def test_number_bounds_and_messages():
     assert values.number(1, "X") == 1.0 and type(values.number(1, "X")) is float
     assert values.number(np.float32(0.5), "X", low=0, high=1) == 0.5
-    assert math.isnan(values.number(NAN, "X"))  # no bound: NaN passes
+    # no config number is NaN or infinite, bound or no bound (issue 30: LR 1e999)
+    for bad in (NAN, INF, -INF):
+        with pytest.raises(ConfigError, match="X: expected a number"):
+            values.number(bad, "X")
     cases = [
         (dict(low=0, low_open=True), 0, "a number > 0"),
         (dict(low=0), -1, "a number >= 0"),
@@ -167,7 +169,9 @@ def test_number_list():
         values.number_list([0.9, 1.0], "L", length=2, low=0, high=1, high_open=True)
     with pytest.raises(ConfigError):
         values.number_list([np.float32(0.5)], "L", numpy=False)
-    assert values.number_list([NAN], "L")[0] != 0  # no bound: NaN passes
+    for bad in (NAN, INF):  # no config number is NaN or infinite, bound or no bound
+        with pytest.raises(ConfigError, match="L: expected a list of numbers"):
+            values.number_list([1.0, bad], "L")
     with pytest.raises(ConfigError):
         values.number_list([NAN], "L", low=0)
 

@@ -43,6 +43,7 @@ from pcdet_ev.utils.cli import (  # noqa: E402
     add_debug_argument,
     add_overwrite_argument,
     check_output_file,
+    int_at_least,
     run_cli,
 )
 
@@ -67,12 +68,12 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
     parser.add_argument("--cfg_file", required=True)
     parser.add_argument("--pretrained_model", required=True, help="the stage-1 checkpoint")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--train_sequences", type=int, default=16)
-    parser.add_argument("--val_sequences", type=int, default=6)
-    parser.add_argument("--epochs", type=int, default=1)
+    parser.add_argument("--train_sequences", type=int_at_least(1), default=16)
+    parser.add_argument("--val_sequences", type=int_at_least(1), default=6)
+    parser.add_argument("--epochs", type=int_at_least(1), default=1)
     parser.add_argument("--batch_size", type=int, default=None)
-    parser.add_argument("--jobs", type=int, default=2, help="variants trained at once")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per job")
+    parser.add_argument("--jobs", type=int_at_least(1), default=2, help="variants trained at once")
+    parser.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads per job")
     parser.add_argument("--out_dir", default=str(ROOT / "output" / "ablations"))
     parser.add_argument(
         "--out",

@@ -35,6 +35,7 @@ from pcdet_ev.utils.cli import (
     add_debug_argument,
     add_overwrite_argument,
     check_output_file,
+    int_at_least,
     repo_path,
     run_cli,
 )
@@ -50,11 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cfg_file", nargs="+", default=DEFAULT_CFGS)
     p.add_argument("--ckpt", nargs="+", default=DEFAULT_CKPTS)
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--threads", type=int_at_least(1), nargs="+", default=[1, 2])
     p.add_argument("--data", default=None, help="Ev-Waymo-layout data (default: the config's)")
-    p.add_argument("--frames", type=int, default=6, help="timed frames (9 queries each)")
-    p.add_argument("--warmup", type=int, default=2, help="untimed frames first")
-    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument(
+        "--frames", type=int_at_least(1), default=6, help="timed frames (9 queries each)"
+    )
+    p.add_argument("--warmup", type=int_at_least(0), default=2, help="untimed frames first")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="the device")
     p.add_argument(
         "--out",
         default=None,

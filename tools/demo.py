@@ -29,7 +29,13 @@ import numpy as np
 import torch
 
 from pcdet_ev.config import ROOT_DIR
-from pcdet_ev.utils.cli import add_debug_argument, add_overwrite_argument, repo_path, run_cli
+from pcdet_ev.utils.cli import (
+    add_debug_argument,
+    add_overwrite_argument,
+    int_at_least,
+    repo_path,
+    run_cli,
+)
 
 # The best shipped model (docs/MODEL_ZOO.md): Small's event head blended with the live tracker.
 DEFAULT_CFG = "cfgs/ev_synth_models/ev3dod_small_track_fusion.yaml"
@@ -45,11 +51,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", default=DEFAULT_CKPT, help="its checkpoint")
     p.add_argument("--data", default=None, help="an Ev-Waymo-layout dataset (default: generate)")
     p.add_argument("--split", default="val", help="split of --data to replay")
-    p.add_argument("--max_frames", type=int, default=None, help="replay at most this many frames")
+    p.add_argument(
+        "--max_frames",
+        type=int_at_least(1, "0 would replay nothing"),
+        default=None,
+        help="replay at most this many frames",
+    )
     p.add_argument("--seed", type=int, default=2025, help="seed of the generated sequence")
-    p.add_argument("--frames", type=int, default=20, help="10 Hz frames of the generated sequence")
+    p.add_argument(
+        "--frames",
+        type=int_at_least(2, "a sequence has a last frame without labels after it"),
+        default=20,
+        help="10 Hz frames of the generated sequence",
+    )
     p.add_argument("--out_dir", default=str(ROOT_DIR / "output" / "demo"))
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=int_at_least(1),
+        default=None,
+        help="torch threads (default: torch's)",
+    )
     p.add_argument("--score_thresh", type=float, default=0.3, help="boxes drawn in pictures")
     p.add_argument("--no_oracle", action="store_true", help="skip oracle_sensor (faster)")
     add_overwrite_argument(p, "--out_dir")

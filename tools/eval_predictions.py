@@ -39,6 +39,7 @@ from pcdet_ev.utils.cli import (
     add_debug_argument,
     add_overwrite_argument,
     check_output_dir,
+    int_at_least,
     mark_output_dir,
     run_cli,
 )
@@ -140,6 +141,16 @@ def load_predictions(path: str) -> Dict[str, Any]:
     return {"predictions": predictions, "method": method}
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
 def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description="Blind-time (100 FPS) Waymo AP/APH of saved predictions.",
@@ -160,10 +171,16 @@ def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
         "--times", nargs="+", type=float, default=None, help="label times (default 0.0 ... 0.9)"
     )
     parser.add_argument(
-        "--period-ms", type=float, default=100.0, help="active period (plots, time_stamp_at_t)"
+        "--period-ms",
+        type=_positive_float,
+        default=100.0,
+        help="active period (plots, time_stamp_at_t)",
     )
     parser.add_argument(
-        "--label-steps", type=int, default=10, help="label times per info (10: 100 FPS; 0: any)"
+        "--label-steps",
+        type=int_at_least(0),
+        default=10,
+        help="label times per info (10: 100 FPS; 0: any)",
     )
     parser.add_argument(
         "--drop-last-frame",

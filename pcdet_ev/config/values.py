@@ -25,6 +25,7 @@ library (numpy scalars are recognised through the ``numbers`` ABCs numpy registe
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any, Iterable, List, Optional
@@ -192,9 +193,14 @@ def number(
     numpy: bool = True,
     expected: Optional[str] = None,
 ) -> float:
-    """``value`` as a float within the bounds given; ConfigError otherwise."""
+    """``value`` as a finite float within the bounds given; ConfigError otherwise (no config
+    number means infinity: ``LR: 1e999`` is a typo, not a schedule)."""
     bounds = dict(low_open=low_open, high_open=high_open)
-    if not (is_number(value, numpy=numpy) and in_range(value, low, high, **bounds)):
+    if not (
+        is_number(value, numpy=numpy)
+        and math.isfinite(value)
+        and in_range(value, low, high, **bounds)
+    ):
         what = expected or _with_range("a number", range_text(low, high, **bounds))
         raise fail(path, what, value, _string_hint(value))
     return float(value)
@@ -255,11 +261,12 @@ def number_list(
     lists_only: bool = False,
     expected: Optional[str] = None,
 ) -> List[float]:
-    """``value`` as a list of floats within the bounds: exactly ``length`` of them when given,
-    else at least ``min_length``; ConfigError naming the whole value otherwise."""
+    """``value`` as a list of finite floats within the bounds: exactly ``length`` of them when
+    given, else at least ``min_length``; ConfigError naming the whole value otherwise."""
     bounds = dict(low_open=low_open, high_open=high_open)
     ok = _list_ok(value, length, min_length, lists_only) and all(
-        is_number(v, numpy=numpy) and in_range(v, low, high, **bounds) for v in value
+        is_number(v, numpy=numpy) and math.isfinite(v) and in_range(v, low, high, **bounds)
+        for v in value
     )
     if not ok:
         what = expected or _with_range(

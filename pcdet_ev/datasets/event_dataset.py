@@ -7,6 +7,7 @@ sample contract is in ev_waymo_dataset's module docstring; the layouts are the s
 from __future__ import annotations
 
 import logging
+import math
 import os
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -199,6 +200,13 @@ class EventDataset(DatasetTemplate):
         self.normalize_events = bool(event_key("NORMALIZE"))
         self.event_source = str(event_key("SOURCE"))
         self.period_us = float(event_key("PERIOD_US"))
+        if not (math.isfinite(self.period_us) and self.period_us >= 1.0):
+            raise ValueError(
+                f"EVENTS.PERIOD_US: expected the active period in us (>= 1, e.g. 100000 for 10 "
+                f"Hz), got {event_key('PERIOD_US')!r}"
+            )
+        if int(event_key("NUM_BINS")) < 1:
+            raise ValueError(f"EVENTS.NUM_BINS: expected >= 1, got {event_key('NUM_BINS')!r}")
         self.time_reference = str(event_key("TIME_REFERENCE"))
         outputs = event_key("OUTPUT")
         self.event_outputs = tuple([outputs] if isinstance(outputs, str) else outputs)
