@@ -864,3 +864,16 @@ def test_an_event_period_or_bin_count_no_query_could_use_is_refused(dataset, eve
     cfg.EVENTS = {**dict(cfg.EVENTS), **events}
     with pytest.raises(ValueError, match=match):
         EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=False)
+
+
+def test_benchmark_reports_a_user_error_of_its_child_as_one_line(tmp_path, capsys):
+    text = tmp_path / "notes.pth"
+    text.write_text("not weights\n")
+    cfg = str(REPO / "cfgs/ev_synth_models/ev3dod_small.yaml")
+    argv = ["--cfg_file", cfg, "--ckpt", str(text), "--threads", "1", "--frames", "1",
+            "--warmup", "0", "--data", str(tmp_path / "nodata")]  # fmt: skip
+    assert run_cli(_tool("benchmark").main, argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: benchmark of ev3dod_small: ") and "Traceback" not in "".join(
+        err
+    )

@@ -344,3 +344,12 @@ def test_events_before_the_first_frame_are_checked_then_dropped(streamed):
         det.push_events(np.array([2**32 + 5], np.int64), [0], [5], [1])
     assert det.push_events([1, 2], [1, 2], [5, 6], [1, 0]) == 0
     assert det.stats["before_frame_dropped"] == 2 and det.stats["received"] == 2
+
+
+def test_empty_chunks_and_an_empty_image_get_plain_answers(frame, streamed):
+    det = StreamingDetector(streamed.model, streamed.dataset)
+    assert det.push_events([], [], [], []) == 0  # was refused as "float64 t"
+    with pytest.raises(ValueError, match=r"push_frame: image: empty \(3, 0, 0\)"):
+        det.push_frame(frame["points"], np.zeros((3, 0, 0), np.float32), frame["t0"],
+                       frame["calib"], pose=frame["pose"])  # fmt: skip
+    assert streamed.push_events([], [], [], []) == 0

@@ -227,6 +227,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                 env=env,
             )
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            err = proc.stderr.strip().splitlines()
+            if proc.returncode == 2 and err and err[-1].startswith("error: "):
+                # a user error of the child (a bad checkpoint, data, ...): one line, as here
+                raise ValueError(f"benchmark of {cfg_path.stem}: {err[-1][len('error: ') :]}")
             if proc.returncode != 0 or not lines:
                 raise RuntimeError(f"benchmark of {cfg_path.stem} failed:\n{proc.stderr[-3000:]}")
             results.append(json.loads(lines[-1][len("RESULT ") :]))

@@ -53,6 +53,8 @@ def _coordinate(value: Any, name: str) -> np.ndarray:
     arr = as_numpy(value, name)
     if arr.ndim != 1:
         raise ValueError(f"{name}: expected a 1-D array, got shape {tuple(arr.shape)}")
+    if arr.size == 0 and arr.dtype.kind == "f":
+        return np.zeros(0, np.int32)  # [] is float64 to numpy: no events, of any type
     if arr.dtype.kind in "iub":
         if arr.dtype.itemsize > 4 or arr.dtype == np.uint32:
             lo, hi = (int(arr.min()), int(arr.max())) if arr.size else (0, 0)
@@ -108,6 +110,8 @@ class Events:
         t = as_numpy(self.t, "t")
         if t.ndim != 1:
             raise ValueError(f"t: expected a 1-D array, got shape {tuple(t.shape)}")
+        if t.shape[0] == 0 and t.dtype.kind == "f":
+            t = t.astype(np.int64)  # [] is float64 to numpy: no events, of any type
         if t.dtype.kind not in "iu":
             raise ValueError(
                 f"t: expected integer microseconds, got dtype {t.dtype} (the readers convert "

@@ -65,6 +65,8 @@ CalibLike = Union[Calibration, Mapping[str, Any]]
 def _as_image(image: Any) -> np.ndarray:
     """(3, H, W) float in [0, 1] or (H, W, 3) uint8 RGB -> (3, H, W) float32 in [0, 1]."""
     arr = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
+    if arr.ndim == 3 and min(arr.shape) == 0:
+        raise ValueError(f"push_frame: image: empty {arr.shape}, expected an RGB image")
     if arr.ndim == 3 and arr.shape[2] == 3 and arr.dtype == np.uint8:
         return np.ascontiguousarray(arr.transpose(2, 0, 1), np.float32) / np.float32(255.0)
     if arr.ndim != 3 or arr.shape[0] != 3 or arr.dtype.kind != "f":
