@@ -253,3 +253,77 @@ def test_killed_run_resumes_from_its_last_checkpoint(tiny_synth_root, tmp_path):
     assert "skipping" in log and "checkpoint_epoch_7.pth" in log
     final = torch.load(out / "ckpt" / "checkpoint_epoch_2.pth", weights_only=False)
     assert final["it"] == 12  # 6 samples x 2 epochs, none repeated or skipped
+
+
+def test_ctrl_c_saves_and_the_resumed_run_is_bit_identical(tiny_synth_root, tmp_path):
+    """Ctrl-C mid-epoch: one line saying where it stopped and what was saved; the restarted run
+    ends with exactly the weights of an uninterrupted run (the RoI head's sampling draws from
+    the generators, so they must be restored too)."""
+    import signal
+    import time
+
+    def args(out):
+        return [
+            "--cfg_file", str(SYNTH_MODELS / "stage1_rcnn.yaml"), "--batch_size", "2",
+            "--workers", "0", "--output_dir", str(out), "--no_progress", "--threads", "1",
+            "--epochs", "2", "--skip_eval", "--fix_random_seed",
+            "--ckpt_save_time_interval", "0",
+        ] + data_path_args(tiny_synth_root)  # fmt: skip
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    ref = run_tool("train.py", args(tmp_path / "ref"), tmp_path)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    out = tmp_path / "cut"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT_DIR / "tools" / "train.py"), *args(out)],
+        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    latest = out / "ckpt" / "latest_model.pth"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if latest.exists() and torch.load(latest, weights_only=False)["it"] >= 4:
+            break  # epoch 2, one batch in
+        time.sleep(0.05)
+    assert proc.poll() is None, "training ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    last = err.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "Traceback" not in err, err[-2000:]
+    assert last.startswith("error: interrupted in epoch 2 after ") and "latest_model.pth" in last
+    assert "run the same command again to resume" in last
+    res = run_tool("train.py", args(out), tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a = torch.load(tmp_path / "ref" / "ckpt" / "checkpoint_epoch_2.pth", weights_only=False)
+    b = torch.load(out / "ckpt" / "checkpoint_epoch_2.pth", weights_only=False)
+    assert a["it"] == b["it"] == 6
+    differ = [
+        k for k in a["model_state"] if not torch.equal(a["model_state"][k], b["model_state"][k])
+    ]
+    assert differ == []
+
+
+def test_a_checkpoints_generators_restore_what_they_would_have_drawn(tmp_path):
+    import random
+
+    import numpy as np
+
+    from pcdet_ev.training.checkpoint import (
+        checkpoint_state,
+        read_checkpoint,
+        restore_rng_state,
+        save_checkpoint,
+    )
+
+    torch.manual_seed(3), np.random.seed(4), random.seed(5)
+    np.random.randn(), random.gauss(0, 1)  # a cached Gaussian in both
+    path = save_checkpoint(checkpoint_state(torch.nn.Linear(2, 2), None, 1, 3), tmp_path / "c")
+
+    def draw():
+        return (torch.rand(4).tolist(), np.random.rand(3).tolist(), np.random.randn(),
+                random.random(), random.gauss(0, 1))  # fmt: skip
+
+    expected = draw()
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    assert restore_rng_state(read_checkpoint(path)["rng_state"])
+    assert draw() == expected
+    assert restore_rng_state(None) is False  # an older checkpoint: nothing changes

@@ -147,7 +147,7 @@ def main(argv: Optional[list] = None) -> None:
 
     if args.pretrained_model is not None:
         model.load_params_from_file(args.pretrained_model, logger=logger, to_cpu=dist)
-    start_epoch, it, iter_in_epoch = 0, 0, 0
+    start_epoch, it, iter_in_epoch, rng = 0, 0, 0, None
     resume = Path(args.ckpt) if args.ckpt else find_resume_checkpoint(ckpt_dir, logger)
     if resume is not None:
         state = read_checkpoint(resume)
@@ -155,6 +155,8 @@ def main(argv: Optional[list] = None) -> None:
             str(resume), to_cpu=dist, optimizer=optimizer, logger=logger
         )
         iter_in_epoch = int(state.get("iter_in_epoch", 0) or 0)
+        # the generators where that run stopped (one process: the continuation is exact)
+        rng = state.get("rng_state") if not dist else None
         logger.info(
             "resumed from %s: epoch %d, iteration %d (+%d batches into the epoch)",
             resume,
@@ -211,6 +213,7 @@ def main(argv: Optional[list] = None) -> None:
             merge_all_iters_to_one_epoch=args.merge_all_iters_to_one_epoch,
             show_progress=not args.no_progress,
             logger=logger,
+            start_rng_state=rng,
         )
     finally:
         if tb_log is not None:

@@ -2,21 +2,26 @@
 
 A checkpoint is OpenPCDet's dict `{epoch, it, model_state, optimizer_state, version}` plus
 `iter_in_epoch` (batches of `epoch` already done; 0 for an end-of-epoch checkpoint), so a run
-killed mid-epoch resumes at the same batch. Files are written to a temporary name in the same
-folder, fsynced and renamed over the target: a reader never sees a half-written checkpoint,
-whatever moment the writer is killed at.
+killed mid-epoch resumes at the same batch, and `rng_state` (the torch, numpy and Python
+generators where training stopped, as tensors), so a resumed run draws what the uninterrupted
+one would have drawn (`restore_rng_state`; bit-identical for one process). Files are written to
+a temporary name in the same folder, fsynced and renamed over the target: a reader never sees a
+half-written checkpoint, whatever moment the writer is killed at.
 """
 
 from __future__ import annotations
 
 import glob
 import logging
+import math
 import os
 import pickle
+import random
 import re
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
+import numpy as np
 import torch
 
 from ..utils.checkpoint_check import CorruptCheckpointError, check_model_state
@@ -26,6 +31,8 @@ from .distributed import unwrap_model
 
 __all__ = [
     "checkpoint_state",
+    "restore_rng_state",
+    "rng_state",
     "find_resume_checkpoint",
     "list_epoch_checkpoints",
     "read_checkpoint",
@@ -34,6 +41,48 @@ __all__ = [
 
 PathLike = Union[str, "os.PathLike[str]"]
 _EPOCH_RE = re.compile(r"checkpoint_epoch_(\d+)\.pth$")
+
+
+def rng_state() -> Dict[str, torch.Tensor]:
+    """The generators a training step may draw from, as tensors (a weights-only load reads
+    them): torch's CPU (and CUDA) state, numpy's and Python's global ones."""
+    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    version, py_keys, py_gauss = random.getstate()
+    out = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np.asarray(np_keys, np.int64)),
+        "numpy_pos": torch.tensor([int(np_pos), int(np_has_gauss)], dtype=torch.int64),
+        "numpy_gauss": torch.tensor([float(np_gauss)], dtype=torch.float64),
+        "python_keys": torch.tensor(list(py_keys), dtype=torch.int64),
+        "python_gauss": torch.tensor(
+            [math.nan if py_gauss is None else float(py_gauss)], dtype=torch.float64
+        ),
+        "python_version": torch.tensor([int(version)], dtype=torch.int64),
+    }
+    if torch.cuda.is_available():
+        out["cuda"] = torch.stack(torch.cuda.get_rng_state_all())
+    return out
+
+
+def restore_rng_state(state: Optional[Dict[str, torch.Tensor]]) -> bool:
+    """Sets the generators to a ``rng_state``; False (nothing changed) for a checkpoint
+    without one (written before it was saved, or by another tool)."""
+    if not state:
+        return False
+    torch.set_rng_state(state["torch"].to(torch.uint8))
+    pos, has_gauss = (int(v) for v in state["numpy_pos"].tolist())
+    np.random.set_state(
+        ("MT19937", state["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss,
+         float(state["numpy_gauss"][0]))
+    )  # fmt: skip
+    gauss = float(state["python_gauss"][0])
+    random.setstate(
+        (int(state["python_version"][0]), tuple(int(v) for v in state["python_keys"].tolist()),
+         None if math.isnan(gauss) else gauss)
+    )  # fmt: skip
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(list(state["cuda"]))
+    return True
 
 
 def checkpoint_state(
@@ -53,6 +102,7 @@ def checkpoint_state(
         "iter_in_epoch": int(iter_in_epoch),
         "model_state": model_state,
         "optimizer_state": optimizer.state_dict() if optimizer is not None else None,
+        "rng_state": rng_state(),
         "version": f"pcdet_ev+{__version__}",
     }
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, Mapping, Optional
@@ -20,12 +22,83 @@ from torch.nn.utils import clip_grad_norm_
 
 from ..config.keys import read
 from ..models.builder import load_data_to_gpu
-from .checkpoint import checkpoint_state, list_epoch_checkpoints, save_checkpoint
+from .checkpoint import (
+    checkpoint_state,
+    list_epoch_checkpoints,
+    restore_rng_state,
+    save_checkpoint,
+)
 from .distributed import unwrap_model
 from .optimization import OPTIMIZATION_KEYS
 from .scalar_log import ScalarLog
 
-__all__ = ["train_model"]
+__all__ = ["TrainingInterrupted", "train_model"]
+
+
+class TrainingInterrupted(OSError):
+    """Ctrl-C during training (an OSError, so a tool prints it as one line): where it stopped,
+    and the checkpoint saved there (None when nothing could be saved)."""
+
+    def __init__(self, epoch: int, done: int, total: int, saved: Optional[Path]) -> None:
+        where = f"interrupted in epoch {epoch + 1} after {done} of {total} batches"
+        if saved is not None:
+            how = f"saved {saved}; run the same command again to resume from it"
+        else:
+            how = "nothing saved there (resume goes on from the newest checkpoint)"
+        super().__init__(f"{where}: {how}")
+        self.saved = saved
+
+
+class _StopAtBatchEnd:
+    """While active (main thread only), the first Ctrl-C asks the loop to stop at the end of the
+    current batch (`requested`) instead of tearing it; a second one interrupts at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def _handler(self, signum, frame) -> None:
+        self.requested = True
+        signal.signal(signal.SIGINT, self._previous or signal.default_int_handler)
+        logging.getLogger(__name__).warning(
+            "Ctrl-C: stopping at the end of this batch to save (Ctrl-C again: at once)"
+        )
+
+    def __enter__(self) -> _StopAtBatchEnd:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _step(model, optimizer, batch, device, clip, where: str) -> tuple:
+    """One optimisation step on `batch` -> (loss, grad norm or None, the model's tb_dict)."""
+    load_data_to_gpu(batch, device)
+    optimizer.zero_grad(set_to_none=True)
+    ret_dict, tb_dict, _ = model(batch)
+    loss = ret_dict["loss"].mean()
+    if not torch.isfinite(loss):
+        raise FloatingPointError(
+            f"{where}: the loss is {loss.item()} ({ {k: v for k, v in tb_dict.items()} })"
+        )
+    loss.backward()
+    grad_norm = clip_grad_norm_(model.parameters(), clip) if clip else None
+    optimizer.step()
+    unwrap_model(model).update_global_step()
+    return float(loss.item()), grad_norm, tb_dict
+
+
+def _log_step(tb_log, it, loss, lr, t_iter, grad_norm, tb_dict) -> None:
+    tb_log.add_scalar("train/loss", loss, it)
+    tb_log.add_scalar("meta_data/learning_rate", lr, it)
+    tb_log.add_scalar("meta_data/s_per_it", t_iter, it)
+    if grad_norm is not None:
+        tb_log.add_scalar("train/grad_norm", float(grad_norm), it)
+    for key, val in tb_dict.items():
+        tb_log.add_scalar(f"train/{key}", float(val), it)
 
 
 def _current_lr(optimizer: torch.optim.Optimizer) -> float:
@@ -45,12 +118,16 @@ def train_one_epoch(
     rank: int,
     device: torch.device,
     tb_log: Optional[ScalarLog],
-    save_latest: Callable[[int, int], None],
+    save_latest: Callable[..., Path],
     ckpt_save_time_interval: float,
     show_progress: bool,
     logger: logging.Logger,
+    resume_rng: Optional[Dict[str, torch.Tensor]] = None,
 ) -> int:
-    """One epoch (from batch `skip` on); returns the new global iteration count."""
+    """One epoch (from batch `skip` on); returns the new global iteration count. resume_rng: the
+    generators of a mid-epoch checkpoint, set once the epoch's batches are drawn (the loader's
+    iterator takes its seed first, as it did in the run that saved them). Ctrl-C stops at the
+    end of the current batch, saves `latest_model.pth` there and raises TrainingInterrupted."""
     from tqdm import tqdm
 
     total = len(loader) + skip
@@ -67,43 +144,40 @@ def train_one_epoch(
     t_prev = time.time()
     model.train()
     last_loss = math.nan
-    for k, batch in enumerate(loader, start=skip):
-        t_data = time.time() - t_prev
-        step_schedule(accumulated_iter)
-        load_data_to_gpu(batch, device)
-        optimizer.zero_grad(set_to_none=True)
-        ret_dict, tb_dict, _ = model(batch)
-        loss = ret_dict["loss"].mean()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(
-                f"epoch {epoch + 1}, iteration {accumulated_iter}: the loss is {loss.item()} "
-                f"({ {k2: v for k2, v in tb_dict.items()} })"
-            )
-        loss.backward()
-        last_loss = float(loss.item())
-        grad_norm = clip_grad_norm_(model.parameters(), clip) if clip else None
-        optimizer.step()
-        unwrap_model(model).update_global_step()
-        accumulated_iter += 1
-        t_iter = time.time() - t_prev
-        t_prev = time.time()
-        if rank == 0:
-            lr = _current_lr(optimizer)
-            bar.set_postfix(
-                loss=f"{last_loss:.3f}", lr=f"{lr:.2e}", s_it=f"{t_iter:.2f}", data=f"{t_data:.2f}"
-            )
-            bar.update(1)
-            if tb_log is not None:
-                tb_log.add_scalar("train/loss", last_loss, accumulated_iter)
-                tb_log.add_scalar("meta_data/learning_rate", lr, accumulated_iter)
-                tb_log.add_scalar("meta_data/s_per_it", t_iter, accumulated_iter)
-                if grad_norm is not None:
-                    tb_log.add_scalar("train/grad_norm", float(grad_norm), accumulated_iter)
-                for key, val in tb_dict.items():
-                    tb_log.add_scalar(f"train/{key}", float(val), accumulated_iter)
-            if time.time() - last_save >= ckpt_save_time_interval and k + 1 < total:
-                save_latest(accumulated_iter, k + 1)
-                last_save = time.time()
+    iterator = iter(loader)
+    restore_rng_state(resume_rng)
+    done = skip
+    with _StopAtBatchEnd() as stop:
+        try:
+            for k, batch in enumerate(iterator, start=skip):
+                t_data = time.time() - t_prev
+                step_schedule(accumulated_iter)
+                last_loss, grad_norm, tb_dict = _step(
+                    model, optimizer, batch, device, clip, f"epoch {epoch + 1}, iteration "
+                    f"{accumulated_iter}"
+                )  # fmt: skip
+                accumulated_iter, done = accumulated_iter + 1, k + 1
+                t_iter, t_prev = time.time() - t_prev, time.time()
+                if rank == 0:
+                    lr = _current_lr(optimizer)
+                    bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{lr:.2e}",
+                                    s_it=f"{t_iter:.2f}", data=f"{t_data:.2f}")  # fmt: skip
+                    bar.update(1)
+                    if tb_log is not None:
+                        _log_step(tb_log, accumulated_iter, last_loss, lr, t_iter, grad_norm,
+                                  tb_dict)  # fmt: skip
+                    if time.time() - last_save >= ckpt_save_time_interval and done < total:
+                        save_latest(accumulated_iter, done)
+                        last_save = time.time()
+                if stop.requested:
+                    # at a batch's end: weights, optimizer, BN statistics and generators are
+                    # those after batch `done`, so the restarted run goes on exactly
+                    bar.close()
+                    saved = save_latest(accumulated_iter, done) if rank == 0 else None
+                    raise TrainingInterrupted(epoch, done, total, saved)
+        except KeyboardInterrupt:  # a second Ctrl-C, or no handler (not the main thread)
+            bar.close()
+            raise TrainingInterrupted(epoch, done, total, None) from None
     bar.close()
     if rank == 0:
         logger.info(
@@ -138,11 +212,14 @@ def train_model(
     merge_all_iters_to_one_epoch: bool = False,
     show_progress: bool = True,
     logger: Optional[logging.Logger] = None,
+    start_rng_state: Optional[Dict[str, torch.Tensor]] = None,
 ) -> Dict[str, Any]:
     """Trains epochs [start_epoch, total_epochs); returns {'epoch', 'it'} reached.
 
-    `start_iter_in_epoch` batches of `start_epoch` are skipped (a mid-epoch resume);
-    `step_schedule(it)` sets the learning rate / momentum of global iteration `it`.
+    `start_iter_in_epoch` batches of `start_epoch` are skipped (a mid-epoch resume) and
+    `start_rng_state` (the resumed checkpoint's `rng_state`) sets the generators where that
+    run stopped; `step_schedule(it)` sets the learning rate / momentum of global iteration `it`.
+    Ctrl-C: TrainingInterrupted, after saving `latest_model.pth` at the last finished batch.
     """
     logger = logger or logging.getLogger(__name__)
     device = torch.device("cpu") if device is None else device
@@ -153,14 +230,21 @@ def train_model(
         total_epochs = 1
     accumulated_iter = int(start_iter)
 
-    def save_latest(it: int, iter_in_epoch: int) -> None:
+    def save_latest(it: int, iter_in_epoch: int, rng: Optional[dict] = None) -> Path:
         state = checkpoint_state(model, optimizer, cur_epoch, it, iter_in_epoch)
-        save_checkpoint(state, ckpt_save_dir / "latest_model.pth")
+        if rng is not None:
+            state["rng_state"] = rng
+        return save_checkpoint(state, ckpt_save_dir / "latest_model.pth")
 
     for cur_epoch in range(start_epoch, total_epochs):
         skip = int(start_iter_in_epoch) if cur_epoch == start_epoch else 0
         sampler.set_epoch(cur_epoch, skip * batch_size)
         dataset.set_epoch(cur_epoch)
+        resume_rng = start_rng_state if cur_epoch == start_epoch else None
+        if resume_rng is not None and skip == 0:
+            # an end-of-epoch checkpoint: the generators as the next epoch began
+            restore_rng_state(resume_rng)
+            resume_rng = None
         accumulated_iter = train_one_epoch(
             model,
             optimizer,
@@ -177,6 +261,7 @@ def train_model(
             ckpt_save_time_interval=ckpt_save_time_interval,
             show_progress=show_progress,
             logger=logger,
+            resume_rng=resume_rng,
         )
         trained_epoch = cur_epoch + 1
         if rank == 0 and (trained_epoch % ckpt_save_interval == 0 or trained_epoch == total_epochs):
