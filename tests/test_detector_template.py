@@ -268,8 +268,13 @@ def test_a_damaged_or_foreign_checkpoint_file_is_refused_before_loading(built, t
             ValueError, match=rf"checkpoint_epoch_4.pth: .*'{record}' fails its CRC"
         ):
             load(str(flipped))
-    # resume skips it (logged) rather than training on from damaged weights
+    # resume skips it (logged) rather than training on from damaged weights, and a text
+    # latest_model.pth does not block resuming from a good epoch checkpoint
     assert find_resume_checkpoint(flipped.parent) is None
+    (flipped.parent / "latest_model.pth").write_text("not a checkpoint\n")
+    ok = flipped.parent / "checkpoint_epoch_2.pth"
+    ok.write_bytes(good.read_bytes())
+    assert find_resume_checkpoint(flipped.parent) == ok
     text = tmp_path / "notes.pth"
     text.write_text("epoch 3, lr 0.003\n")
     for load in (model.load_params_for_eval, read_checkpoint):
