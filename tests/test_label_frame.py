@@ -188,3 +188,19 @@ def test_the_loader_refuses_an_info_stating_another_label_frame(tmp_path, tiny_s
     cfg.DATA_PATH = str(root)
     with pytest.raises(ValueError, match=r"info \[1\].*'label_frame'.*LABEL_FRAME"):
         loader.EvWaymoDataset(dataset_cfg=cfg, class_names=["Vehicle"], training=False)
+
+
+def test_converting_twice_is_converting_once():
+    # the converted copy says which frame it is in, so a second in_active_frame (the slices of
+    # a benchmark that converted its infos already) does not move the labels again
+    from pcdet_ev.utils.label_frame import in_active_frame, info_in_frame
+
+    for info in scene():
+        stored = info_in_frame(info, "active", "sensor_at_t")
+        assert stored["label_frame"] == "sensor_at_t" and "label_frame" not in info
+        once = in_active_frame(stored)
+        twice = in_active_frame(once)
+        assert once["label_frame"] == twice["label_frame"] == "active"
+        for a, b, c in zip(info["annos"], once["annos"], twice["annos"]):
+            np.testing.assert_allclose(b["gt_boxes_lidar"], a["gt_boxes_lidar"], atol=1e-9)
+            np.testing.assert_array_equal(c["gt_boxes_lidar"], b["gt_boxes_lidar"])

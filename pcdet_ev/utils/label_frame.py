@@ -86,9 +86,11 @@ def annos_in_frame(info: Mapping[str, Any], source: str, target: str) -> List[Di
 
 
 def info_in_frame(info: Mapping[str, Any], source: str, target: str) -> Dict[str, Any]:
-    """A shallow copy of `info` with annos_in_frame(info, source, target)."""
+    """A shallow copy of `info` with annos_in_frame(info, source, target), its ``label_frame``
+    saying `target` (so a second conversion of the copy is a no-op, not a second move)."""
     out = copy.copy(dict(info))
     out["annos"] = annos_in_frame(info, source, target)
+    out["label_frame"] = target
     return out
 
 
