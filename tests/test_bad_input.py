@@ -877,3 +877,16 @@ def test_benchmark_reports_a_user_error_of_its_child_as_one_line(tmp_path, capsy
     assert err[-1].startswith("error: benchmark of ev3dod_small: ") and "Traceback" not in "".join(
         err
     )
+
+
+def test_train_does_not_write_into_a_folder_that_is_not_an_experiment(tmp_path, capsys):
+    # train.py writes, resumes from and prunes checkpoints in --output_dir
+    folder = tmp_path / "documents"
+    folder.mkdir()
+    (folder / "thesis.tex").write_text("keep me\n")
+    argv = ["--cfg_file", str(REPO / "cfgs/ev_synth_models/centerpoint_res.yaml"),
+            "--output_dir", str(folder), "--epochs", "1"]  # fmt: skip
+    assert run_cli(_tool("train").main, argv) == 2
+    err = capsys.readouterr().err
+    assert "--output_dir" in err and "not written by train" in err and "--overwrite" in err
+    assert sorted(p.name for p in folder.iterdir()) == ["thesis.tex"]

@@ -42,8 +42,26 @@ from pcdet_ev.training.tool_utils import (
 )
 from pcdet_ev.training.track_prior import attach_track_prior
 from pcdet_ev.training.train_loop import train_model
-from pcdet_ev.utils.cli import int_at_least
+from pcdet_ev.utils.cli import (
+    add_overwrite_argument,
+    check_output_dir,
+    int_at_least,
+    mark_output_dir,
+)
 from pcdet_ev.utils.common_utils import create_logger, set_random_seed
+
+MARKER = "train"  # the marker file of its experiment folders (pcdet_ev.utils.cli)
+
+
+def _check_experiment_dir(out_dir: Path, overwrite: bool) -> None:
+    """train.py writes, resumes from and prunes checkpoints in its experiment folder: a
+    non-empty folder must be one of its own (its marker, or an earlier experiment's ckpt/ of
+    OpenPCDet's layout), else --overwrite; nothing is changed when refused."""
+    ckpt = out_dir / "ckpt"
+    earlier = ckpt.is_dir() and any(ckpt.glob("*.pth"))
+    if earlier or (out_dir.is_dir() and not any(out_dir.iterdir())):
+        return
+    check_output_dir(out_dir, overwrite, MARKER, what="--output_dir")
 
 
 def parse_args(argv: Optional[list]) -> argparse.Namespace:
@@ -82,6 +100,7 @@ def parse_args(argv: Optional[list]) -> argparse.Namespace:
     )
     parser.add_argument("--merge_all_iters_to_one_epoch", action="store_true")
     parser.add_argument("--skip_eval", action="store_true", help="no evaluation after training")
+    add_overwrite_argument(parser, "--output_dir")
     add_oracle_cache_argument(parser)
     add_set_argument(parser)
     return parser.parse_args(argv)
@@ -107,7 +126,9 @@ def main(argv: Optional[list] = None) -> None:
     out_dir = experiment_dir(cfg, args)
     ckpt_dir = out_dir / "ckpt"
     if rank == 0:
+        _check_experiment_dir(out_dir, args.overwrite)
         ckpt_dir.mkdir(parents=True, exist_ok=True)
+        mark_output_dir(out_dir, MARKER)
     logger = create_logger(out_dir / log_file_name("log_train"), rank=rank)
     logger.info("********************** start logging **********************")
     logger.info("output: %s", out_dir)
