@@ -129,6 +129,8 @@ def main(argv: Optional[list] = None) -> None:
         _check_experiment_dir(out_dir, args.overwrite)
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         mark_output_dir(out_dir, MARKER)
+    if dist:  # no rank writes (its log file) before rank 0 has checked the folder
+        torch.distributed.barrier()
     logger = create_logger(out_dir / log_file_name("log_train"), rank=rank)
     logger.info("********************** start logging **********************")
     logger.info("output: %s", out_dir)
