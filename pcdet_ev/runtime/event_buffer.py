@@ -28,13 +28,13 @@ closed interval, so memory does not grow however long the stream runs.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
 from pcdet_ev.datasets.events import Events
 
-__all__ = ["EventBuffer", "EventStreamStats", "LATE_POLICIES"]
+__all__ = ["EventBuffer", "EventStreamStats", "LATE_POLICIES", "integer_option", "read_chunk"]
 
 LATE_POLICIES = ("raise", "drop")
 _FIELDS = (("x", np.int32), ("y", np.int32), ("t", np.int64), ("p", np.int8))
@@ -117,7 +117,19 @@ class _SortedStore:
         return out
 
 
-def _count(value: Any, name: str, minimum: int) -> int:
+def read_chunk(x: Any, y: Any, t: Any, p: Any) -> Events:
+    """A pushed chunk as Events with integer pixels (no sensor bounds yet), else ValueError
+    "push_events: ..." naming the field."""
+    try:
+        events = Events(x, y, t, p)
+    except ValueError as err:
+        raise ValueError(f"push_events: {err}") from None
+    if len(events) and (events.x.dtype.kind != "i" or events.y.dtype.kind != "i"):
+        raise ValueError("push_events: x, y: expected integer pixels of the event sensor")
+    return events
+
+
+def integer_option(value: Any, name: str, minimum: int) -> int:
     """An integer option >= minimum (an int-valued float too), else ValueError naming it."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(
         value, (int, float, np.integer, np.floating)
@@ -162,9 +174,9 @@ class EventBuffer:
     ) -> None:
         if late_policy not in LATE_POLICIES:
             raise ValueError(f"late_policy: expected one of {LATE_POLICIES}, got {late_policy!r}")
-        tolerance_us = _count(tolerance_us, "tolerance_us", 0)
-        max_events = _count(max_events, "max_events", 1)
-        self.max_ahead_us = _count(max_ahead_us, "max_ahead_us", 0)
+        tolerance_us = integer_option(tolerance_us, "tolerance_us", 0)
+        max_events = integer_option(max_events, "max_events", 1)
+        self.max_ahead_us = integer_option(max_ahead_us, "max_ahead_us", 0)
         self.height, self.width = int(height), int(width)
         self.tolerance_us = int(tolerance_us)
         self.late_policy = late_policy
@@ -199,16 +211,11 @@ class EventBuffer:
     def push(self, x: Any, y: Any, t: Any, p: Any) -> int:
         """Adds a chunk x, y (M,) pixels, t (M,) int us, p (M,) polarity (any order, any M)
         under the rules of the module docstring; returns the number of events kept."""
-        try:
-            events = Events(x, y, t, p)
-        except ValueError as err:
-            raise ValueError(f"push_events: {err}") from None
+        events = read_chunk(x, y, t, p)
         m = len(events)
         if m == 0:
             return 0
         chunk = {"x": events.x, "y": events.y, "t": events.t, "p": events.p}
-        if chunk["x"].dtype.kind != "i" or chunk["y"].dtype.kind != "i":
-            raise ValueError("push_events: x, y: expected integer pixels of the event sensor")
         # Bounds and polarity once per chunk (sortedness is handled here, not required).
         Events(chunk["x"], chunk["y"], np.sort(chunk["t"]), chunk["p"]).validate(
             self.height, self.width, "push_events"
@@ -217,14 +224,14 @@ class EventBuffer:
             # an event implausibly far ahead (a glitch) would move the lateness clock and make
             # every real event after it late: quarantined, never clocked
             ahead = chunk["t"] >= self.t_end + self.max_ahead_us
-            n_ahead = int(np.count_nonzero(ahead))
-            if n_ahead and self.late_policy == "raise":
-                i = int(np.argmax(ahead))
-                raise ValueError(
-                    f"push_events: {n_ahead} event(s) more than max_ahead_us = "
+            n_ahead = self._refused(
+                ahead,
+                lambda n, i: (
+                    f"push_events: {n} event(s) more than max_ahead_us = "
                     f"{self.max_ahead_us} us past the interval's end {self.t_end} (the first, "
                     f"t = {int(chunk['t'][i])}); nothing of this chunk was kept"
-                )
+                ),
+            )
             if n_ahead:
                 self.stats.received += n_ahead
                 self.stats.ahead_dropped += n_ahead
@@ -235,14 +242,15 @@ class EventBuffer:
         previous = int(chunk["t"][0]) if self.newest is None else self.newest
         running = np.maximum.accumulate(np.concatenate([[previous], chunk["t"]]))[:-1]
         late = chunk["t"] < running - self.tolerance_us
-        n_late = int(np.count_nonzero(late))
-        if n_late and self.late_policy == "raise":
-            i = int(np.argmax(late))
-            raise ValueError(
-                f"push_events: {n_late} event(s) later than the tolerance of {self.tolerance_us} "
-                f"us (the first, t = {int(chunk['t'][i])}, arrived after t = {int(running[i])}); "
-                "nothing of this chunk was kept (late_policy 'drop' drops them instead)"
-            )
+        n_late = self._refused(
+            late,
+            lambda n, i: (
+                f"push_events: {n} event(s) later than the tolerance of "
+                f"{self.tolerance_us} us (the first, t = {int(chunk['t'][i])}, arrived after t = "
+                f"{int(running[i])}); nothing of this chunk was kept (late_policy 'drop' drops "
+                "them instead)"
+            ),
+        )
         self.stats.received += m
         self.stats.late_dropped += n_late
         self.stats.reordered += int(np.count_nonzero((chunk["t"] < running) & ~late))
@@ -258,6 +266,14 @@ class EventBuffer:
         if np.any(order != np.arange(order.shape[0])):
             chunk = {k: v[order] for k, v in chunk.items()}
         return self._store(chunk)
+
+    def _refused(self, mask: np.ndarray, message: Callable[[int, int], str]) -> int:
+        """The number of events of (M,) bool `mask`; under late_policy 'raise', a ValueError
+        `message(count, first index)` for any."""
+        n = int(np.count_nonzero(mask))
+        if n and self.late_policy == "raise":
+            raise ValueError(message(n, int(np.argmax(mask))))
+        return n
 
     def _store(self, chunk: Dict[str, np.ndarray]) -> int:
         """Sorted chunk -> duplicates dropped, current / pending split, merged; kept count."""

@@ -44,7 +44,7 @@ import torch
 from pcdet_ev.config import load_config
 from pcdet_ev.datasets.ev_waymo import EvWaymoDataset
 from pcdet_ev.datasets.event_dataset import EventDataset
-from pcdet_ev.datasets.events import Events, as_timestamp_us
+from pcdet_ev.datasets.events import as_timestamp_us
 from pcdet_ev.datasets.pipeline import collate_batch, event_grid_to_image
 from pcdet_ev.ops.event_voxel import events_to_voxel_grid
 from pcdet_ev.registry import DATASET
@@ -54,7 +54,7 @@ from pcdet_ev.tracking.kalman import KalmanTracker, track_motion_rows
 from pcdet_ev.tracking.track_prior import needs_track_prior, stage1_detections, track_prior_rows
 from pcdet_ev.utils.calibration import Calibration
 
-from .event_buffer import EventBuffer, EventStreamStats
+from .event_buffer import EventBuffer, EventStreamStats, integer_option, read_chunk
 
 __all__ = ["StreamingDetector"]
 
@@ -157,13 +157,7 @@ class StreamingDetector:
         self.buffer_options = {"tolerance_us": check.tolerance_us, "late_policy": late_policy,
                                "drop_duplicates": check.drop_duplicates,
                                "max_events": check.current.max_events}  # fmt: skip
-        if (
-            isinstance(cache_size, bool)
-            or not isinstance(cache_size, (int, np.integer))
-            or (cache_size < 0)
-        ):
-            raise ValueError(f"cache_size: expected an integer >= 0, got {cache_size!r}")
-        self.cache_size = int(cache_size)
+        self.cache_size = integer_option(cache_size, "cache_size", 0)
         self.events: Optional[EventBuffer] = None
         # EVENTS.HISTORY: the closed intervals' events of [t0 - HISTORY * PERIOD_US, t0)
         self.history_us = int(round(float(getattr(dataset, "event_history", 0.0)) * self.period_us))
@@ -302,14 +296,7 @@ class StreamingDetector:
         with self._lock:
             if self.events is None:
                 # no sensor size yet: the format is checked all the same, then they are dropped
-                try:
-                    early = Events(x, y, t_us, p)
-                except ValueError as err:
-                    raise ValueError(f"push_events: {err}") from None
-                if early.x.dtype.kind != "i" or early.y.dtype.kind != "i":
-                    raise ValueError(
-                        "push_events: x, y: expected integer pixels of the event sensor"
-                    )
+                early = read_chunk(x, y, t_us, p)
                 if len(early) and (min(early.x.min(), early.y.min()) < 0):
                     raise ValueError("push_events: x, y: expected pixels >= 0")
                 self._early_dropped += len(early)
