@@ -163,3 +163,51 @@ def test_bad_input_raises_value_error():
         render_intensity(K, T, [], [], (0, 10))
     with pytest.raises(ValueError, match="brightness"):
         render_intensity(K, T, [], [], SHAPE, brightness=-1.0)
+
+
+def test_shade_rays_kernel_equals_shade_hits():
+    """World v2's numba shading against the numpy shade_hits it restates: sky, ground and box
+    hits on rotated boxes at negative coordinates, normals tied between two axes, and rays
+    landing exactly on a checker cell's edge."""
+    from pcdet_ev.datasets.synthetic.camera import shade_hits
+    from pcdet_ev.datasets.synthetic.shading import shade_rays
+
+    rng = np.random.default_rng(4)
+    n, m = 4000, 9
+    boxes = np.column_stack(
+        [
+            rng.uniform(-50, 50, (m, 3)),
+            rng.uniform(0.3, 6, (m, 3)),
+            rng.uniform(-4, 4, m),
+        ]
+    )
+    boxes[0, 6] = 0.0  # axis-aligned: hit points on exact cell edges below
+    albedo = rng.uniform(0.1, 0.9, m)
+    origins = rng.uniform(-20, 20, (n, 3))
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dist = rng.uniform(0.5, 80, n)
+    hit = rng.integers(-2, m, n)
+    dist[hit == -2] = np.inf
+    normals = rng.normal(size=(n, 3))
+    normals[: n // 4, 2] = 0.0
+    normals[: n // 4, 1] = normals[: n // 4, 0]  # a tie between x and y: the first wins
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals[hit == -2] = 0.0
+    edge = slice(n // 4, n // 4 + 200)
+    hit[edge], dirs[edge], normals[edge] = 0, [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]
+    cell = rng.integers(-6, 6, (200, 2)) * 0.5
+    # start so that origin + dist * dir lands on the cell corner of box 0 exactly
+    origins[edge, 1:] = boxes[0, 1:3] - boxes[0, 4:6] / 2 + cell
+    origins[edge, 0], dist[edge] = boxes[0, 0] - boxes[0, 3] / 2 - 4.0, 4.0
+
+    def ground(x, y):
+        return 0.2 + 0.1 * np.sin(x) * np.cos(y)
+
+    ref = shade_hits(origins, dirs, dist, hit, normals, boxes, albedo, ground)
+    points = origins + np.where(np.isfinite(dist), dist, 0.0)[:, None] * dirs
+    g = np.where(hit == -1, ground(points[:, 0], points[:, 1]), 0.0)
+    got = shade_rays(origins, dirs, dist, hit, normals, boxes, albedo, g)
+    assert {-2, -1} <= set(hit.tolist()) and np.unique(ref[hit >= 0]).size > 10
+    # equal but for the last bit of the sums (a checker flip would differ by 30 %)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)

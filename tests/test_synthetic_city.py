@@ -9,7 +9,8 @@ import pytest
 from pcdet_ev.datasets.synthetic import city as C
 from pcdet_ev.datasets.synthetic import city_ground as G
 from pcdet_ev.datasets.synthetic.camera import value_noise
-from pcdet_ev.datasets.synthetic.routes import STEP_M, pedestrian_route, vehicle_route
+from pcdet_ev.datasets.synthetic.city_scene import _edge_span
+from pcdet_ev.datasets.synthetic.routes import STEP_M, pedestrian_route, unit, vehicle_route
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +145,11 @@ def test_vehicle_routes_stay_in_lanes_on_the_road_and_turn_by_arcs(city):
         k = int(rng.integers(1, (len(city.ys) if axis == C.EW else len(city.xs)) - 1))
         sign = int(rng.choice([-1, 1]))
         lane = int(rng.integers(0, city.lanes(axis, k)))
-        route = vehicle_route(city, rng, axis, k, sign, lane, 0.0, 300.0)
+        # start mid-block on a street that exists there (one inside a junction turns tighter)
+        edges = (len(city.xs) if axis == C.EW else len(city.ys)) - 1
+        m = int(rng.choice([m for m in range(edges) if city.edge(axis, k, m)]))
+        along = float(np.mean(_edge_span(city, axis, k, m)))
+        route = vehicle_route(city, rng, axis, k, sign, lane, along, 300.0)
         steps = np.linalg.norm(np.diff(route.points, axis=0), axis=1)
         assert steps.max() <= 1.05 * STEP_M and route.length >= 299.0  # S curves: a bit more
         _, cls = city.ground(route.points[:, 0], route.points[:, 1])
@@ -160,6 +165,34 @@ def test_vehicle_routes_stay_in_lanes_on_the_road_and_turn_by_arcs(city):
             turned += 1
             assert 1 / 20.5 < np.median(arcs) and np.percentile(arcs, 90) < 1 / 8.9
     assert turned >= 3
+
+
+def test_vehicle_routes_from_anywhere_on_a_street_never_run_backwards(city):
+    """Starts sampled along every street, as the scene places vehicles, up to the kerb of the
+    junction ahead: the first segment points along the lane and no step turns back (a start
+    closer to a corner than its arc's radius once got a backward segment and circled)."""
+    rng = np.random.default_rng(11)
+    routes = 0
+    for axis in (C.EW, C.NS):
+        streets = len(city.ys) if axis == C.EW else len(city.xs)
+        edges = (len(city.xs) if axis == C.EW else len(city.ys)) - 1
+        for k in range(streets):
+            for m in range(edges):
+                if not city.edge(axis, k, m):
+                    continue
+                a, b = _edge_span(city, axis, k, m)
+                for sign in (-1, 1):
+                    for lane in range(city.lanes(axis, k)):
+                        for along in np.linspace(a, b, 4):
+                            route = vehicle_route(city, rng, axis, k, sign, lane, along, 120.0)
+                            d = np.diff(route.points, axis=0)
+                            d /= np.linalg.norm(d, axis=1, keepdims=True)
+                            assert np.dot(d[0], unit(axis, sign)) > 0.999
+                            assert np.all(np.sum(d[1:] * d[:-1], axis=1) > 0.9)
+                            h = route.heading_at(0.0)
+                            assert abs(math.cos(h) - d[0, 0]) + abs(math.sin(h) - d[0, 1]) < 1e-6
+                            routes += 1
+    assert routes > 200
 
 
 def test_pedestrian_routes_walk_sidewalks_and_cross_on_zebras(city):

@@ -9,7 +9,7 @@ Radiance = albedo * (ambient + (1 - ambient) * max(0, n . sun)) with a fixed sun
 - ground: procedural albedo, a deterministic function of world (x, y) only (hashed value noise
   for asphalt, dashed and solid lane markings along world x, sidewalk; see ``GroundStyle``), so
   it moves exactly with the ego;
-- boxes: per-box albedo times a checker pattern in face coordinates (cells of ``_FACE_CELL_M``
+- boxes: per-box albedo times a checker pattern in face coordinates (cells of ``FACE_CELL_M``
   measured from the box corner), so a moving box carries edges inside its silhouette too;
 - sky (no hit): a gradient with the ray elevation, unshaded.
 The image is ``clip(brightness * radiance, 0, 1)``: brightness ~1 by day, ~0.1-0.3 at night.
@@ -23,7 +23,9 @@ from typing import Callable, Optional, Sequence, Tuple, Union
 import numpy as np
 
 __all__ = [
+    "AMBIENT",
     "DEFAULT_IMAGE_SHAPE",
+    "FACE_CELL_M",
     "GroundStyle",
     "SUN_DIRECTION",
     "ground_albedo",
@@ -36,8 +38,8 @@ __all__ = [
 DEFAULT_IMAGE_SHAPE = (240, 320)  # (H, W): the working resolution of DSEC-3DOD
 # behind-left of an ego driving along +x, so the rear faces it sees are lit, the sides differ
 SUN_DIRECTION = np.array([-0.5, 0.35, 0.79]) / np.linalg.norm([-0.5, 0.35, 0.79])
-_AMBIENT = 0.35
-_FACE_CELL_M = 0.5
+AMBIENT = 0.35
+FACE_CELL_M = 0.5
 _MARKING_WIDTH_M = 0.15
 _DASH_PERIOD_M = 9.0
 _DASH_LENGTH_M = 3.0
@@ -128,7 +130,7 @@ def _box_pattern(points: np.ndarray, normals: np.ndarray, boxes: np.ndarray) -> 
     axis = np.argmax(np.abs(n_local), axis=1)
     # coordinates from the box corner so the pattern is fixed to the box
     corner = local + boxes[:, 3:6] / 2
-    cells = np.floor(corner / _FACE_CELL_M).astype(np.int64)
+    cells = np.floor(corner / FACE_CELL_M).astype(np.int64)
     total = cells.sum(axis=1) - cells[np.arange(cells.shape[0]), axis]
     return np.where(total % 2 == 0, 1.0, 0.7)
 
@@ -211,7 +213,7 @@ def shade_hits(
     on_ground = hit == -1
     on_box = hit >= 0
     points = origins + np.where(np.isfinite(dist), dist, 0.0)[:, None] * dirs
-    sun_ground = _AMBIENT + (1 - _AMBIENT) * max(0.0, float(SUN_DIRECTION[2]))
+    sun_ground = AMBIENT + (1 - AMBIENT) * max(0.0, float(SUN_DIRECTION[2]))
     g = points[on_ground]
     radiance[on_ground] = ground(g[:, 0], g[:, 1]) * sun_ground
     if np.any(on_box):
@@ -219,7 +221,7 @@ def shade_hits(
         n = np.asarray(normals)[on_box]
         lambert = np.clip(n @ SUN_DIRECTION, 0.0, None)
         pattern = _box_pattern(points[on_box], n, boxes[k])
-        radiance[on_box] = box_albedo[k] * pattern * (_AMBIENT + (1 - _AMBIENT) * lambert)
+        radiance[on_box] = box_albedo[k] * pattern * (AMBIENT + (1 - AMBIENT) * lambert)
     return radiance
 
 

@@ -154,18 +154,22 @@ def ground_kernel(x, y, xs, ys, lanes_ns, lanes_ew, ns_edge, ew_edge, seed, albe
         side = (ex_e and half_e <= a_e < half_e + SIDEWALK_WIDTH) or (
             ex_n and half_n <= a_n < half_n + SIDEWALK_WIDTH
         )
-        grain = _value_noise(px, py, 0.15, seed)
-        patch = _value_noise(px, py, 2.0, seed + 1)
+        # the noise only where the surface uses it (half the kernel's time)
         if road and mark:
             albedo_out[q] = 0.75
             class_out[q] = 3
         elif road:
+            grain = _value_noise(px, py, 0.15, seed)
+            patch = _value_noise(px, py, 2.0, seed + 1)
             albedo_out[q] = 0.16 + 0.10 * grain + 0.08 * patch
             class_out[q] = 2
         elif side:
             slab = (px % 1.5) < 0.04 or (py % 1.5) < 0.04
-            albedo_out[q] = 0.30 if slab else 0.36 + 0.08 * grain
+            if slab:
+                albedo_out[q] = 0.30
+            else:
+                albedo_out[q] = 0.36 + 0.08 * _value_noise(px, py, 0.15, seed)
             class_out[q] = 1
         else:
-            albedo_out[q] = 0.22 + 0.12 * patch
+            albedo_out[q] = 0.22 + 0.12 * _value_noise(px, py, 2.0, seed + 1)
             class_out[q] = 0

@@ -29,9 +29,9 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from .camera import shade_hits
 from .esim import PixelEventSimulator
-from .raycast import cast_rays_kernel
+from .raycast import cast_groups_kernel
+from .shading import shade_rays
 
 __all__ = ["EventCameraConfig", "TiledRenderer", "EventCamera", "SLOT_US", "slot_steps"]
 
@@ -135,19 +135,25 @@ class TiledRenderer:
         dirs = np.ascontiguousarray(self.dirs_cam[pix] @ rot.T)
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         origins = np.ascontiguousarray(np.broadcast_to(origin, dirs.shape))
-        dist = np.empty(pix.shape[0])
-        hit = np.empty(pix.shape[0], np.int64)
-        normals = np.empty((pix.shape[0], 3))
-        start = 0
-        for q, px in enumerate(pixels):
-            sl = slice(start, start + px.shape[0])
-            start += px.shape[0]
-            sub = np.flatnonzero(visible[q])
-            d, h, n = cast_rays_kernel(origins[sl], dirs[sl], boxes[sub], True, 0.0, self.max_range)
-            if sub.size:
-                h = np.where(h >= 0, sub[np.maximum(h, 0)], h)
-            dist[sl], hit[sl], normals[sl] = d, h, n
-        radiance = shade_hits(origins, dirs, dist, hit, normals, boxes, albedo, self.ground)
+        ray_bounds = np.concatenate([[0], np.cumsum([px.shape[0] for px in pixels])])
+        tile_of_cand, cand = np.nonzero(visible)  # row-major: each tile's boxes ascending
+        cand_bounds = np.searchsorted(tile_of_cand, np.arange(len(pixels) + 1))
+        dist, hit, normals = cast_groups_kernel(
+            origins,
+            dirs,
+            boxes,
+            ray_bounds.astype(np.int64),
+            cand_bounds.astype(np.int64),
+            cand.astype(np.int64),
+            True,
+            0.0,
+            self.max_range,
+        )
+        on_ground = hit == -1
+        ground = np.zeros(pix.shape[0])
+        g = origins[on_ground] + dist[on_ground, None] * dirs[on_ground]
+        ground[on_ground] = self.ground(g[:, 0], g[:, 1])
+        radiance = shade_rays(origins, dirs, dist, hit, normals, boxes, albedo, ground)
         return np.clip(self.brightness * radiance, 0.0, 1.0), pix
 
     def image(self, t: float) -> np.ndarray:

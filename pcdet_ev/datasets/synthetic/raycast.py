@@ -36,14 +36,9 @@ class RayHits(NamedTuple):
 
 
 @njit(cache=True)
-def cast_rays_kernel(origins, dirs, boxes, has_ground, ground_z, max_range):
-    """origins, dirs (R, 3) float64, boxes (M, 7) float64 -> dist (R,), hit (R,), normals (R, 3)."""
-    r = origins.shape[0]
+def _box_frames(boxes):
+    """boxes (M, 7) -> (M, 9): centre, half sizes, cos, sin, bounding-sphere radius."""
     m = boxes.shape[0]
-    dist = np.full(r, np.inf)
-    hit = np.full(r, HIT_NOTHING, dtype=np.int64)
-    normals = np.zeros((r, 3))
-    # per box: centre, half sizes, cos, sin, bounding-sphere radius
     frames = np.empty((m, 9))
     for k in range(m):
         frames[k, 0] = boxes[k, 0]
@@ -55,75 +50,126 @@ def cast_rays_kernel(origins, dirs, boxes, has_ground, ground_z, max_range):
         frames[k, 6] = np.cos(boxes[k, 6])
         frames[k, 7] = np.sin(boxes[k, 6])
         frames[k, 8] = np.sqrt(frames[k, 3] ** 2 + frames[k, 4] ** 2 + frames[k, 5] ** 2)
+    return frames
+
+
+@njit(cache=True, inline="always")
+def _cast_ray(ox, oy, oz, dx, dy, dz, frames, cand, c0, c1, has_ground, ground_z):
+    """Nearest hit of one ray among boxes cand[c0:c1] (ascending) and the ground ->
+    (dist, box index or HIT_GROUND / HIT_NOTHING, nx, ny, nz)."""
+    best = np.inf
+    best_k = HIT_NOTHING
+    nx = 0.0
+    ny = 0.0
+    nz = 0.0
+    if has_ground and dz != 0.0:
+        tg = (ground_z - oz) / dz
+        if tg >= 0.0:
+            best = tg
+            best_k = HIT_GROUND
+            nz = 1.0 if oz >= ground_z else -1.0
+    for q in range(c0, c1):
+        k = cand[q]
+        cx = frames[k, 0] - ox
+        cy = frames[k, 1] - oy
+        cz = frames[k, 2] - oz
+        proj = cx * dx + cy * dy + cz * dz
+        rad = frames[k, 8]
+        # bounding-sphere culling: behind the ray, farther than the best hit, or missed
+        if proj + rad < 0.0 or proj - rad > best:
+            continue
+        if cx * cx + cy * cy + cz * cz - proj * proj > rad * rad * (1.0 + 1e-9) + 1e-12:
+            continue
+        c, s = frames[k, 6], frames[k, 7]
+        # ray in the box frame (origin relative to the centre)
+        lo = (-cx * c - cy * s, cx * s - cy * c, -cz)
+        ld = (dx * c + dy * s, -dx * s + dy * c, dz)
+        tmin = -np.inf
+        tmax = np.inf
+        axis = -1
+        miss = False
+        for a in range(3):
+            h = frames[k, 3 + a]
+            o_a = lo[a]
+            d_a = ld[a]
+            if d_a == 0.0:
+                if o_a < -h or o_a > h:
+                    miss = True
+                    break
+                continue
+            t1 = (-h - o_a) / d_a
+            t2 = (h - o_a) / d_a
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > tmin:
+                tmin = t1
+                axis = a
+            if t2 < tmax:
+                tmax = t2
+        if miss or tmin > tmax or tmin < 0.0 or axis < 0:
+            continue
+        if tmin < best or (tmin == best and best_k == HIT_GROUND):
+            best = tmin
+            best_k = k
+            sign = -1.0 if ld[axis] > 0.0 else 1.0
+            if axis == 0:
+                nx, ny, nz = sign * c, sign * s, 0.0
+            elif axis == 1:
+                nx, ny, nz = -sign * s, sign * c, 0.0
+            else:
+                nx, ny, nz = 0.0, 0.0, sign
+    return best, best_k, nx, ny, nz
+
+
+@njit(cache=True, inline="always")
+def _store_hit(i, hit_of_ray, max_range, dist, hit, normals):
+    best, best_k, nx, ny, nz = hit_of_ray
+    if best_k != HIT_NOTHING and best <= max_range:
+        dist[i] = best
+        hit[i] = best_k
+        normals[i, 0] = nx
+        normals[i, 1] = ny
+        normals[i, 2] = nz
+
+
+@njit(cache=True)
+def cast_rays_kernel(origins, dirs, boxes, has_ground, ground_z, max_range):
+    """origins, dirs (R, 3) float64, boxes (M, 7) float64 -> dist (R,), hit (R,), normals (R, 3)."""
+    r = origins.shape[0]
+    m = boxes.shape[0]
+    dist = np.full(r, np.inf)
+    hit = np.full(r, HIT_NOTHING, dtype=np.int64)
+    normals = np.zeros((r, 3))
+    frames = _box_frames(boxes)
+    every = np.arange(m)
     for i in range(r):
         ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
         dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
-        best = np.inf
-        best_k = HIT_NOTHING
-        nx = 0.0
-        ny = 0.0
-        nz = 0.0
-        if has_ground and dz != 0.0:
-            tg = (ground_z - oz) / dz
-            if tg >= 0.0:
-                best = tg
-                best_k = HIT_GROUND
-                nz = 1.0 if oz >= ground_z else -1.0
-        for k in range(m):
-            cx = frames[k, 0] - ox
-            cy = frames[k, 1] - oy
-            cz = frames[k, 2] - oz
-            proj = cx * dx + cy * dy + cz * dz
-            rad = frames[k, 8]
-            # bounding-sphere culling: behind the ray, farther than the best hit, or missed
-            if proj + rad < 0.0 or proj - rad > best:
-                continue
-            if cx * cx + cy * cy + cz * cz - proj * proj > rad * rad * (1.0 + 1e-9) + 1e-12:
-                continue
-            c, s = frames[k, 6], frames[k, 7]
-            # ray in the box frame (origin relative to the centre)
-            lo = (-cx * c - cy * s, cx * s - cy * c, -cz)
-            ld = (dx * c + dy * s, -dx * s + dy * c, dz)
-            tmin = -np.inf
-            tmax = np.inf
-            axis = -1
-            miss = False
-            for a in range(3):
-                h = frames[k, 3 + a]
-                o_a = lo[a]
-                d_a = ld[a]
-                if d_a == 0.0:
-                    if o_a < -h or o_a > h:
-                        miss = True
-                        break
-                    continue
-                t1 = (-h - o_a) / d_a
-                t2 = (h - o_a) / d_a
-                if t1 > t2:
-                    t1, t2 = t2, t1
-                if t1 > tmin:
-                    tmin = t1
-                    axis = a
-                if t2 < tmax:
-                    tmax = t2
-            if miss or tmin > tmax or tmin < 0.0 or axis < 0:
-                continue
-            if tmin < best or (tmin == best and best_k == HIT_GROUND):
-                best = tmin
-                best_k = k
-                sign = -1.0 if ld[axis] > 0.0 else 1.0
-                if axis == 0:
-                    nx, ny, nz = sign * c, sign * s, 0.0
-                elif axis == 1:
-                    nx, ny, nz = -sign * s, sign * c, 0.0
-                else:
-                    nx, ny, nz = 0.0, 0.0, sign
-        if best_k != HIT_NOTHING and best <= max_range:
-            dist[i] = best
-            hit[i] = best_k
-            normals[i, 0] = nx
-            normals[i, 1] = ny
-            normals[i, 2] = nz
+        found = _cast_ray(ox, oy, oz, dx, dy, dz, frames, every, 0, m, has_ground, ground_z)
+        _store_hit(i, found, max_range, dist, hit, normals)
+    return dist, hit, normals
+
+
+@njit(cache=True)
+def cast_groups_kernel(
+    origins, dirs, boxes, ray_bounds, cand_bounds, cand, has_ground, ground_z, max_range
+):
+    """cast_rays_kernel for rays in groups: group g's rays origins, dirs[ray_bounds[g] :
+    ray_bounds[g + 1]] (R, 3) float64 are cast against boxes (M, 7) cand[cand_bounds[g] :
+    cand_bounds[g + 1]] only (ascending indices into boxes) -> dist (R,), hit (R,) (indices
+    into boxes), normals (R, 3)."""
+    r = origins.shape[0]
+    dist = np.full(r, np.inf)
+    hit = np.full(r, HIT_NOTHING, dtype=np.int64)
+    normals = np.zeros((r, 3))
+    frames = _box_frames(boxes)
+    for g in range(ray_bounds.shape[0] - 1):
+        c0, c1 = cand_bounds[g], cand_bounds[g + 1]
+        for i in range(ray_bounds[g], ray_bounds[g + 1]):
+            ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
+            dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+            found = _cast_ray(ox, oy, oz, dx, dy, dz, frames, cand, c0, c1, has_ground, ground_z)
+            _store_hit(i, found, max_range, dist, hit, normals)
     return dist, hit, normals
 
 

@@ -65,7 +65,11 @@ class Route:
         return self.points[k - 1] * (1.0 - u) + self.points[k] * u
 
     def heading_at(self, s: float) -> float:
+        """Heading (rad) of the segment at arc length s, or of the next one at least 1 mm
+        long (a near-zero segment has no reliable direction)."""
         k = int(np.clip(np.searchsorted(self.s, s), 1, len(self.s) - 1))
+        while k < len(self.s) - 1 and self.s[k] - self.s[k - 1] < 1e-3:
+            k += 1
         return heading_of(self.points[k] - self.points[k - 1])
 
     @property
@@ -201,37 +205,54 @@ def vehicle_route(
         want = {"straight": min(lane, lanes_out - 1), "right": lanes_out - 1, "left": 0}[name]
         need_lane = {"straight": lane, "right": lanes_here - 1, "left": 0}[name]
         stop_d = _stop_distance(city, axis, i, j)
-        stop_p = node - d * stop_d + right_of(d) * lane_offset(need_lane)
-        gap = float(np.dot(stop_p - b.end, d))
+        # a lane change ends this far before the stop line, ahead of where a turn's arc
+        # begins (up to 20 m radius), so the arc keeps its radius
+        shift_end = stop_d + 8.0
+        gap = float(np.dot(node - d * shift_end - b.end, d))
         if need_lane != lane and gap > 40.0:
             lat = lane_offset(need_lane) - lane_offset(lane)
             b.shift_to(
-                node - d * stop_d + right_of(d) * lane_offset(lane),
+                node - d * shift_end + right_of(d) * lane_offset(lane),
                 d,
                 lat,
                 float(rng.uniform(30.0, min(45.0, gap - 5.0))),
             )
             lane = need_lane
-        elif need_lane != lane:  # too close to change lanes: go straight on if possible
+        elif need_lane != lane:
+            # too close to change lanes: go straight on, or turn from this lane where the
+            # street ends (a swerve across lanes would kink the route)
             straight = [o for o in options if o[0] == "straight"]
-            if not straight:
-                lane = need_lane  # a short swerve rather than a dead end
-            else:
+            if straight:
                 name, _, d_out, out_axis, out_sign = straight[0]
                 out_k = k
                 want = min(lane, city.lanes(out_axis, out_k) - 1)
-        if city.signalled(i, j):
-            b.stops.append((node - d * stop_d + right_of(d) * lane_offset(lane), i, j, axis))
         entry = node + right_of(d) * lane_offset(lane)
-        if name == "straight":
-            b.line_to(entry + d * (_stop_distance(city, axis, i, j) + 1.0))
-            travelled = _len(b)
-        else:
+        radius = 0.0
+        if name != "straight":
             exit_p = node + right_of(d_out) * lane_offset(want)
             # corner: where the entry lane line meets the exit lane line
             corner = entry + d * float(np.dot(exit_p - entry, d))
             lo, hi = radii[0] if name == "right" else radii[1]
-            radius = float(rng.uniform(lo, hi))
+            # a start close to the corner turns tighter; closer still, it goes straight on
+            # (the arc must begin ahead of the start, or the route would run backwards)
+            room = float(np.dot(corner - b.end, d)) - 0.5
+            radius = min(float(rng.uniform(lo, hi)), room)
+            straight = [o for o in options if o[0] == "straight"]
+            if radius < 0.5 * lo and straight:
+                name, _, d_out, out_axis, out_sign = straight[0]
+                out_k = k
+                want = min(lane, city.lanes(out_axis, out_k) - 1)
+            else:
+                radius = max(radius, STEP_M)
+        stop_p = node - d * stop_d + right_of(d) * lane_offset(lane)
+        if city.signalled(i, j) and float(np.dot(stop_p - b.end, d)) > 0.0:
+            b.stops.append((stop_p, i, j, axis))  # not one the start has passed
+        if name == "straight":
+            exit_p = entry + d * (_stop_distance(city, axis, i, j) + 1.0)
+            if float(np.dot(exit_p - b.end, d)) > 0.0:
+                b.line_to(exit_p)
+            travelled = _len(b)
+        else:
             t1 = corner - d * radius
             t2 = corner + d_out * radius
             side = right_of(d) if name == "right" else -right_of(d)
