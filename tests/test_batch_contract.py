@@ -20,6 +20,7 @@ from typing import Any, Dict, Set
 import numpy as np
 import pytest
 import torch
+from easydict import EasyDict
 from helpers import WHOLE_BATCH_KINDS, dsec_model_cfg, small_training_step, write_dsec_fixture
 
 from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
@@ -118,7 +119,23 @@ def _cases(synth_root, dsec_root):
     prior = _synth_cfg("ev3dod_small.yaml", synth_root)
     prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
     fusion = _synth_cfg("ev3dod_small_track_fusion.yaml", synth_root)  # Ev3DOD reads the table
+    anchor = _synth_cfg("centerpoint_pillar.yaml", synth_root, MODEL="PointPillar")
+    stride = anchor.MODEL.DENSE_HEAD.TARGET_ASSIGNER_CONFIG.FEATURE_MAP_STRIDE
+    anchor.MODEL.DENSE_HEAD = EasyDict(
+        NAME="AnchorHeadSingle",
+        USE_DIRECTION_CLASSIFIER=True,
+        ANCHOR_GENERATOR_CONFIG=[
+            dict(class_name=name, anchor_sizes=[size], anchor_rotations=[0, 1.57],
+                 anchor_bottom_heights=[0], feature_map_stride=stride, matched_threshold=0.5,
+                 unmatched_threshold=0.35)
+            for name, size in zip(anchor.CLASS_NAMES, [[4.7, 2.1, 1.7], [0.91, 0.86, 1.73],
+                                                       [1.78, 0.84, 1.78]])
+        ],  # fmt: skip
+        TARGET_ASSIGNER_CONFIG={"NAME": "AxisAlignedTargetAssigner"},
+        LOSS_CONFIG={"LOSS_WEIGHTS": {"code_weights": [1.0] * 7}},
+    )
     return {
+        "synth/pointpillar_anchor_head": (anchor, both),
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
         "synth/stage1_rcnn": (_synth_cfg("stage1_rcnn.yaml", synth_root), both),

@@ -107,7 +107,76 @@ DATA_PROCESSOR:
     MAX_NUMBER_OF_VOXELS: {'train': 150000, 'test': 150000}
 """
 
+ANCHOR_HEAD = """
+  NAME: AnchorHeadSingle
+  CLASS_AGNOSTIC: False
+  USE_DIRECTION_CLASSIFIER: True
+  DIR_OFFSET: 0.78539
+  DIR_LIMIT_OFFSET: 0.0
+  NUM_DIR_BINS: 2
+  ANCHOR_GENERATOR_CONFIG: [
+    {'class_name': 'Vehicle', 'anchor_sizes': [[4.7, 2.1, 1.7]], 'anchor_rotations': [0, 1.57],
+     'anchor_bottom_heights': [0], 'align_center': False, 'feature_map_stride': @STRIDE@,
+     'matched_threshold': 0.55, 'unmatched_threshold': 0.4},
+    {'class_name': 'Pedestrian', 'anchor_sizes': [[0.91, 0.86, 1.73]],
+     'anchor_rotations': [0, 1.57], 'anchor_bottom_heights': [0], 'align_center': False,
+     'feature_map_stride': @STRIDE@, 'matched_threshold': 0.5, 'unmatched_threshold': 0.35},
+    {'class_name': 'Cyclist', 'anchor_sizes': [[1.78, 0.84, 1.78]],
+     'anchor_rotations': [0, 1.57], 'anchor_bottom_heights': [0], 'align_center': False,
+     'feature_map_stride': @STRIDE@, 'matched_threshold': 0.5, 'unmatched_threshold': 0.35}
+  ]
+  TARGET_ASSIGNER_CONFIG:
+    NAME: AxisAlignedTargetAssigner
+    POS_FRACTION: -1.0
+    SAMPLE_SIZE: 512
+    NORM_BY_NUM_EXAMPLES: False
+    MATCH_HEIGHT: False
+    BOX_CODER: ResidualCoder
+  LOSS_CONFIG:
+    LOSS_WEIGHTS: {'cls_weight': 1.0, 'loc_weight': 2.0, 'dir_weight': 0.2,
+                   'code_weights': [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]}
+"""
+ANCHOR_POST = """POST_PROCESSING:
+  RECALL_THRESH_LIST: [0.3, 0.5, 0.7]
+  SCORE_THRESH: 0.1
+  OUTPUT_RAW_SCORE: False
+  EVAL_METRIC: waymo
+  NMS_CONFIG: {MULTI_CLASSES_NMS: False, NMS_TYPE: nms_gpu, NMS_THRESH: 0.7,
+               NMS_PRE_MAXSIZE: 4096, NMS_POST_MAXSIZE: 500}
+"""
+# OpenPCDet's second.yaml and pointpillar_1x.yaml MODEL sections
+SECOND_MODEL = f"""
+NAME: SECONDNet
+VFE: {{NAME: MeanVFE}}
+BACKBONE_3D: {{NAME: VoxelBackBone8x}}
+MAP_TO_BEV: {{NAME: HeightCompression, NUM_BEV_FEATURES: 256}}
+BACKBONE_2D:
+  NAME: BaseBEVBackbone
+  LAYER_NUMS: [5, 5]
+  LAYER_STRIDES: [1, 2]
+  NUM_FILTERS: [128, 256]
+  UPSAMPLE_STRIDES: [1, 2]
+  NUM_UPSAMPLE_FILTERS: [256, 256]
+DENSE_HEAD:{_indent(ANCHOR_HEAD.replace("@STRIDE@", "8"))}
+{ANCHOR_POST}"""
+POINTPILLAR_MODEL = f"""
+NAME: PointPillar
+VFE: {{NAME: PillarVFE, WITH_DISTANCE: False, USE_ABSLOTE_XYZ: True, USE_NORM: True,
+      NUM_FILTERS: [64]}}
+MAP_TO_BEV: {{NAME: PointPillarScatter, NUM_BEV_FEATURES: 64}}
+BACKBONE_2D:
+  NAME: BaseBEVBackbone
+  LAYER_NUMS: [3, 5, 5]
+  LAYER_STRIDES: [1, 2, 2]
+  NUM_FILTERS: [64, 128, 256]
+  UPSAMPLE_STRIDES: [1, 2, 4]
+  NUM_UPSAMPLE_FILTERS: [128, 128, 128]
+DENSE_HEAD:{_indent(ANCHOR_HEAD.replace("@STRIDE@", "1"))}
+{ANCHOR_POST}"""
+
 CASES = {
+    "second": (SECOND_MODEL, ""),
+    "pointpillar_1x": (POINTPILLAR_MODEL, PILLAR_DATA),
     "centerpoint": (voxel_model("VoxelResBackBone8x"), ""),
     "centerpoint_without_resnet": (voxel_model("VoxelBackBone8x"), ""),
     "centerpoint_pillar_1x": (PILLAR_MODEL, PILLAR_DATA),

@@ -11,11 +11,14 @@ __all__ = ["CenterPoint"]
 
 
 @DETECTOR.register
-# OpenPCDet names the dense-head-plus-RoI-head detector VoxelRCNN; the wiring is the same.
+# OpenPCDet's names of the same wiring: the dense-head-plus-RoI-head detector (VoxelRCNN) and
+# the anchor-head ones (SECONDNet, PointPillar)
 @DETECTOR.register(name="VoxelRCNN")
+@DETECTOR.register(name="SECONDNet")
+@DETECTOR.register(name="PointPillar")
 class CenterPoint(Detector3DTemplate):
-    """VFE -> 3D backbone / pillar scatter -> BEV backbone -> (image backbone) -> CenterHead
-    -> (RoI head), as configured.
+    """VFE -> 3D backbone / pillar scatter -> BEV backbone -> (image backbone) -> dense head
+    (CenterHead or AnchorHeadSingle) -> (RoI head), as configured.
 
     Training: forward returns ({'loss'}, tb_dict, disp_dict), the dense head's loss plus the RoI
     head's when there is one. Eval: (pred_dicts, recall_dict), pred_dicts a list of B dicts

@@ -259,9 +259,9 @@ class Detector3DTemplate(nn.Module):
 
     # ------------------------------------------------------------------------------ outputs
     def post_processing(self, batch_dict: Dict[str, Any]) -> Tuple[List[dict], Dict[str, Any]]:
-        """RoI-head predictions -> (list of B {pred_boxes (K, 7), pred_scores (K,),
-        pred_labels (K,) 1-based}, recall_dict), with MODEL.POST_PROCESSING's NMS and
-        score threshold; without a RoI head, the dense head's `final_box_dicts`."""
+        """RoI-head or anchor-head predictions -> (list of B {pred_boxes (K, 7), pred_scores
+        (K,), pred_labels (K,) 1-based}, recall_dict), with MODEL.POST_PROCESSING's NMS and
+        score threshold; CenterHead's own `final_box_dicts` without a RoI head."""
         post = self.model_cfg.get("POST_PROCESSING", None) or {}
         thresholds = list(read(post, POST_PROCESSING_KEYS, "RECALL_THRESH_LIST"))
         recall_dict: Dict[str, Any] = {}
@@ -288,11 +288,16 @@ class Detector3DTemplate(nn.Module):
         for b in range(int(batch_dict["batch_size"])):
             box_preds = batch_dict["batch_box_preds"][b]
             cls_logits = batch_dict["batch_cls_preds"][b]
-            rois = batch_dict["rois"][b]
-            # The labels are the RoIs' (the RoI heads score class-agnostic: one logit per RoI),
-            # where OpenPCDet picks them by has_class_labels.
-            labels = batch_dict["roi_labels"][b].long()
-            valid = labels > 0  # padded RoIs carry label 0
+            if "rois" in batch_dict:
+                rois = batch_dict["rois"][b]
+                # The labels are the RoIs' (the RoI heads score class-agnostic: one logit per
+                # RoI), where OpenPCDet picks them by has_class_labels.
+                labels = batch_dict["roi_labels"][b].long()
+                valid = labels > 0  # padded RoIs carry label 0
+            else:  # a dense head's boxes (AnchorHeadSingle): the best class's logit labels
+                rois = None
+                labels = cls_logits.argmax(dim=-1) + 1
+                valid = torch.ones_like(labels, dtype=torch.bool)
             box_preds, cls_logits, labels = box_preds[valid], cls_logits[valid], labels[valid]
             raw = cls_logits.max(dim=-1).values if cls_logits.shape[-1] > 1 else cls_logits[:, 0]
             raw_score = read(post, POST_PROCESSING_KEYS, "OUTPUT_RAW_SCORE")
@@ -301,6 +306,11 @@ class Detector3DTemplate(nn.Module):
             else:
                 scores = torch.sigmoid(raw)
             if fusion == "sqrt":
+                if rois is None:
+                    raise ConfigError(
+                        "MODEL.POST_PROCESSING.ROI_SCORE_FUSION: sqrt needs a RoI head (its "
+                        "roi_scores); this model has none"
+                    )
                 roi_scores = batch_dict["roi_scores"][b][valid].clamp_min(0)
                 scores = torch.sqrt(scores.clamp_min(0) * roi_scores)
             keep = scores >= float(read(post, POST_PROCESSING_KEYS, "SCORE_THRESH"))
@@ -314,7 +324,12 @@ class Detector3DTemplate(nn.Module):
                 }
             )
             recall_dict = self.generate_recall_record(
-                box_preds[kept], rois[valid], recall_dict, batch_dict, b, thresholds
+                box_preds[kept],
+                None if rois is None else rois[valid],
+                recall_dict,
+                batch_dict,
+                b,
+                thresholds,
             )
         return pred_dicts, recall_dict
 
