@@ -125,11 +125,18 @@ def _cases(synth_root, dsec_root):
         NAME="AnchorHeadSingle",
         USE_DIRECTION_CLASSIFIER=True,
         ANCHOR_GENERATOR_CONFIG=[
-            dict(class_name=name, anchor_sizes=[size], anchor_rotations=[0, 1.57],
-                 anchor_bottom_heights=[0], feature_map_stride=stride, matched_threshold=0.5,
-                 unmatched_threshold=0.35)
-            for name, size in zip(anchor.CLASS_NAMES, [[4.7, 2.1, 1.7], [0.91, 0.86, 1.73],
-                                                       [1.78, 0.84, 1.78]])
+            dict(
+                class_name=name,
+                anchor_sizes=[size],
+                anchor_rotations=[0, 1.57],
+                anchor_bottom_heights=[0],
+                feature_map_stride=stride,
+                matched_threshold=0.5,
+                unmatched_threshold=0.35,
+            )
+            for name, size in zip(
+                anchor.CLASS_NAMES, [[4.7, 2.1, 1.7], [0.91, 0.86, 1.73], [1.78, 0.84, 1.78]]
+            )
         ],  # fmt: skip
         TARGET_ASSIGNER_CONFIG={"NAME": "AxisAlignedTargetAssigner"},
         LOSS_CONFIG={"LOSS_WEIGHTS": {"code_weights": [1.0] * 7}},
