@@ -137,7 +137,7 @@ def _cases(synth_root, dsec_root):
             for name, size in zip(
                 anchor.CLASS_NAMES, [[4.7, 2.1, 1.7], [0.91, 0.86, 1.73], [1.78, 0.84, 1.78]]
             )
-        ],  # fmt: skip
+        ],
         TARGET_ASSIGNER_CONFIG={"NAME": "AxisAlignedTargetAssigner"},
         LOSS_CONFIG={"LOSS_WEIGHTS": {"code_weights": [1.0] * 7}},
     )
