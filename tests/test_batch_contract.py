@@ -119,7 +119,9 @@ def _cases(synth_root, dsec_root):
     prior = _synth_cfg("ev3dod_small.yaml", synth_root)
     prior.MODEL.EVENT_ROI_HEAD.MOTION_PRIOR = True  # _run gives its dataset a track prior table
     fusion = _synth_cfg("ev3dod_small_track_fusion.yaml", synth_root)  # Ev3DOD reads the table
-    anchor = _synth_cfg("centerpoint_pillar.yaml", synth_root, MODEL="PointPillar")
+    anchor = _synth_cfg(
+        "centerpoint_pillar.yaml", synth_root, MODEL="PointPillar", VFE="DynPillarVFE"
+    )
     stride = anchor.MODEL.DENSE_HEAD.TARGET_ASSIGNER_CONFIG.FEATURE_MAP_STRIDE
     anchor.MODEL.DENSE_HEAD = EasyDict(
         NAME="AnchorHeadSingle",
@@ -145,6 +147,10 @@ def _cases(synth_root, dsec_root):
         "synth/pointpillar_anchor_head": (anchor, both),
         "synth/centerpoint_pillar": (_synth_cfg("centerpoint_pillar.yaml", synth_root), train),
         "synth/centerpoint_res": (_synth_cfg("centerpoint_res.yaml", synth_root), ("eval",)),
+        "synth/centerpoint_res_dyn_voxel": (
+            _synth_cfg("centerpoint_res.yaml", synth_root, VFE="DynMeanVFE"),
+            train,
+        ),
         "synth/stage1_rcnn": (_synth_cfg("stage1_rcnn.yaml", synth_root), both),
         "synth/voxel_rcnn": (rcnn, train),
         "synth/ev3dod_small": (_synth_cfg("ev3dod_small.yaml", synth_root), both),

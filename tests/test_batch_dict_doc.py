@@ -30,7 +30,7 @@ from pcdet_ev.registry import REGISTRIES
 
 DOC = ROOT_DIR / "docs" / "BATCH_DICT.md"
 DATASET_SECTION = "From the dataset"  # the heading of the table whose producer is collate_batch
-READ_BY, PRODUCER = "read by", "producer"
+READ_BY, PRODUCER, ALSO_WRITTEN_BY = "read by", "producer", "also written by"
 NOBODY = "—"
 
 # Group names -> the registered classes they stand for (a definition, not a list of exceptions:
@@ -152,9 +152,11 @@ def doc():
         assert READ_BY in row, f"{where}: the table has no {READ_BY!r} column"
         dataset = section.startswith(DATASET_SECTION)
         producers: Set[type] = set()
-        if not dataset:
-            assert PRODUCER in row, f"{where}: the table has no {PRODUCER!r} column"
-            producers, outside = _resolve(row[PRODUCER], vocabulary, f"{where}, producer")
+        # a dataset key may also be written by a module (its "also written by" column)
+        column = ALSO_WRITTEN_BY if dataset else PRODUCER
+        if not dataset or column in row:
+            assert column in row, f"{where}: the table has no {column!r} column"
+            producers, outside = _resolve(row[column], vocabulary, f"{where}, {column}")
             assert not outside, f"{where}: producers outside the registries {outside}"
         readers, outside = _resolve(row[READ_BY], vocabulary, f"{where}, read by")
         for key in keys:

@@ -174,7 +174,14 @@ BACKBONE_2D:
 DENSE_HEAD:{_indent(ANCHOR_HEAD.replace("@STRIDE@", "1"))}
 {ANCHOR_POST}"""
 
+# centerpoint_dyn_pillar_1x: the pillar model with DynPillarVFE, the grid from the placeholder
+DYN_PILLAR_MODEL = PILLAR_MODEL.replace("NAME: PillarVFE", "NAME: DynPillarVFE")
+DYN_PILLAR_DATA = PILLAR_DATA.split("  - NAME: transform_points_to_voxels")[0] + (
+    "  - NAME: transform_points_to_voxels_placeholder\n    VOXEL_SIZE: [0.32, 0.32, 6.0]\n"
+)
+
 CASES = {
+    "centerpoint_dyn_pillar_1x": (DYN_PILLAR_MODEL, DYN_PILLAR_DATA),
     "second": (SECOND_MODEL, ""),
     "pointpillar_1x": (POINTPILLAR_MODEL, PILLAR_DATA),
     "centerpoint": (voxel_model("VoxelResBackBone8x"), ""),

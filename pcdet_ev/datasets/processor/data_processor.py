@@ -17,6 +17,8 @@ Steps and their keys:
   coordinates and K are unchanged; `image_shape` keeps the true size (projection bounds).
 - `transform_points_to_voxels`: requires `points (N, 3 + C)` float32; adds `voxels (M, T, 3 + C)`
   float32, `voxel_coords (M, 3)` int32 `[z, y, x]`, `voxel_num_points (M,)` int32.
+- `transform_points_to_voxels_placeholder` (VOXEL_SIZE): sets the grid only; a dynamic VFE
+  voxelises `points` in the model.
 """
 
 from __future__ import annotations
@@ -81,6 +83,9 @@ class DataProcessor:
             "MAX_NUMBER_OF_VOXELS": mode_section(
                 Key("int or {train, test}", REQUIRED, "voxels kept per sample")
             ),
+        },
+        "transform_points_to_voxels_placeholder": {
+            "VOXEL_SIZE": Key("[3] float", REQUIRED, "voxel size (m): the grid of a dynamic VFE"),
         },
         "pad_image": {
             "TARGET_SHAPE": Key(
@@ -182,6 +187,16 @@ class DataProcessor:
         data_dict["voxel_num_points"] = num_points
         return data_dict
 
+    def transform_points_to_voxels_placeholder(
+        self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
+    ) -> Any:
+        if data_dict is None:
+            # only the grid: a dynamic VFE (DynMeanVFE, DynPillarVFE) bins the points itself
+            self.voxel_size = np.asarray(config["VOXEL_SIZE"], dtype=np.float64)
+            self.grid_size = compute_grid_size(self.voxel_size, self.point_cloud_range)
+            return partial(self.transform_points_to_voxels_placeholder, config=config)
+        return data_dict
+
     def pad_image(self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None) -> Any:
         if data_dict is None:
             values.int_list(
@@ -222,4 +237,5 @@ _STEPS = {
     "mask_points_and_boxes_outside_range",
     "shuffle_points",
     "transform_points_to_voxels",
+    "transform_points_to_voxels_placeholder",
 }
