@@ -260,3 +260,39 @@ def test_ev_waymo_model_configs_build_train_and_predict(path, tiny_synth_root):
     small_training_step(cfg)
     first, _, _ = train_step_and_predict(cfg, EvWaymoDataset)
     assert first["pred_boxes"].shape[1] == 7
+
+
+def test_zoo_check_tool_says_which_configs_build_and_why_not(tiny_synth_root, tmp_path):
+    """tools/check_openpcdet_zoo.py on a folder of OpenPCDet-style configs: one line each."""
+    import importlib.util
+
+    folder = tmp_path / "waymo_models"
+    folder.mkdir()
+    data = yaml.safe_load(PILLAR_DATA)
+    model = yaml.safe_load(POINTPILLAR_MODEL)
+    (folder / "pointpillar_1x.yaml").write_text(
+        yaml.safe_dump({"DATA_CONFIG": data, "MODEL": model}), encoding="utf-8"
+    )
+    (folder / "pv_rcnn.yaml").write_text(
+        yaml.safe_dump({"DATA_CONFIG": data, "MODEL": {**model, "NAME": "PVRCNN"}}),
+        encoding="utf-8",
+    )
+    spec = importlib.util.spec_from_file_location(
+        "zoo", ROOT_DIR / "tools" / "check_openpcdet_zoo.py"
+    )
+    zoo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(zoo)
+    out = tmp_path / "table.md"
+    assert (
+        zoo.main(
+            [str(folder), "--data_path", str(tiny_synth_root), "--train_step", "--out", str(out)]
+        )
+        == 0
+    )
+    table = out.read_text(encoding="utf-8")
+    assert "| pointpillar_1x | trains | PointPillar, loss" in table
+    assert (
+        "| pv_rcnn | fails | UnknownModuleError: MODEL.NAME: unknown DETECTOR NAME 'PVRCNN'"
+        in table
+    )
+    assert table.rstrip().endswith("1 of 2 build (1 train a step), 1 fail")

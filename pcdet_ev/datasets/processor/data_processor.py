@@ -71,6 +71,12 @@ class DataProcessor:
             "FILTER_Z": Key(
                 "bool", False, "OpenPCDet key; only false (x, y masking) is implemented"
             ),
+            "STRICT_MASK": Key(
+                "bool",
+                False,
+                "set by OpenPCDet's voxel_rcnn_with_centerhead_dyn_voxel.yaml, read by no "
+                "OpenPCDet code (8cacccec): accepted, no effect",
+            ),
         },
         "shuffle_points": {
             "SHUFFLE_ENABLED": mode_section(
