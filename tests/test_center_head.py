@@ -241,7 +241,7 @@ def _perfect_predictions(head: CenterHead, gt: torch.Tensor):
         for bi in range(b):
             for k in torch.nonzero(targets["masks"][idx][bi])[:, 0].tolist():
                 y, x = divmod(targets["inds"][idx][bi, k].item(), MAP)
-                maps[bi, :, y, x] = targets["target_boxes"][idx][bi, k]
+                maps[bi, :, y, x] = targets["target_boxes"][idx][bi, k, :8]
         preds.append(
             {
                 "hm": torch.where(hm_t == 1, torch.tensor(8.0), torch.tensor(-8.0)),
@@ -503,7 +503,7 @@ def _set(cfg: dict, path: str, value) -> dict:
         ),
         ("LOSS_CONFIG.LOSS_WEIGHTS.cls_weigth", 1.0, "LOSS_WEIGHTS: unknown key 'cls_weigth'"),
         ("SEPARATE_HEAD_CFG.HEAD_DICT.dim.num_convs", 2, "dim: unknown key 'num_convs'"),
-        ("SEPARATE_HEAD_CFG.HEAD_DICT.vel", {"out_channels": 2, "num_conv": 2}, "'vel' not sup"),
+        ("SEPARATE_HEAD_CFG.HEAD_DICT.iou", {"out_channels": 1, "num_conv": 2}, "'iou' not sup"),
         ("SEPARATE_HEAD_CFG.HEAD_DICT.iou", {"out_channels": 1, "num_conv": 2}, "'iou' not sup"),
         ("NUM_HM_CONV", KeyError, "missing required key(s) NUM_HM_CONV"),
         ("TARGET_ASSIGNER_CONFIG.MIN_RADIUS", KeyError, "missing required key(s) MIN_RADIUS"),
@@ -536,3 +536,52 @@ def test_config_keys_cover_the_openpcdet_section() -> None:
     top = set(OPENPCDET_CENTERPOINT_DENSE_HEAD) - {"NAME"}
     assert top <= set(CenterHead.CONFIG_KEYS)
     assert {"BN_EPS", "BN_MOM"} <= set(CenterHead.CONFIG_KEYS)
+
+
+def vel_cfg() -> dict:
+    cfg = small_cfg()
+    sep = cfg["SEPARATE_HEAD_CFG"]
+    sep["HEAD_ORDER"] = ["center", "center_z", "dim", "rot", "vel"]
+    sep["HEAD_DICT"]["vel"] = {"out_channels": 2, "num_conv": 2}
+    cfg["LOSS_CONFIG"]["LOSS_WEIGHTS"]["code_weights"] = [1.0] * 8 + [0.2, 0.2]
+    return cfg
+
+
+def test_vel_head_regresses_and_decodes_the_velocity() -> None:
+    """OpenPCDet's vel branch (centerpoint_4frames): (vx, vy) after the 8 codes in the targets,
+    appended to the decoded boxes; 10 code weights; 10-column gt boxes required."""
+    head = build_head(vel_cfg()).eval()
+    gt = torch.zeros(1, 3, 10)
+    gt[0, 0] = torch.tensor([3.1, -2.3, 0.4, 4.2, 1.9, 1.6, 2.5, 4.5, -1.5, 1.0])
+    gt[0, 1] = torch.tensor([9.3, 3.7, -0.2, 0.7, 0.9, 1.8, -1.2, 0.3, 1.1, 2.0])
+    targets = head.assign_targets(gt, feature_map_size=(MAP, MAP))
+    assert targets["target_boxes"][0].shape[-1] == 10
+    torch.testing.assert_close(targets["target_boxes"][0][0, 0, 8:], gt[0, 0, 7:9])
+    torch.testing.assert_close(targets["target_boxes"][1][0, 0, 8:], gt[0, 1, 7:9])
+    preds = _perfect_predictions(head, gt)  # the 8 codes; add the velocity maps
+    for idx, pred in enumerate(preds):
+        vel = torch.zeros(1, 2, MAP, MAP)
+        for k in torch.nonzero(targets["masks"][idx][0])[:, 0].tolist():
+            y, x = divmod(targets["inds"][idx][0, k].item(), MAP)
+            vel[0, :, y, x] = targets["target_boxes"][idx][0, k, 8:]
+        pred["vel"] = vel
+    final = head.generate_predicted_boxes(1, preds)[0]
+    order = torch.argsort(final["pred_boxes"][:, 0])
+    assert final["pred_boxes"].shape == (2, 9)
+    torch.testing.assert_close(final["pred_boxes"][order], gt[0, :2, :9], atol=1e-4, rtol=0)
+    head.train()
+    batch = {"spatial_features_2d": torch.randn(1, 4, MAP, MAP), "gt_boxes": gt}
+    head(batch)
+    loss, _ = head.get_loss()
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="TRAIN_WITH_SPEED"):
+        head(
+            {
+                "spatial_features_2d": torch.randn(1, 4, MAP, MAP),
+                "gt_boxes": gt[..., [*range(7), 9]],
+            }
+        )
+    bad = vel_cfg()
+    bad["LOSS_CONFIG"]["LOSS_WEIGHTS"]["code_weights"] = [1.0] * 8
+    with pytest.raises(ConfigError, match="code_weights"):
+        build_head(bad)

@@ -231,7 +231,7 @@ def test_unsupported_and_misspelled_keys_fail_at_build(tiny_synth_root):
     with pytest.raises(ConfigError, match=r"MODEL.BACKBONE_2D: unknown key 'LAYER_NUM'"):
         build_network(cfg, 3, train_set)
     cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))
-    cfg.DENSE_HEAD.SEPARATE_HEAD_CFG.HEAD_DICT["vel"] = {"out_channels": 2, "num_conv": 2}
+    cfg.DENSE_HEAD.SEPARATE_HEAD_CFG.HEAD_DICT["iou"] = {"out_channels": 1, "num_conv": 2}
     with pytest.raises(ConfigError, match="not supported"):
         build_network(cfg, 3, train_set)
     cfg = EasyDict(yaml.safe_load(voxel_model("VoxelBackBone8x")))

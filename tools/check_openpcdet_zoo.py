@@ -40,7 +40,7 @@ def _dataset(data_path: Path, dataset_cfg: Path, data_cfg, training: bool):
     cfg.DATA_PATH = str(data_path)
     cfg.EVENTS.OUTPUT = []
     cfg.BLIND_TIMES = {"train": [0.0], "test": [0.0]}
-    for key in ("POINT_CLOUD_RANGE", "DATA_PROCESSOR"):
+    for key in ("POINT_CLOUD_RANGE", "DATA_PROCESSOR", "TRAIN_WITH_SPEED"):
         if key in data_cfg:
             cfg[key] = data_cfg[key]
     return EvWaymoDataset(dataset_cfg=cfg, class_names=CLASS_NAMES, training=training)

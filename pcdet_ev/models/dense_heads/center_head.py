@@ -31,10 +31,11 @@ from ..module_config import check_module_cfg
 __all__ = ["CenterHead", "CenterHeadConfig", "SeparateHead", "parse_center_head_cfg"]
 
 _SECTION = "MODEL.DENSE_HEAD"
-# The regression target layout is fixed ([off_x, off_y, z, log dims, cos, sin]), so the heads
-# and their order are too.
+# The regression target layout is fixed ([off_x, off_y, z, log dims, cos, sin], then OpenPCDet's
+# optional velocity (vx, vy)), so the heads and their order are too.
 HEAD_ORDER = ("center", "center_z", "dim", "rot")
-_HEAD_CHANNELS = {"center": 2, "center_z": 1, "dim": 3, "rot": 2}
+HEAD_ORDER_WITH_VEL = HEAD_ORDER + ("vel",)
+_HEAD_CHANNELS = {"center": 2, "center_z": 1, "dim": 3, "rot": 2, "vel": 2}
 # OpenPCDet's names (nms_gpu, nms_normal_gpu) and ours, as MODEL.POST_PROCESSING accepts.
 _NMS_FUNCS: Dict[str, Callable[..., Any]] = {
     "nms_gpu": nms_rotated,
@@ -61,9 +62,13 @@ _HEAD_DICT_KEYS = {
     for name, channels in _HEAD_CHANNELS.items()
 }
 _SEPARATE_HEAD_KEYS = {
-    "HEAD_ORDER": Key("list of str", REQUIRED, "must be [center, center_z, dim, rot]"),
+    "HEAD_ORDER": Key("list of str", REQUIRED, "[center, center_z, dim, rot], optionally then vel"),
     "HEAD_DICT": Section(
-        Key("mapping", REQUIRED, "one branch per head of HEAD_ORDER (no vel / iou)"),
+        Key(
+            "mapping",
+            REQUIRED,
+            "one branch per head of HEAD_ORDER (vel needs TRAIN_WITH_SPEED; no iou)",
+        ),
         _HEAD_DICT_KEYS,
     ),
 }
@@ -77,9 +82,9 @@ _LOSS_WEIGHT_KEYS = {
     "cls_weight": Key("number >= 0", REQUIRED, "heatmap (focal) loss weight"),
     "loc_weight": Key("number >= 0", REQUIRED, "box regression loss weight"),
     "code_weights": Key(
-        f"list of {centernet_utils.NUM_REG_CODES} numbers",
+        f"list of {centernet_utils.NUM_REG_CODES} (10 with vel) numbers",
         REQUIRED,
-        "per regression code [off_x, off_y, z, log dx, log dy, log dz, cos, sin]",
+        "per regression code [off_x, off_y, z, log dx, log dy, log dz, cos, sin, (vx, vy)]",
     ),
 }
 _NMS_KEYS = {
@@ -229,18 +234,19 @@ def _head_dict(cfg: Mapping) -> Dict[str, Dict[str, int]]:
         if name not in _HEAD_CHANNELS:
             raise ConfigError(
                 f"{path}.HEAD_DICT: head {name!r} not supported (supported: "
-                f"{', '.join(HEAD_ORDER)})"
+                f"{', '.join(HEAD_ORDER_WITH_VEL)})"
             )
-    missing = [n for n in HEAD_ORDER if n not in head_dict]
+    order = HEAD_ORDER_WITH_VEL if "vel" in head_dict else HEAD_ORDER
+    missing = [n for n in order if n not in head_dict]
     if missing:
         raise ConfigError(f"{path}.HEAD_DICT: missing head(s) {', '.join(missing)}")
-    if list(sep["HEAD_ORDER"]) != list(HEAD_ORDER):
+    if list(sep["HEAD_ORDER"]) != list(order):
         raise ConfigError(
-            f"{path}.HEAD_ORDER: must be {list(HEAD_ORDER)} (the order of the regression "
+            f"{path}.HEAD_ORDER: must be {list(order)} (the order of the regression "
             f"targets), got {sep['HEAD_ORDER']!r}"
         )
     out: Dict[str, Dict[str, int]] = {}
-    for name in HEAD_ORDER:
+    for name in order:
         spec = _section(head_dict, name, _HEAD_DICT_KEYS, f"{path}.HEAD_DICT")
         where = f"{path}.HEAD_DICT.{name}"
         channels = _int(spec["out_channels"], f"{where}.out_channels")
@@ -286,6 +292,7 @@ def parse_center_head_cfg(cfg: Mapping, class_names: Sequence[str]) -> CenterHea
             f"{npath}.NMS_TYPE: {nms['NMS_TYPE']!r} not supported (supported: "
             f"{', '.join(sorted(_NMS_FUNCS))}; circle_nms and class_specific_nms are not)"
         )
+    head_dict = _head_dict(cfg)
     overlap = values.number(target["GAUSSIAN_OVERLAP"], f"{tpath}.GAUSSIAN_OVERLAP", numpy=False)
     if not values.in_range(overlap, 0, 1, low_open=True, high_open=True):
         raise ConfigError(f"{tpath}.GAUSSIAN_OVERLAP: expected a number in (0, 1), got {overlap}")
@@ -298,7 +305,7 @@ def parse_center_head_cfg(cfg: Mapping, class_names: Sequence[str]) -> CenterHea
         num_hm_conv=_int(top("NUM_HM_CONV"), f"{_SECTION}.NUM_HM_CONV", 1),
         bn_eps=_number(top("BN_EPS"), f"{_SECTION}.BN_EPS"),
         bn_momentum=_number(top("BN_MOM"), f"{_SECTION}.BN_MOM"),
-        head_dict=_head_dict(cfg),
+        head_dict=head_dict,
         feature_map_stride=_number(
             target["FEATURE_MAP_STRIDE"], f"{tpath}.FEATURE_MAP_STRIDE", low=1e-9
         ),
@@ -308,7 +315,9 @@ def parse_center_head_cfg(cfg: Mapping, class_names: Sequence[str]) -> CenterHea
         cls_weight=_number(weights["cls_weight"], f"{wpath}.cls_weight"),
         loc_weight=_number(weights["loc_weight"], f"{wpath}.loc_weight"),
         code_weights=_numbers(
-            weights["code_weights"], f"{wpath}.code_weights", centernet_utils.NUM_REG_CODES
+            weights["code_weights"],
+            f"{wpath}.code_weights",
+            centernet_utils.NUM_REG_CODES + (2 if "vel" in head_dict else 0),
         ),
         score_thresh=_number(post["SCORE_THRESH"], f"{ppath}.SCORE_THRESH", low=None),
         post_center_limit_range=_numbers(
@@ -378,15 +387,17 @@ class CenterHead(nn.Module):
     batch_dict keys:
         required: ``spatial_features_2d`` (B, C, H, W) float at stride FEATURE_MAP_STRIDE of the
         voxel grid; in training also ``gt_boxes`` (B, G, 8) float [x, y, z, dx, dy, dz,
-        heading, class] (class 1-based into class_names, last column; all-zero rows pad).
+        heading, class] (class 1-based into class_names, last column; all-zero rows pad; with a
+        vel head (B, G, 10) [box 7, vx, vy, class], DATA_CONFIG.TRAIN_WITH_SPEED).
         added (eval, or always when predict_boxes_when_training): without predict_boxes_when_
-        training ``final_box_dicts``, B dicts {pred_boxes (K, 7) float, pred_scores (K,) float,
+        training ``final_box_dicts``, B dicts {pred_boxes (K, 7) float ((K, 9) [box 7, vx, vy]
+        with vel), pred_scores (K,) float,
         pred_labels (K,) int64 1-based}; with it ``rois`` (B, N, 7), ``roi_scores`` (B, N),
         ``roi_labels`` (B, N) int64 1-based (0 pads), N = max(1, most boxes in a sample).
         Decoded boxes carry no gradient.
 
     Differences from OpenPCDet: gt_boxes are not modified in place (OpenPCDet rewrites the class
-    column per head); HEAD_DICT must be exactly center / center_z / dim / rot (no vel / iou);
+    column per head); HEAD_DICT is center / center_z / dim / rot, optionally vel (no iou);
     NMS_TYPE circle_nms and class_specific_nms are refused; a K above the number of cells is
     capped instead of failing in torch.topk.
     """
@@ -435,6 +446,8 @@ class CenterHead(nn.Module):
                 f"got {shapes}"
             )
         self.feature_map_stride = cfg.feature_map_stride
+        self.with_vel = "vel" in cfg.head_dict
+        self.head_order = HEAD_ORDER_WITH_VEL if self.with_vel else HEAD_ORDER
         self.class_names_each_head = cfg.class_names_each_head
         # Per head: local 0-based class -> global 0-based index into class_names.
         self.class_id_mapping_each_head = [
@@ -474,13 +487,14 @@ class CenterHead(nn.Module):
     ) -> Dict[str, List[torch.Tensor]]:
         """Targets of every head: gt_boxes (B, G, 8+) float (class last, 1-based; 0 pads),
         feature_map_size (H, W). Returns lists over heads of heatmaps (B, C_head, H, W),
-        target_boxes (B, NUM_MAX_OBJS, 8), inds (B, NUM_MAX_OBJS) int64 and masks
+        target_boxes (B, NUM_MAX_OBJS, 8) (10 with vel), inds (B, NUM_MAX_OBJS) int64 and masks
         (B, NUM_MAX_OBJS) int64, on gt_boxes' device."""
         height, width = int(feature_map_size[0]), int(feature_map_size[1])
-        if gt_boxes.ndim != 3 or gt_boxes.shape[-1] < 8:
+        if gt_boxes.ndim != 3 or gt_boxes.shape[-1] < (10 if self.with_vel else 8):
+            need = "(B, G, 10) [box 7, vx, vy, class] (the vel head: DATA_CONFIG.TRAIN_WITH_SPEED)"
             raise ValueError(
-                f"gt_boxes: expected (B, G, 8+) [x, y, z, dx, dy, dz, heading, ..., class], got "
-                f"{tuple(gt_boxes.shape)}"
+                f"gt_boxes: expected {need if self.with_vel else '(B, G, 8+) [box 7, ..., class]'}"
+                f", got {tuple(gt_boxes.shape)}"
             )
         gt = gt_boxes.detach().cpu().numpy().astype(np.float32, copy=False)
         labels = gt[..., -1].astype(np.int64)
@@ -504,8 +518,9 @@ class CenterHead(nn.Module):
             for b in range(gt.shape[0]):
                 local = to_local[labels[b]]
                 keep = local > 0
+                extras = gt[b, keep, 7:9] if self.with_vel else gt[b, keep, 7:7]
                 boxes = np.concatenate(
-                    [gt[b, keep, :7], local[keep, None].astype(np.float32)], axis=1
+                    [gt[b, keep, :7], extras, local[keep, None].astype(np.float32)], axis=1
                 )
                 per_sample.append(
                     centernet_utils.assign_target_of_single_head(
@@ -544,7 +559,7 @@ class CenterHead(nn.Module):
         for idx, pred in enumerate(pred_dicts):
             hm_loss = self.hm_loss_func(self.sigmoid(pred["hm"]), targets["heatmaps"][idx])
             hm_loss = hm_loss * self.cfg.cls_weight
-            pred_boxes = torch.cat([pred[name] for name in HEAD_ORDER], dim=1)
+            pred_boxes = torch.cat([pred[name] for name in self.head_order], dim=1)
             reg_loss = self.reg_loss_func(
                 pred_boxes,
                 targets["masks"][idx],
@@ -610,6 +625,7 @@ class CenterHead(nn.Module):
                 K=c.max_obj_per_sample,
                 score_thresh=c.score_thresh,
                 post_center_limit_range=c.post_center_limit_range,
+                vel=pred["vel"] if self.with_vel else None,
             )
             mapping = torch.as_tensor(
                 self.class_id_mapping_each_head[idx], dtype=torch.long, device=pred["hm"].device
@@ -630,12 +646,12 @@ class CenterHead(nn.Module):
         int64 with N = max(1, most boxes in a sample); padding is zeros (label 0)."""
         num_max_rois = max([1] + [len(d["pred_boxes"]) for d in pred_dicts])
         ref = pred_dicts[0]["pred_boxes"]
-        rois = ref.new_zeros((batch_size, num_max_rois, ref.shape[-1]))
+        rois = ref.new_zeros((batch_size, num_max_rois, 7))  # a RoI is a box (vel dropped)
         roi_scores = ref.new_zeros((batch_size, num_max_rois))
         roi_labels = ref.new_zeros((batch_size, num_max_rois), dtype=torch.long)
         for b, d in enumerate(pred_dicts):
             n = len(d["pred_boxes"])
-            rois[b, :n] = d["pred_boxes"]
+            rois[b, :n] = d["pred_boxes"][:, :7]
             roi_scores[b, :n] = d["pred_scores"]
             roi_labels[b, :n] = d["pred_labels"]
         return rois, roi_scores, roi_labels

@@ -125,16 +125,18 @@ def assign_target_of_single_head(
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """CenterPoint targets of one sample for one head (OpenPCDet semantics), numpy float32.
 
-    gt_boxes: (N, 8) [x, y, z, dx, dy, dz, heading, label] with label the 1-based class index
-    within the head; feature_map_size: (W, H) i.e. (x, y). Returns heatmap (num_classes, H, W)
-    float32, target boxes (num_max_objs, 8) float32 [off_x, off_y, z, log dx, log dy, log dz,
-    cos, sin], inds (num_max_objs,) int64 = y * W + x and mask (num_max_objs,) int64. Box k
-    fills slot k; only the first num_max_objs boxes are used and boxes with dx <= 0 or
-    dy <= 0 leave their slot empty (mask 0).
+    gt_boxes: (N, 8 + E) [x, y, z, dx, dy, dz, heading, extras (E), label] with label the
+    1-based class index within the head (extras: OpenPCDet's velocity (vx, vy), regressed as
+    they are); feature_map_size: (W, H) i.e. (x, y). Returns heatmap (num_classes, H, W)
+    float32, target boxes (num_max_objs, 8 + E) float32 [off_x, off_y, z, log dx, log dy,
+    log dz, cos, sin, extras], inds (num_max_objs,) int64 = y * W + x and mask (num_max_objs,)
+    int64. Box k fills slot k; only the first num_max_objs boxes are used and boxes with
+    dx <= 0 or dy <= 0 leave their slot empty (mask 0).
     """
     size_x, size_y = int(feature_map_size[0]), int(feature_map_size[1])
     heatmap = np.zeros((num_classes, size_y, size_x), dtype=np.float32)
-    ret_boxes = np.zeros((num_max_objs, NUM_REG_CODES), dtype=np.float32)
+    n_extra = max(int(np.shape(gt_boxes)[1]) - 8, 0) if np.ndim(gt_boxes) == 2 else 0
+    ret_boxes = np.zeros((num_max_objs, NUM_REG_CODES + n_extra), dtype=np.float32)
     inds = np.zeros(num_max_objs, dtype=np.int64)
     mask = np.zeros(num_max_objs, dtype=np.int64)
     boxes = np.asarray(gt_boxes, dtype=np.float32)[:num_max_objs]
@@ -179,6 +181,7 @@ def assign_target_of_single_head(
             log_dims[:, 2],
             np.cos(boxes[:, 6]),
             np.sin(boxes[:, 6]),
+            *(boxes[:, 7 + e] for e in range(n_extra)),
         ],
         axis=1,
     )
@@ -220,14 +223,16 @@ def decode_bbox_from_heatmap(
     K: int = 100,
     score_thresh: Optional[float] = None,
     post_center_limit_range: Optional[Union[Sequence[float], torch.Tensor]] = None,
+    vel: Optional[torch.Tensor] = None,
 ) -> List[Dict[str, torch.Tensor]]:
     """Top-K boxes per sample from one head's maps, before NMS.
 
     heatmap: (B, C, H, W) probabilities; rot_cos, rot_sin, center_z: (B, 1, H, W); center:
-    (B, 2, H, W) cell offsets; dim: (B, 3, H, W) sizes in metres (already exp'ed). Returns B
-    dicts {pred_boxes (k, 7), pred_scores (k,), pred_labels (k,) int32 0-based within the
-    head}, keeping boxes whose centre lies in post_center_limit_range [x0, y0, z0, x1, y1, z1]
-    (closed) and whose score is > score_thresh.
+    (B, 2, H, W) cell offsets; dim: (B, 3, H, W) sizes in metres (already exp'ed); vel: None
+    or (B, 2, H, W), appended to the boxes as they are (OpenPCDet). Returns B dicts
+    {pred_boxes (k, 7) (k, 9 with vel), pred_scores (k,), pred_labels (k,) int32 0-based within
+    the head}, keeping boxes whose centre lies in post_center_limit_range [x0, y0, z0, x1, y1,
+    z1] (closed) and whose score is > score_thresh.
     """
     batch_size = heatmap.shape[0]
     scores, inds, class_ids, ys, xs = _topk(heatmap, K=K)
@@ -243,7 +248,10 @@ def decode_bbox_from_heatmap(
     ys = (ys.view(batch_size, k, 1) + offsets[:, :, 1:2]) * feature_map_stride
     xs = xs * float(voxel_size[0]) + float(point_cloud_range[0])
     ys = ys * float(voxel_size[1]) + float(point_cloud_range[1])
-    boxes = torch.cat([xs, ys, z_k, dim_k, angle], dim=-1)  # (B, k, 7)
+    parts = [xs, ys, z_k, dim_k, angle]
+    if vel is not None:
+        parts.append(transpose_and_gather_feat(vel, inds))
+    boxes = torch.cat(parts, dim=-1)  # (B, k, 7) or (B, k, 9)
 
     keep = torch.ones(scores.shape, dtype=torch.bool, device=scores.device)
     if post_center_limit_range is not None:
