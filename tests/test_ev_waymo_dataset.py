@@ -914,3 +914,27 @@ def test_logonet_image_keys_name_the_frame(tmp_path):
     np.testing.assert_array_equal(got["points"], ref["points"])
     np.testing.assert_array_equal(got["event_voxels"], ref["event_voxels"])
     assert written["h"] == got["images"].shape[1]
+
+
+def test_sampled_interval_keeps_every_kth_frame_of_the_split(tiny_synth_root):
+    """OpenPCDet's SAMPLED_INTERVAL: every k-th info over the split's sequences in order; the
+    test split keeps its own interval; 1 (or absent) keeps all."""
+    from pcdet_ev.config import ROOT_DIR, cfg_from_yaml_file
+
+    def build(interval, training):
+        cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "dataset_configs" / "ev_waymo_dataset.yaml")
+        cfg.DATA_PATH = str(tiny_synth_root)
+        if interval is not None:
+            cfg.SAMPLED_INTERVAL = interval
+        return EvWaymoDataset(dataset_cfg=cfg, class_names=CLASSES, training=training)
+
+    full = build(None, True)
+    every2 = build({"train": 2, "test": 1}, True)
+    assert len(full) > 3
+    assert [i["_info_path"] + str(i["sample_idx"]) for i in every2.infos] == [
+        i["_info_path"] + str(i["sample_idx"]) for i in full.infos[::2]
+    ]
+    assert len(build({"train": 2, "test": 1}, False)) == len(build(None, False))
+    assert len(build(3, True)) == len(full.infos[::3])
+    with pytest.raises(ValueError, match="SAMPLED_INTERVAL: expected an int >= 1, got 0"):
+        build({"train": 0, "test": 1}, True)

@@ -69,9 +69,11 @@ OPENPCDET_DATASET_KEYS = {
         f"OpenPCDet's info pickles; {_NOT_READ} (the infos are found by DATA_SPLIT)",
     ),
     "SAMPLED_INTERVAL": Key(
-        "{train: int, test: int}",
+        "int >= 1 or {train: int, test: int}",
         OPTIONAL,
-        f"OpenPCDet's frame subsampling; {_NOT_READ} (every info is used)",
+        "OpenPCDet's frame subsampling: every k-th info of the split (over its sequences in "
+        "split-file order, as OpenPCDet; 1 or absent: all); the skipped frames still give "
+        "the event history",
     ),
     "FILTER_EMPTY_BOXES_FOR_TRAIN": Key("bool", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),
     "DISABLE_NLZ_FLAG_ON_POINTS": Key("bool", OPTIONAL, f"OpenPCDet key; {_NOT_READ}"),

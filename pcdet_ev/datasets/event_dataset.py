@@ -174,8 +174,10 @@ class EventDataset(DatasetTemplate):
         )
         self.configure(dataset_cfg)
         self.infos: List[Dict[str, Any]] = []
+        # every info of the split; infos is every SAMPLED_INTERVAL-th of them
+        self.all_infos: List[Dict[str, Any]] = []
         self.sequences: List[str] = []
-        # (seq dir, sample_idx) -> index in infos
+        # (seq dir, sample_idx) -> index in all_infos
         self.frame_positions: Dict[Tuple[str, int], int] = {}
         # include_infos False builds the processing only (no files read): the streaming
         # detector feeds samples it was pushed through the same pipeline.
@@ -240,6 +242,10 @@ class EventDataset(DatasetTemplate):
         self.max_resample = int(key("MAX_RESAMPLE"))
         self.use_info_paths = bool(key("INFO_PATHS"))
         self.train_with_speed = bool(key("TRAIN_WITH_SPEED"))
+        interval = mode_value(dataset_cfg.get("SAMPLED_INTERVAL", 1) or 1, self.training)
+        self.sampled_interval = values.integer(
+            interval, "DATA_CONFIG.SAMPLED_INTERVAL", low=1, numpy=False, whole_float=True
+        )
         self.ego_motion = bool(key("EGO_MOTION"))
         self.label_frame = str(key("LABEL_FRAME"))
         if self.label_frame not in ("active", "sensor_at_t"):
@@ -270,9 +276,14 @@ class EventDataset(DatasetTemplate):
                 info = dict(info)
                 info["_seq_dir"] = str(self.data_root / seq)
                 info["_info_path"] = str(self.info_path(seq))
-                self.frame_positions[(info["_seq_dir"], int(info["sample_idx"]))] = len(self.infos)
-                self.infos.append(info)
+                key = (info["_seq_dir"], int(info["sample_idx"]))
+                self.frame_positions[key] = len(self.all_infos)
+                self.all_infos.append(info)
+        # OpenPCDet's SAMPLED_INTERVAL: every k-th info over the split's concatenated sequences
+        self.infos = self.all_infos[:: self.sampled_interval]
         dropped = "; DROP_LAST_FRAME drops each last frame" if self.drop_last_frame else ""
+        if self.sampled_interval > 1:
+            dropped += f"; SAMPLED_INTERVAL {self.sampled_interval} of {len(self.all_infos)}"
         note = f" ({len(self.sequences)} sequences{dropped})"
         check_num_samples(len(self.infos), split_file, self.root_path, note)
         self.logger.info(

@@ -339,7 +339,7 @@ class EvWaymoDataset(EventDataset):
             pos = self.frame_positions.get((seq_dir, idx - back))
             if pos is None:
                 break
-            prev = self.infos[pos]
+            prev = self.all_infos[pos]
             events, prev_t0 = self._frame_events(prev, Path(seq_dir), idx - back, sensor)
             # Its interval starts (time_stamp difference) before t0 on this frame's clock,
             # whichever clock (absolute or per interval) its file uses.
