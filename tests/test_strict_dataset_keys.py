@@ -124,12 +124,23 @@ def test_dsec_event_keys_are_its_own():
 
 def test_disabled_augmentation_is_not_checked_and_unknown_step_fails():
     cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "dataset_configs" / "ev_waymo_dataset.yaml")
-    gt_sampling = {"NAME": "gt_sampling", "USE_ROAD_PLANE": False, "SAMPLE_GROUPS": ["Vehicle:15"]}
-    cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST.insert(0, gt_sampling)
-    with pytest.raises(ConfigError, match=r"AUG_CONFIG_LIST\[0\].NAME: unknown step 'gt_sampling'"):
+    noise = {"NAME": "random_local_noise", "LOCAL_ROT_RANGE": [-0.1, 0.1]}
+    cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST.insert(0, noise)
+    with pytest.raises(
+        ConfigError, match=r"AUG_CONFIG_LIST\[0\].NAME: unknown step 'random_local_noise'"
+    ):
         check_dataset_cfg(EvWaymoDataset, cfg)
-    cfg.DATA_AUGMENTOR.DISABLE_AUG_LIST = ["gt_sampling"]
+    cfg.DATA_AUGMENTOR.DISABLE_AUG_LIST = ["random_local_noise"]
     check_dataset_cfg(EvWaymoDataset, cfg)
+    # gt_sampling is a step: its keys are checked (a misspelt one fails)
+    gt_sampling = {
+        "NAME": "gt_sampling",
+        "DB_INFO_PATH": ["db.pkl"],
+        "SAMPLE_GROUP": ["Vehicle:15"],
+    }
+    cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST.insert(0, gt_sampling)
+    with pytest.raises(ConfigError, match=r"unknown key 'SAMPLE_GROUP'"):
+        check_dataset_cfg(EvWaymoDataset, cfg)
 
 
 def test_openpcdet_dataset_keys_are_accepted():

@@ -33,10 +33,10 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _dataset(data_path: Path, dataset_cfg: Path, data_cfg, training: bool):
-    from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.config import load_config
     from pcdet_ev.datasets import EvWaymoDataset
 
-    cfg = cfg_from_yaml_file(dataset_cfg)
+    cfg = load_config(dataset_cfg)
     cfg.DATA_PATH = str(data_path)
     cfg.EVENTS.OUTPUT = []
     cfg.BLIND_TIMES = {"train": [0.0], "test": [0.0]}
@@ -52,12 +52,12 @@ def check_config(
     """(status, detail) of one OpenPCDet config: 'trains', 'builds' or 'fails'."""
     import torch
 
-    from pcdet_ev.config import cfg_from_yaml_file
+    from pcdet_ev.config import load_config
     from pcdet_ev.datasets import DatasetTemplate
     from pcdet_ev.models import build_network, load_data_to_gpu
 
     try:
-        cfg = cfg_from_yaml_file(path)
+        cfg = load_config(path)
         train_set = _dataset(data_path, dataset_cfg, cfg.DATA_CONFIG, True)
         torch.manual_seed(0)
         model = build_network(cfg.MODEL, len(CLASS_NAMES), train_set)

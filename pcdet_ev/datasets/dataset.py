@@ -96,7 +96,9 @@ class DatasetTemplate(torch.utils.data.Dataset):
         else:
             root = Path(dataset_cfg["DATA_PATH"])
             self.root_path = root if root.is_absolute() else REPO_ROOT / root
-        self.pipeline = SamplePipeline(dataset_cfg, self.class_names, self.training)
+        self.pipeline = SamplePipeline(
+            dataset_cfg, self.class_names, self.training, root_path=self.root_path
+        )
         # OpenPCDet's attribute names, the pipeline's objects (the model builder reads them)
         self.point_cloud_range = self.pipeline.point_cloud_range
         self.point_feature_encoder = self.pipeline.point_feature_encoder

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -148,6 +149,7 @@ class SamplePipeline:
         class_names: Sequence[str],
         training: bool,
         image_scale: float = 1.0,
+        root_path: Optional[Path] = None,
     ) -> None:
         self.class_names = list(class_names)
         self.training = bool(training)
@@ -164,7 +166,9 @@ class SamplePipeline:
         )
         aug_cfg = read(dataset_cfg, keys, "DATA_AUGMENTOR")
         self.data_augmentor = (
-            DataAugmentor(aug_cfg, self.class_names) if self.training and aug_cfg else None
+            DataAugmentor(aug_cfg, self.class_names, root_path=root_path)
+            if self.training and aug_cfg
+            else None
         )
         self.data_processor = DataProcessor(
             read(dataset_cfg, keys, "DATA_PROCESSOR"),

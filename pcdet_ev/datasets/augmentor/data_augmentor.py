@@ -15,18 +15,21 @@ rotated, mirrored and scaled with the world, never translated); modifies `points
 is kept); adds or modifies `aug_matrix (4, 4) float64` (the accumulated A, identity before the
 first step). No step drops, adds or reorders box rows, so the row-aligned `gt_names`,
 `gt_obj_ids (G,)` and every `gt_names_seq[t]`, `gt_obj_ids_seq[t] (G_t,)` stay valid untouched
-(a step that drops rows, such as GT sampling would, must drop the same rows of those keys).
+(a step that drops rows must drop the same rows of those keys). `gt_sampling` (first, as in
+OpenPCDet) adds rows to all of them (``database_sampler``).
 """
 
 from __future__ import annotations
 
 import math
 from functools import partial
+from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ...config.keys import OPTIONAL, Key, StepList, read
+from ...config.keys import OPTIONAL, REQUIRED, Key, StepList, read
+from .database_sampler import DataBaseSampler
 
 __all__ = ["DataAugmentor", "apply_world_transform"]
 
@@ -92,6 +95,27 @@ class DataAugmentor:
                 "[lo, hi] float", [0.95, 1.05], "the scale is uniform in it (none below 1e-3 wide)"
             ),
         },
+        "gt_sampling": {
+            "DB_INFO_PATH": Key(
+                "list of str", REQUIRED, "database pickles, relative to DATA_PATH (create_data.py)"
+            ),
+            "PREPARE": Key(
+                "{filter_by_min_points: ['Class:N'], filter_by_difficulty: [..]}",
+                {},
+                "database filters",
+            ),
+            "SAMPLE_GROUPS": Key("list of 'Class:N'", REQUIRED, "objects wanted per class"),
+            "NUM_POINT_FEATURES": Key("int", 5, "floats per stored point"),
+            "DATABASE_WITH_FAKELIDAR": Key("bool", False, "only false"),
+            "REMOVE_EXTRA_WIDTH": Key("[3] float", [0.0, 0.0, 0.0], "box growth for the removal"),
+            "LIMIT_WHOLE_SCENE": Key("bool", False, "count the scene's own objects"),
+            "USE_ROAD_PLANE": Key("bool", False, "only false (KITTI)"),
+            "USE_SHARED_MEMORY": Key("bool", False, "only false"),
+            "DB_DATA_PATH": Key("list of str", OPTIONAL, "shared-memory arrays; not read"),
+            "BACKUP_DB_INFO": Key(
+                "mapping", OPTIONAL, "OpenPCDet's multi-frame fallback; not read"
+            ),
+        },
         "random_world_translation": {
             "NOISE_TRANSLATE_STD": Key(
                 "number or [sx, sy, sz] m",
@@ -111,8 +135,14 @@ class DataAugmentor:
         ),
     }
 
-    def __init__(self, augmentor_configs: Mapping, class_names: Sequence[str]) -> None:
+    def __init__(
+        self,
+        augmentor_configs: Mapping,
+        class_names: Sequence[str],
+        root_path: Optional[Path] = None,
+    ) -> None:
         self.class_names = list(class_names)
+        self.root_path = root_path
         disabled = set(read(augmentor_configs, self.CONFIG_KEYS, "DISABLE_AUG_LIST") or [])
         self.data_augmentor_queue: List[Callable] = []
         steps = read(augmentor_configs, self.CONFIG_KEYS, "AUG_CONFIG_LIST") or []
@@ -185,6 +215,20 @@ class DataAugmentor:
         apply_world_transform(data_dict, np.eye(3) * scale, lambda h: h, scale)
         return data_dict
 
+    def gt_sampling(
+        self,
+        data_dict: Optional[Dict] = None,
+        config: Optional[Mapping] = None,
+        sampler: Optional[DataBaseSampler] = None,
+    ) -> Any:
+        """Pastes database objects into the scene (``database_sampler``)."""
+        if data_dict is None:
+            if self.root_path is None:
+                raise ValueError("gt_sampling: needs the data root (DATA_PATH) of DB_INFO_PATH")
+            sampler = DataBaseSampler(self.root_path, config, self.class_names)
+            return partial(self.gt_sampling, config=config, sampler=sampler)
+        return sampler(data_dict)
+
     def random_world_translation(
         self, data_dict: Optional[Dict] = None, config: Optional[Mapping] = None
     ) -> Any:
@@ -225,6 +269,7 @@ class DataAugmentor:
 
 
 _STEPS = {
+    "gt_sampling",
     "random_world_flip",
     "random_world_rotation",
     "random_world_scaling",
