@@ -58,10 +58,10 @@ def _indent(text: str) -> str:
     return "\n".join("  " + line if line.strip() else line for line in text.splitlines())
 
 
-def voxel_model(backbone: str) -> str:
-    head = center_head(8, "[-75.2, -75.2, -2, 75.2, 75.2, 4]")
+def voxel_model(backbone: str, name: str = "CenterPoint", head: str = "", post: str = "") -> str:
+    head = head or center_head(8, "[-75.2, -75.2, -2, 75.2, 75.2, 4]")
     return f"""
-NAME: CenterPoint
+NAME: {name}
 VFE: {{NAME: MeanVFE}}
 BACKBONE_3D: {{NAME: {backbone}}}
 MAP_TO_BEV: {{NAME: HeightCompression, NUM_BEV_FEATURES: 256}}
@@ -73,14 +73,15 @@ BACKBONE_2D:
   UPSAMPLE_STRIDES: [1, 2]
   NUM_UPSAMPLE_FILTERS: [256, 256]
 DENSE_HEAD:{_indent(head)}
-{POST}
+{post or POST}
 """
 
 
-PILLAR_MODEL = f"""
-NAME: CenterPoint
+def pillar_model(name: str, vfe_filters: str, head: str, post: str) -> str:
+    return f"""
+NAME: {name}
 VFE: {{NAME: PillarVFE, WITH_DISTANCE: False, USE_ABSLOTE_XYZ: True, USE_NORM: True,
-      NUM_FILTERS: [64, 64]}}
+      NUM_FILTERS: {vfe_filters}}}
 MAP_TO_BEV: {{NAME: PointPillarScatter, NUM_BEV_FEATURES: 64}}
 BACKBONE_2D:
   NAME: BaseBEVBackbone
@@ -89,9 +90,14 @@ BACKBONE_2D:
   NUM_FILTERS: [64, 128, 256]
   UPSAMPLE_STRIDES: [1, 2, 4]
   NUM_UPSAMPLE_FILTERS: [128, 128, 128]
-DENSE_HEAD:{_indent(center_head(1, "[-80, -80, -10.0, 80, 80, 10.0]"))}
-{POST}
+DENSE_HEAD:{_indent(head)}
+{post}
 """
+
+
+PILLAR_MODEL = pillar_model(
+    "CenterPoint", "[64, 64]", center_head(1, "[-80, -80, -10.0, 80, 80, 10.0]"), POST
+)
 # The official DATA_CONFIG keys of centerpoint_pillar_1x; only its POINT_CLOUD_RANGE,
 # [-74.88, -74.88, -2, 74.88, 74.88, 4.0], is cut to the synthetic data's (stage1_dataset.yaml:
 # every point lies in x 3..75 m, |y| < 19.2 m): the same 0.32 m pillars, 240 x 120 of them
@@ -145,34 +151,12 @@ ANCHOR_POST = """POST_PROCESSING:
                NMS_PRE_MAXSIZE: 4096, NMS_POST_MAXSIZE: 500}
 """
 # OpenPCDet's second.yaml and pointpillar_1x.yaml MODEL sections
-SECOND_MODEL = f"""
-NAME: SECONDNet
-VFE: {{NAME: MeanVFE}}
-BACKBONE_3D: {{NAME: VoxelBackBone8x}}
-MAP_TO_BEV: {{NAME: HeightCompression, NUM_BEV_FEATURES: 256}}
-BACKBONE_2D:
-  NAME: BaseBEVBackbone
-  LAYER_NUMS: [5, 5]
-  LAYER_STRIDES: [1, 2]
-  NUM_FILTERS: [128, 256]
-  UPSAMPLE_STRIDES: [1, 2]
-  NUM_UPSAMPLE_FILTERS: [256, 256]
-DENSE_HEAD:{_indent(ANCHOR_HEAD.replace("@STRIDE@", "8"))}
-{ANCHOR_POST}"""
-POINTPILLAR_MODEL = f"""
-NAME: PointPillar
-VFE: {{NAME: PillarVFE, WITH_DISTANCE: False, USE_ABSLOTE_XYZ: True, USE_NORM: True,
-      NUM_FILTERS: [64]}}
-MAP_TO_BEV: {{NAME: PointPillarScatter, NUM_BEV_FEATURES: 64}}
-BACKBONE_2D:
-  NAME: BaseBEVBackbone
-  LAYER_NUMS: [3, 5, 5]
-  LAYER_STRIDES: [1, 2, 2]
-  NUM_FILTERS: [64, 128, 256]
-  UPSAMPLE_STRIDES: [1, 2, 4]
-  NUM_UPSAMPLE_FILTERS: [128, 128, 128]
-DENSE_HEAD:{_indent(ANCHOR_HEAD.replace("@STRIDE@", "1"))}
-{ANCHOR_POST}"""
+SECOND_MODEL = voxel_model(
+    "VoxelBackBone8x", "SECONDNet", ANCHOR_HEAD.replace("@STRIDE@", "8"), ANCHOR_POST
+)
+POINTPILLAR_MODEL = pillar_model(
+    "PointPillar", "[64]", ANCHOR_HEAD.replace("@STRIDE@", "1"), ANCHOR_POST
+)
 
 # centerpoint_dyn_pillar_1x: the pillar model with DynPillarVFE, the grid from the placeholder
 DYN_PILLAR_MODEL = PILLAR_MODEL.replace("NAME: PillarVFE", "NAME: DynPillarVFE")

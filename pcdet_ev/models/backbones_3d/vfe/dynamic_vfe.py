@@ -16,15 +16,13 @@ BatchNorm statistics or the max (there is none).
 
 from __future__ import annotations
 
-from typing import Any, List, Mapping, Sequence, Tuple
+from typing import Any, Mapping, Sequence, Tuple
 
 import torch
 from torch import nn
 
-from ....config import values
-from ....config.keys import read
 from ....registry import VFE
-from .pillar_vfe import PillarVFE
+from .pillar_vfe import PillarVFE, pillar_options
 
 __all__ = ["DynamicMeanVFE", "DynamicPillarVFE"]
 
@@ -41,6 +39,14 @@ def _grid(
             f"{list(voxel_size)}, {list(grid_size)}, {list(point_cloud_range)}"
         )
     return vs, gs, lo
+
+
+def _point_features(num_point_features: Any) -> int:
+    if isinstance(num_point_features, bool) or int(num_point_features) < 3:
+        raise ValueError(
+            f"num_point_features: expected an int >= 3 (x, y, z first), got {num_point_features!r}"
+        )
+    return int(num_point_features)
 
 
 def _check_points(points: torch.Tensor, num_point_features: int) -> None:
@@ -89,12 +95,7 @@ class DynamicMeanVFE(nn.Module):
         **kwargs: Any,
     ) -> None:
         super().__init__()
-        if isinstance(num_point_features, bool) or int(num_point_features) < 3:
-            raise ValueError(
-                f"num_point_features: expected an int >= 3 (x, y, z first), got "
-                f"{num_point_features!r}"
-            )
-        self.num_point_features = int(num_point_features)
+        self.num_point_features = _point_features(num_point_features)
         vs, gs, lo = _grid(voxel_size, grid_size, point_cloud_range)
         self.register_buffer("voxel_size_xyz", vs, persistent=False)
         self.register_buffer("pc_min_xyz", lo, persistent=False)
@@ -155,30 +156,11 @@ class DynamicPillarVFE(nn.Module):
     ) -> None:
         super().__init__()
         model_cfg = {} if model_cfg is None else model_cfg
-        if isinstance(num_point_features, bool) or int(num_point_features) < 3:
-            raise ValueError(
-                f"num_point_features: expected an int >= 3 (x, y, z first), got "
-                f"{num_point_features!r}"
-            )
-        self.num_point_features = int(num_point_features)
-        keys = self.CONFIG_KEYS
-
-        def flag(key: str) -> bool:
-            return values.flag(read(model_cfg, keys, key), f"VFE.{key}")
-
-        self.use_norm = flag("USE_NORM")
-        self.with_distance = flag("WITH_DISTANCE")
-        self.use_absolute_xyz = flag("USE_ABSLOTE_XYZ")
-        self.num_filters: List[int] = values.int_list(
-            read(model_cfg, keys, "NUM_FILTERS"),
-            "VFE.NUM_FILTERS",
-            min_length=1,
-            low=1,
-            numpy=False,
-        )
-        in_channels = self.num_point_features + (6 if self.use_absolute_xyz else 3)
-        in_channels += 1 if self.with_distance else 0
-        widths = [in_channels]
+        self.num_point_features = _point_features(num_point_features)
+        opts = pillar_options(model_cfg, self.num_point_features)
+        self.use_norm, self.with_distance = opts.use_norm, opts.with_distance
+        self.use_absolute_xyz, self.num_filters = opts.use_absolute_xyz, opts.num_filters
+        widths = [opts.in_channels]
         self.pfn_layers = nn.ModuleList()
         for i, width in enumerate(self.num_filters):
             last = i == len(self.num_filters) - 1

@@ -9,7 +9,7 @@ checkpoints load.
 
 from __future__ import annotations
 
-from typing import Any, List, Mapping, Sequence
+from typing import Any, List, Mapping, NamedTuple, Sequence
 
 import torch
 from torch import nn
@@ -18,7 +18,37 @@ from ....config import values
 from ....config.keys import Key, read
 from ....registry import VFE
 
-__all__ = ["PFNLayer", "PillarVFE"]
+__all__ = ["PFNLayer", "PillarOptions", "PillarVFE", "pillar_options"]
+
+
+class PillarOptions(NamedTuple):
+    """PillarVFE's keys, read and checked, and the PFN input width they give."""
+
+    use_norm: bool
+    with_distance: bool
+    use_absolute_xyz: bool
+    num_filters: List[int]
+    in_channels: int
+
+
+def pillar_options(model_cfg: Mapping[str, Any], num_point_features: int) -> PillarOptions:
+    """The VFE section's PillarVFE keys (PillarVFE.CONFIG_KEYS) for points of
+    num_point_features (xyz first)."""
+    keys = PillarVFE.CONFIG_KEYS
+
+    def flag(key: str) -> bool:
+        return values.flag(read(model_cfg, keys, key), f"VFE.{key}")
+
+    use_absolute_xyz, with_distance = flag("USE_ABSLOTE_XYZ"), flag("WITH_DISTANCE")
+    num_filters = values.int_list(
+        read(model_cfg, keys, "NUM_FILTERS"), "VFE.NUM_FILTERS", min_length=1, low=1, numpy=False
+    )
+    # +3 for f_cluster and +3 for f_center; the raw xyz (3 of the point features) are dropped
+    # without USE_ABSLOTE_XYZ.
+    in_channels = int(num_point_features) + (6 if use_absolute_xyz else 3) + int(with_distance)
+    return PillarOptions(
+        flag("USE_NORM"), with_distance, use_absolute_xyz, num_filters, in_channels
+    )
 
 
 class PFNLayer(nn.Module):
@@ -124,27 +154,10 @@ class PillarVFE(nn.Module):
             )
         self.model_cfg = model_cfg
         self.num_point_features = int(num_point_features)
-        keys = self.CONFIG_KEYS
-
-        def flag(key: str) -> bool:
-            return values.flag(read(model_cfg, keys, key), f"VFE.{key}")
-
-        self.use_norm = flag("USE_NORM")
-        self.with_distance = flag("WITH_DISTANCE")
-        self.use_absolute_xyz = flag("USE_ABSLOTE_XYZ")
-        self.num_filters: List[int] = values.int_list(
-            read(model_cfg, keys, "NUM_FILTERS"),
-            "VFE.NUM_FILTERS",
-            min_length=1,
-            low=1,
-            numpy=False,
-        )
-
-        # +3 for f_cluster and +3 for f_center; the raw xyz (3 of the point features) are
-        # dropped without USE_ABSLOTE_XYZ.
-        in_channels = self.num_point_features + (6 if self.use_absolute_xyz else 3)
-        in_channels += 1 if self.with_distance else 0
-        self.in_channels = in_channels
+        opts = pillar_options(model_cfg, self.num_point_features)
+        self.use_norm, self.with_distance = opts.use_norm, opts.with_distance
+        self.use_absolute_xyz, self.num_filters = opts.use_absolute_xyz, opts.num_filters
+        in_channels = self.in_channels = opts.in_channels
         widths = [in_channels, *self.num_filters]
         self.pfn_layers = nn.ModuleList(
             PFNLayer(
