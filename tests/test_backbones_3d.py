@@ -143,6 +143,16 @@ def _pillar_scatter_inputs(rng):
     return batch, grid, [leaf]
 
 
+def _point_inputs(rng, pillars=False):
+    """Raw points [b, x, y, z, f] inside PC_RANGE for the dynamic VFEs (they bin them)."""
+    grid = [GRID[0], GRID[1], 1] if pillars else GRID
+    lo, hi = np.asarray(PC_RANGE[:3]), np.asarray(PC_RANGE[3:])
+    xyz = rng.uniform(lo, hi, (400, 3))
+    pts = np.column_stack([rng.integers(0, 2, 400), xyz, rng.uniform(0, 1, 400)])
+    points = torch.tensor(pts, dtype=torch.float32, requires_grad=True)
+    return {"points": points, "batch_size": 2}, grid, [points]
+
+
 # name -> (config keys besides NAME, input maker); a registered name without an entry gets its
 # registry's generic inputs and an empty config. Entries for modules not registered are unused.
 CASES = {
@@ -151,6 +161,8 @@ CASES = {
         {"WITH_DISTANCE": False, "USE_ABSLOTE_XYZ": True, "USE_NORM": True, "NUM_FILTERS": [16]},
         lambda rng: _vfe_inputs(rng, pillars=True),
     ),
+    "DynMeanVFE": ({}, _point_inputs),
+    "DynPillarVFE": ({"NUM_FILTERS": [16]}, lambda rng: _point_inputs(rng, pillars=True)),
     "VoxelBackBone8x": (SMALL_FILTERS, _backbone_inputs),
     "VoxelResBackBone8x": (SMALL_FILTERS, _backbone_inputs),
     "Backbone3D_align": ({"CHANNELS": [4, 8, 8, 8]}, _backbone_inputs),

@@ -104,9 +104,9 @@ class DynamicMeanVFE(nn.Module):
     def get_output_feature_dim(self) -> int:
         return self.num_point_features
 
-    @torch.no_grad()
     def forward(self, batch_dict: dict, **kwargs: Any) -> dict:
-        """points (N, 1 + C) -> adds voxel_features (M, C), voxel_coords (M, 4) [b, z, y, x]."""
+        """points (N, 1 + C) -> adds voxel_features (M, C), voxel_coords (M, 4) [b, z, y, x]
+        (the mean carries the points' gradient, where OpenPCDet's runs under no_grad)."""
         points = batch_dict["points"]
         _check_points(points, self.num_point_features)
         cell = torch.floor((points[:, 1:4] - self.pc_min_xyz) / self.voxel_size_xyz).long()
