@@ -515,7 +515,7 @@ def test_generator_bad_argument_is_one_line(tmp_path, capsys):
 def test_create_data_unknown_dataset(capsys):
     assert run_cli(_tool("create_data").main, ["kitti"]) == 2
     assert capsys.readouterr().err == (
-        "error: create_data.py: unknown dataset 'kitti' (known: ev_synth)\n"
+        "error: create_data.py: unknown dataset 'kitti' (known: ev_synth, gt_database)\n"
     )
 
 

@@ -124,7 +124,7 @@ def test_unknown_model_names_load_and_fail_only_when_built(tmp_path):
     cfg.MODEL.ANY_KEY = 1
     check_loaded_config(cfg)  # a DETECTOR pcdet_ev does not have: left to the builder
     cfg = cfg_from_yaml_file(MODELS / "centerpoint_res.yaml")
-    cfg.MODEL.DENSE_HEAD.NAME = "AnchorHeadSingle"
+    cfg.MODEL.DENSE_HEAD.NAME = "AnchorHeadMulti"
     cfg.MODEL.DENSE_HEAD.ANCHOR_GENERATOR_CONFIG = []
     check_loaded_config(cfg)
 

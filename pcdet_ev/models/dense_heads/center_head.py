@@ -64,11 +64,7 @@ _HEAD_DICT_KEYS = {
 _SEPARATE_HEAD_KEYS = {
     "HEAD_ORDER": Key("list of str", REQUIRED, "[center, center_z, dim, rot], optionally then vel"),
     "HEAD_DICT": Section(
-        Key(
-            "mapping",
-            REQUIRED,
-            "one branch per head of HEAD_ORDER (vel needs TRAIN_WITH_SPEED; no iou)",
-        ),
+        Key("mapping", REQUIRED, "a branch per HEAD_ORDER head (vel: TRAIN_WITH_SPEED; no iou)"),
         _HEAD_DICT_KEYS,
     ),
 }
