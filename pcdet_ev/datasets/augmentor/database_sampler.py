@@ -243,9 +243,9 @@ class DataBaseSampler:
             else:
                 added = np.array([f"gt_sampling_{d['path']}" for d in accepted])
             data_dict["gt_obj_ids"] = np.concatenate([ids, added])
-        for key in ("gt_boxes_seq", "gt_names_seq", "gt_obj_ids_seq"):
-            if key in data_dict:
-                base = {"gt_boxes_seq": "gt_boxes", "gt_names_seq": "gt_names"}.get(
-                    key, "gt_obj_ids"
-                )
-                data_dict[key] = [np.array(data_dict[base]) for _ in data_dict[key]]
+        # a t = 0-only sample: every label time's rows are the t = 0 rows
+        for base in ("gt_boxes", "gt_names", "gt_obj_ids"):
+            if f"{base}_seq" in data_dict:
+                data_dict[f"{base}_seq"] = [
+                    np.array(data_dict[base]) for _ in data_dict[f"{base}_seq"]
+                ]

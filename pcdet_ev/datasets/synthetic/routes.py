@@ -196,6 +196,7 @@ def vehicle_route(
         if not options:
             b.line_to(b.end + d * max(length - travelled, 5.0))
             break
+        straight = [o for o in options if o[0] == "straight"]
         probs = np.array([o[1] for o in options])
         name, _, d_out, out_axis, out_sign = options[
             int(rng.choice(len(options), p=probs / probs.sum()))
@@ -221,7 +222,6 @@ def vehicle_route(
         elif need_lane != lane:
             # too close to change lanes: go straight on, or turn from this lane where the
             # street ends (a swerve across lanes would kink the route)
-            straight = [o for o in options if o[0] == "straight"]
             if straight:
                 name, _, d_out, out_axis, out_sign = straight[0]
                 out_k = k
@@ -237,7 +237,6 @@ def vehicle_route(
             # (the arc must begin ahead of the start, or the route would run backwards)
             room = float(np.dot(corner - b.end, d)) - 0.5
             radius = min(float(rng.uniform(lo, hi)), room)
-            straight = [o for o in options if o[0] == "straight"]
             if radius < 0.5 * lo and straight:
                 name, _, d_out, out_axis, out_sign = straight[0]
                 out_k = k

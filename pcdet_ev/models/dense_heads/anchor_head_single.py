@@ -217,6 +217,11 @@ class AnchorHeadSingle(nn.Module):
         grid = np.asarray(grid_size, dtype=np.int64)
         self.feature_map_size = (int(grid[0]) // stride, int(grid[1]) // stride)  # (nx, ny)
         self.anchors = generate_anchors(point_cloud_range, self.feature_map_size, configs)
+        nx, ny = self.feature_map_size
+        # the prediction order's anchors, once (a buffer follows the module's device; not
+        # persistent, so state dicts stay OpenPCDet's)
+        per_cell = torch.cat([a.view(ny, nx, -1, 7) for a in self.anchors], dim=2)
+        self.register_buffer("anchors_flat", per_cell.reshape(-1, 7), persistent=False)
         self.num_anchors_per_location = sum(c.num_per_location for c in configs)
         self.use_direction_classifier = bool(model_cfg.get("USE_DIRECTION_CLASSIFIER", False))
         self.dir_offset = float(model_cfg.get("DIR_OFFSET", 0.78539))
@@ -249,9 +254,7 @@ class AnchorHeadSingle(nn.Module):
     # ------------------------------------------------------------------ anchors and targets
     def flat_anchors(self, device: torch.device) -> torch.Tensor:
         """(N, 7) float anchors in the head's prediction order."""
-        nx, ny = self.feature_map_size
-        per_cell = torch.cat([a.view(ny, nx, -1, 7) for a in self.anchors], dim=2)
-        return per_cell.reshape(-1, 7).to(device)
+        return self.anchors_flat.to(device)
 
     def assign_targets(self, gt_boxes: torch.Tensor) -> Dict[str, torch.Tensor]:
         """gt_boxes (B, G, 8) -> box_cls_labels (B, N) int32, box_reg_targets (B, N, 7),

@@ -99,7 +99,7 @@ def assign_anchor_targets(
         for anchors, name, (matched, unmatched) in zip(
             anchors_per_class, anchor_class_names, thresholds
         ):
-            mine = torch.tensor([class_names[c - 1] == name for c in cls.tolist()], dtype=bool)
+            mine = cls == list(class_names).index(name) + 1
             flat = anchors.reshape(-1, anchors.shape[-1])
             out = _assign_one_class(flat, boxes[mine][:, :-1], cls[mine], matched, unmatched, coder)
             h, w = anchors.shape[1], anchors.shape[2]

@@ -57,6 +57,34 @@ def _check_points(points: torch.Tensor, num_point_features: int) -> None:
         )
 
 
+class _DynamicVFE(nn.Module):
+    """What both dynamic VFEs share: the grid (buffers) and the binning of the points."""
+
+    def __init__(
+        self,
+        num_point_features: int,
+        voxel_size: Sequence[float],
+        grid_size: Sequence[int],
+        point_cloud_range: Sequence[float],
+    ) -> None:
+        super().__init__()
+        self.num_point_features = _point_features(num_point_features)
+        vs, gs, lo = _grid(voxel_size, grid_size, point_cloud_range)
+        self.register_buffer("voxel_size_xyz", vs, persistent=False)
+        self.register_buffer("pc_min_xyz", lo, persistent=False)
+        self.grid_size_xyz = gs
+
+    def _binned(self, points: torch.Tensor, axes: int) -> Tuple[torch.Tensor, torch.Tensor]:
+        """points (N, 1 + C) -> (the points inside the grid on the first `axes` of x, y, z,
+        their cells (N', axes) int64)."""
+        _check_points(points, self.num_point_features)
+        lo, vs = self.pc_min_xyz[:axes], self.voxel_size_xyz[:axes]
+        cell = torch.floor((points[:, 1 : 1 + axes] - lo) / vs).long()
+        gs = self.grid_size_xyz[:axes].to(cell.device)
+        inside = torch.all((cell >= 0) & (cell < gs), dim=1)
+        return points[inside], cell[inside]
+
+
 def _scatter_mean(values: torch.Tensor, inverse: torch.Tensor, n: int) -> torch.Tensor:
     """(n, C) mean of values (N, C) per group inverse (N,) int64 in [0, n)."""
     total = values.new_zeros((n, values.shape[1])).index_add_(0, inverse, values)
@@ -72,7 +100,7 @@ def _scatter_max(values: torch.Tensor, inverse: torch.Tensor, n: int) -> torch.T
 
 
 @VFE.register(name="DynMeanVFE")
-class DynamicMeanVFE(nn.Module):
+class DynamicMeanVFE(_DynamicVFE):
     """Mean of the points of each non-empty voxel, binned in the model (see the module
     docstring).
 
@@ -94,12 +122,7 @@ class DynamicMeanVFE(nn.Module):
         point_cloud_range: Sequence[float],
         **kwargs: Any,
     ) -> None:
-        super().__init__()
-        self.num_point_features = _point_features(num_point_features)
-        vs, gs, lo = _grid(voxel_size, grid_size, point_cloud_range)
-        self.register_buffer("voxel_size_xyz", vs, persistent=False)
-        self.register_buffer("pc_min_xyz", lo, persistent=False)
-        self.grid_size_xyz = gs
+        super().__init__(num_point_features, voxel_size, grid_size, point_cloud_range)
 
     def get_output_feature_dim(self) -> int:
         return self.num_point_features
@@ -107,13 +130,8 @@ class DynamicMeanVFE(nn.Module):
     def forward(self, batch_dict: dict, **kwargs: Any) -> dict:
         """points (N, 1 + C) -> adds voxel_features (M, C), voxel_coords (M, 4) [b, z, y, x]
         (the mean carries the points' gradient, where OpenPCDet's runs under no_grad)."""
-        points = batch_dict["points"]
-        _check_points(points, self.num_point_features)
-        cell = torch.floor((points[:, 1:4] - self.pc_min_xyz) / self.voxel_size_xyz).long()
-        gs = self.grid_size_xyz.to(cell.device)
-        inside = torch.all((cell >= 0) & (cell < gs), dim=1)
-        points, cell = points[inside], cell[inside]
-        nx, ny, nz = (int(v) for v in gs)
+        points, cell = self._binned(batch_dict["points"], 3)
+        nx, ny, nz = (int(v) for v in self.grid_size_xyz)
         key = ((points[:, 0].long() * nx + cell[:, 0]) * ny + cell[:, 1]) * nz + cell[:, 2]
         unique, inverse = torch.unique(key, return_inverse=True)
         batch_dict["voxel_features"] = _scatter_mean(points[:, 1:], inverse, unique.shape[0])
@@ -131,7 +149,7 @@ class DynamicMeanVFE(nn.Module):
 
 
 @VFE.register(name="DynPillarVFE")
-class DynamicPillarVFE(nn.Module):
+class DynamicPillarVFE(_DynamicVFE):
     """PillarVFE on pillars binned in the model (see the module docstring). Parameter names
     (``pfn_layers.{i}.linear`` / ``.norm``) are OpenPCDet's.
 
@@ -154,9 +172,8 @@ class DynamicPillarVFE(nn.Module):
         point_cloud_range: Sequence[float],
         **kwargs: Any,
     ) -> None:
-        super().__init__()
+        super().__init__(num_point_features, voxel_size, grid_size, point_cloud_range)
         model_cfg = {} if model_cfg is None else model_cfg
-        self.num_point_features = _point_features(num_point_features)
         opts = pillar_options(model_cfg, self.num_point_features)
         self.use_norm, self.with_distance = opts.use_norm, opts.with_distance
         self.use_absolute_xyz, self.num_filters = opts.use_absolute_xyz, opts.num_filters
@@ -166,10 +183,6 @@ class DynamicPillarVFE(nn.Module):
             last = i == len(self.num_filters) - 1
             self.pfn_layers.append(_DynamicPFNLayer(widths[-1], width, self.use_norm, last))
             widths.append(width if last else 2 * (width // 2))
-        vs, gs, lo = _grid(voxel_size, grid_size, point_cloud_range)
-        self.register_buffer("voxel_size_xyz", vs, persistent=False)
-        self.register_buffer("pc_min_xyz", lo, persistent=False)
-        self.grid_size_xyz = gs
 
     def get_output_feature_dim(self) -> int:
         return self.num_filters[-1]
@@ -177,14 +190,9 @@ class DynamicPillarVFE(nn.Module):
     def forward(self, batch_dict: dict, **kwargs: Any) -> dict:
         """points (N, 1 + C) -> adds pillar_features / voxel_features (M, NUM_FILTERS[-1]),
         voxel_coords (M, 4) [b, 0, y, x]."""
-        points = batch_dict["points"]
-        _check_points(points, self.num_point_features)
+        points, cell = self._binned(batch_dict["points"], 2)
         vs, lo = self.voxel_size_xyz, self.pc_min_xyz
-        cell = torch.floor((points[:, 1:3] - lo[:2]) / vs[:2]).long()
-        gs = self.grid_size_xyz.to(cell.device)
-        inside = torch.all((cell >= 0) & (cell < gs[:2]), dim=1)
-        points, cell = points[inside], cell[inside]
-        nx, ny = int(gs[0]), int(gs[1])
+        nx, ny = int(self.grid_size_xyz[0]), int(self.grid_size_xyz[1])
         key = (points[:, 0].long() * nx + cell[:, 0]) * ny + cell[:, 1]
         unique, inverse = torch.unique(key, return_inverse=True)
         m = unique.shape[0]
